@@ -1,0 +1,28 @@
+# r2se: every target sets up the virtual environment from the repo's own files first.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: setup run test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --disable-pip-version-check -q -e ".[dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# The main job on the embedded default (for now: score the shipped example scene).
+run: $(STAMP)
+	$(BIN)/r2se score examples/scene_junction.json examples/candidates_junction.json
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_scorer.py
+	$(BIN)/python benchmarks/bench_bulk.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -1,0 +1,171 @@
+"""The ``r2se`` command line.
+
+Exit codes: 0 success, 1 an error while running, 2 bad input or usage (with a message on stderr
+that names the file, the field and the fix). Data go to stdout, messages to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from r2se.version import __version__
+
+log = logging.getLogger("r2se")
+
+EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class BadInput(Exception):
+    """An input file or argument is unusable; the message says what and how to fix it."""
+
+
+def load_poses(path: str) -> np.ndarray:
+    """Candidate plans from ``.npy`` or ``.json``: shape [M, 8, 3] (or [8, 3] for one plan)."""
+    from r2se.sim.rollout import PlanError, check_plans
+
+    p = Path(path)
+    if not p.exists():
+        raise BadInput(f"{path}: file not found")
+    try:
+        if p.suffix == ".npy":
+            arr = np.load(p, allow_pickle=False)
+        elif p.suffix == ".json":
+            obj = json.loads(p.read_text(encoding="utf-8"))
+            if isinstance(obj, dict) and "cases" in obj:  # a parity fixture
+                obj = [c["poses"] for c in obj["cases"]]
+            elif isinstance(obj, dict) and "poses" in obj:
+                obj = obj["poses"]
+            arr = np.asarray(obj, dtype=np.float64)
+        else:
+            raise BadInput(f"{path}: unknown extension {p.suffix!r}; give a .npy or .json array of shape [M, 8, 3]")
+    except (ValueError, TypeError, OSError) as exc:
+        raise BadInput(f"{path}: cannot read poses ({exc}); expected a numeric array of shape [M, 8, 3]") from None
+    try:
+        return check_plans(arr, source=str(path))
+    except PlanError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def _format_table(rows: list[dict[str, float]], reasons: list[str]) -> str:
+    keys = ["NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS"]
+    head = f"{'#':>5} " + " ".join(f"{k:>6}" for k in keys) + "  note"
+    lines = [head, "-" * len(head)]
+    for i, (r, why) in enumerate(zip(rows, reasons)):
+        lines.append(f"{i:>5} " + " ".join(f"{r[k]:6.3f}" for k in keys) + (f"  {why}" if why else ""))
+    if rows:
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
+        lines.append("-" * len(head))
+        lines.append(f"{'mean':>5} " + " ".join(f"{mean[k]:6.3f}" for k in keys))
+    return "\n".join(lines)
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    from r2se.data.io import load_scene
+    from r2se.sim.scorer import MetricCache
+    from r2se.sim.subscores import ScorerConfig
+
+    scene = load_scene(args.scene)
+    poses = load_poses(args.poses)
+    cache = MetricCache(scene, ScorerConfig(ep_normalization=args.ep_normalization))
+    table = cache.score(poses)
+    rows = table.records()
+    for i, why in enumerate(table.reason):
+        if why:
+            log.warning("candidate %d scored 0: %s", i, why)
+    if args.json:
+        sys.stdout.write(json.dumps(rows) + "\n")
+    else:
+        print(f"scene {scene.token}: {len(rows)} candidates, reference progress "
+              f"{table.reference_raw_progress_m:.2f} m (EP normalisation: {args.ep_normalization})")
+        print(_format_table(rows, table.reason))
+    return EXIT_OK
+
+
+def cmd_scene_validate(args: argparse.Namespace) -> int:
+    from r2se.data.io import load_bulk, load_scene
+
+    n = 0
+    for f in args.files:
+        if str(f).endswith(".r2sb"):
+            n += len(load_bulk(f))
+        else:
+            load_scene(f)
+            n += 1
+    print(f"ok: {n} scene(s) valid")
+    return EXIT_OK
+
+
+def cmd_scene_convert(args: argparse.Namespace) -> int:
+    from r2se.data.io import bulk_to_json_dir, json_dir_to_bulk
+
+    src, dst = Path(args.src), Path(args.dst)
+    if src.is_dir() and dst.suffix == ".r2sb":
+        n = json_dir_to_bulk(src, dst)
+    elif src.suffix == ".r2sb":
+        n = bulk_to_json_dir(src, dst)
+    else:
+        raise BadInput(f"convert: give a folder of *.json scenes and a .r2sb file (or the reverse), got {src} -> {dst}")
+    print(f"converted {n} scene(s): {src} -> {dst}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="r2se",
+        description="R2SE: NAVSIM-faithful PDM scoring, embedded benchmark and hard-case refinement of driving planners.",
+    )
+    parser.add_argument("--version", action="version", version=f"r2se {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("score", help="score candidate plans of one scene with the PDM score (NAVSIM v1.1)",
+                       description="Score candidate plans [M, 8, 3] (x, y, heading at t = 0.5 ... 4.0 s, ego rear-axle "
+                                   "frame at t0) of an r2se.scene/1 scene. Candidates with NaN/inf values score 0 "
+                                   "(reason on stderr); a wrong shape is an error (exit 2).")
+    p.add_argument("scene", help="r2se.scene/1 JSON file")
+    p.add_argument("poses", help=".npy or .json array of shape [M, 8, 3]")
+    p.add_argument("--json", action="store_true", help="print exactly a JSON list of M objects (NC, DAC, DDC, TTC, EP, C, PDMS)")
+    p.add_argument("--ep-normalization", choices=["reference", "batch"], default="reference",
+                   help="EP against the reference alone (NAVSIM pdm_score, default) or against the best candidate too")
+    p.set_defaults(func=cmd_score)
+
+    ps = sub.add_parser("scene", help="validate or convert scene files")
+    ssub = ps.add_subparsers(dest="scene_command", metavar="ACTION")
+    ssub.required = True
+    pv = ssub.add_parser("validate", help="check r2se.scene/1 JSON files or .r2sb shards")
+    pv.add_argument("files", nargs="+")
+    pv.set_defaults(func=cmd_scene_validate)
+    pc = ssub.add_parser("convert", help="folder of JSON scenes <-> one .r2sb bulk shard")
+    pc.add_argument("src")
+    pc.add_argument("dst")
+    pc.set_defaults(func=cmd_scene_convert)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from r2se.data.scene import SceneFormatError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return int(args.func(args))
+    except (BadInput, SceneFormatError) as exc:
+        print(f"r2se: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("r2se: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

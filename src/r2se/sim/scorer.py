@@ -1,0 +1,170 @@
+"""Score candidate plans of a scene with NAVSIM v1.1's PDM score.
+
+:class:`MetricCache` precomputes everything per scene that scoring needs (map layers, the 10 Hz
+observation, the simulated reference and its metrics), as NAVSIM's metric cache does; then
+:meth:`MetricCache.score` scores M candidates at once, vectorised, simulation included.
+
+EP normalisation: by default each candidate is normalised against the reference alone, exactly
+as NAVSIM's ``pdm_score`` (one call per candidate with rows [PDM-Closed, candidate]), so a
+candidate's score never depends on the other candidates. ``ScorerConfig(ep_normalization="batch")``
+normalises against the best of the reference and *all* candidates instead (what one
+``score_proposals`` call over the whole batch would do).
+
+Bad candidates: a plan of the wrong shape raises :class:`r2se.sim.rollout.PlanError`; a plan with
+NaN / inf values, or whose simulation diverges, is scored 0 on every sub-score with ``reason``
+``non_finite_pose`` / ``simulation_diverged``; it never crashes and never passes silently.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from r2se.data.geometry import box_corners
+from r2se.data.scene import ReferenceTrajectory, Scene
+from r2se.sim import subscores as S
+from r2se.sim.map_layers import PolygonLayer
+from r2se.sim.observation import Observation, build_observation
+from r2se.sim.pdms import ScoreTable, aggregate, ep_against_reference, normalized_progress
+from r2se.sim.rollout import SIM_DT_S, check_plans, finite_mask, interpolate_plans, rollout, sample_reference
+from r2se.sim.subscores import ScorerConfig
+from r2se.sim.tracker import TrackerConfig
+
+
+@dataclass
+class MapLayers:
+    drivable: PolygonLayer  # drivable areas + intersections
+    lanes: PolygonLayer  # all lane / lane-connector polygons
+    route_lanes: PolygonLayer  # on-route lanes
+    intersections: PolygonLayer
+
+    @classmethod
+    def from_scene(cls, scene: Scene, center: tuple[float, float]) -> "MapLayers":
+        m = scene.map
+        route = set(scene.route.lane_ids)
+        kw = {"window_center": center}
+        return cls(
+            drivable=PolygonLayer(list(m.drivable_areas) + list(m.intersections), **kw),
+            lanes=PolygonLayer([lane.polygon for lane in m.lanes], **kw),
+            route_lanes=PolygonLayer([lane.polygon for lane in m.lanes if lane.id in route], **kw),
+            intersections=PolygonLayer(list(m.intersections), **kw),
+        )
+
+
+@dataclass
+class _Evaluated:
+    nc: np.ndarray
+    dac: np.ndarray
+    ddc: np.ndarray
+    ttc: np.ndarray
+    c: np.ndarray
+    progress: np.ndarray
+
+
+class MetricCache:
+    """Per-scene precomputation for scoring; build once, score many candidate sets."""
+
+    def __init__(self, scene: Scene, scorer: ScorerConfig | None = None, tracker: TrackerConfig | None = None):
+        self.scene = scene
+        self.cfg = scorer or ScorerConfig()
+        self.tracker = tracker or TrackerConfig()
+        self.vehicle = scene.vehicle
+        self.initial_state = scene.ego.state_at_t0()  # [7]
+        self.origin = self.initial_state[:3]
+        self.layers = MapLayers.from_scene(scene, (float(self.origin[0]), float(self.origin[1])))
+        self.observation: Observation = build_observation(scene)
+        self.centerline = scene.route.centerline
+        reference = scene.reference
+        if reference is None:
+            from r2se.sim.pdm_closed import pdm_closed_reference
+
+            reference = pdm_closed_reference(self)
+        self.reference: ReferenceTrajectory = reference
+        self.reference_states = rollout(self.initial_state, sample_reference(reference), self.vehicle.wheel_base,
+                                        self.tracker)
+        ref = self._evaluate(self.reference_states)
+        self.reference_multiplier = float(ref.nc[0] * ref.dac[0])
+        self.reference_raw_progress_m = float(ref.progress[0])
+        self.reference_metrics = {"NC": float(ref.nc[0]), "DAC": float(ref.dac[0]),
+                                  "raw_progress_m": self.reference_raw_progress_m}
+
+    # ---------------------------------------------------------------- simulation
+    def simulate(self, poses: np.ndarray) -> np.ndarray:
+        """Ego-frame plans [M, 8, 3] -> simulated states [M, 41, 9] (global, rear axle)."""
+        glob = interpolate_plans(self.origin, poses)
+        return rollout(self.initial_state, glob, self.vehicle.wheel_base, self.tracker)
+
+    def _geometry(self, states: np.ndarray):
+        v = self.vehicle
+        h = states[..., 2]
+        c, s = np.cos(h), np.sin(h)
+        center = np.stack([states[..., 0] + v.rear_axle_to_center * c, states[..., 1] + v.rear_axle_to_center * s],
+                          axis=-1)
+        corners = box_corners(center[..., 0], center[..., 1], h, v.half_length, v.half_width)
+        return center, corners
+
+    def _evaluate(self, states: np.ndarray) -> _Evaluated:
+        v, cfg, obs, dt = self.vehicle, self.cfg, self.observation, SIM_DT_S
+        center, corners = self._geometry(states)
+        flags = S.ego_area_flags(corners, center, states[..., :2], self.layers)
+        nc, _ = S.no_at_fault_collision(states, center, v.half_length, v.half_width, obs, flags, dt)
+        ttc, _ = S.time_to_collision(states, center, v.half_length, v.half_width, obs, flags, dt, cfg)
+        return _Evaluated(
+            nc=nc,
+            dac=S.drivable_area_compliance(flags["non_drivable"]),
+            ddc=S.driving_direction_compliance(center, flags["oncoming"], dt, cfg),
+            ttc=ttc,
+            c=S.comfort(states, dt),
+            progress=S.raw_progress(center, self.centerline),
+        )
+
+    # ---------------------------------------------------------------- scoring
+    def score(self, poses: np.ndarray | Sequence) -> ScoreTable:
+        """PDMS and sub-scores of candidate plans [M, 8, 3] (ego rear-axle frame at t0)."""
+        poses = check_plans(poses)
+        m = len(poses)
+        reason = [""] * m
+        ok = finite_mask(poses)
+        for i in np.flatnonzero(~ok):
+            reason[i] = "non_finite_pose"
+        cols = {k: np.zeros(m) for k in ("NC", "DAC", "DDC", "TTC", "C", "raw")}
+        idx = np.flatnonzero(ok)
+        if len(idx):
+            with np.errstate(over="ignore", invalid="ignore"):
+                states = self.simulate(poses[idx])
+            good = np.all(np.isfinite(states.reshape(len(idx), -1)), axis=1)
+            for i in idx[~good]:
+                reason[i] = "simulation_diverged"
+            idx = idx[good]
+            if len(idx):
+                ev = self._evaluate(states[good])
+                cols["NC"][idx], cols["DAC"][idx], cols["DDC"][idx] = ev.nc, ev.dac, ev.ddc
+                cols["TTC"][idx], cols["C"][idx], cols["raw"][idx] = ev.ttc, ev.c, ev.progress
+        mult = cols["NC"] * cols["DAC"]
+        thr = self.cfg.progress_distance_threshold_m
+        if self.cfg.ep_normalization == "reference":
+            ep = ep_against_reference(cols["raw"], mult, self.reference_raw_progress_m, self.reference_multiplier, thr)
+        else:
+            ep = normalized_progress(np.concatenate([[self.reference_raw_progress_m], cols["raw"]]),
+                                     np.concatenate([[self.reference_multiplier], mult]), thr)[1:]
+        valid = np.array([r == "" for r in reason], dtype=bool)
+        ep = np.where(valid, ep, 0.0)
+        cfg = self.cfg
+        pdms = aggregate(cols["NC"], cols["DAC"], cols["TTC"], ep, cols["C"], cols["DDC"],
+                         (cfg.progress_weight, cfg.ttc_weight, cfg.comfort_weight, cfg.driving_direction_weight))
+        return ScoreTable(NC=cols["NC"], DAC=cols["DAC"], DDC=cols["DDC"], TTC=cols["TTC"], EP=ep, C=cols["C"],
+                          PDMS=pdms, raw_progress_m=cols["raw"], reason=reason,
+                          reference_raw_progress_m=self.reference_raw_progress_m)
+
+
+def score_plans(scene: Scene, poses: np.ndarray | Sequence, scorer: ScorerConfig | None = None) -> ScoreTable:
+    """Score M candidate plans [M, 8, 3] of one scene."""
+    return MetricCache(scene, scorer).score(poses)
+
+
+def score_scenes(scenes: Iterable[Scene], poses: Iterable[np.ndarray],
+                 scorer: ScorerConfig | None = None) -> list[ScoreTable]:
+    """Score a batch of scenes, each with its own candidates [M_i, 8, 3]."""
+    return [score_plans(s, p, scorer) for s, p in zip(scenes, poses)]

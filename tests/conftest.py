@@ -1,0 +1,25 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+PARITY_FILES = sorted((FIXTURES / "navsim_parity").glob("parity_*.json"))
+
+
+def load_parity(path):
+    from r2se.data.io import scene_from_dict
+
+    d = json.loads(Path(path).read_text())
+    return scene_from_dict(d["scene"], str(path)), d["cases"]
+
+
+@pytest.fixture(scope="session")
+def parity():
+    return [load_parity(p) for p in PARITY_FILES]
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
