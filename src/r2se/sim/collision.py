@@ -33,7 +33,7 @@ def boxes_overlap(x1, y1, h1, hl1, hw1, x2, y2, h2, hl2, hw2) -> np.ndarray:
 
 def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.ndarray,
               half_length: float, half_width: float, obs: Observation,
-              offsets: tuple[int, ...], dt: float, chunk: int = 16384):
+              offsets: tuple[int, ...], dt: float):
     """All (trajectory, object, step, offset) where the ego box, projected ``offset`` steps ahead
     at its current speed along its heading, overlaps the object's box in frame step + offset.
 
@@ -43,63 +43,63 @@ def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.nda
 
     Returns:
         m, a, t, k: int arrays of equal length (k indexes ``offsets``), sorted by (m, a, t, k).
+
+    Broad phase per (step, offset): ego centres sorted by x; for each object the egos within
+    x +- (r_ego + r_obj) are found by binary search, then filtered by the bounding circles; the
+    survivors get the exact separating axis test.
     """
     m_all, t_all = cx.shape
-    if obs.n == 0:
-        e = np.zeros(0, dtype=np.int64)
-        return e, e, e, e
+    empty = np.zeros(0, dtype=np.int64)
+    if obs.n == 0 or m_all == 0:
+        return empty, empty, empty, empty
     ux, uy = np.cos(heading), np.sin(heading)
     r_e = float(np.hypot(half_length, half_width))
-    max_off = max(offsets) * dt
-    # Broad phase: swept boxes of every trajectory (with its projections) and every object.
-    reach = np.abs(speed) * max_off
-    ex0 = np.min(np.minimum(cx, cx + ux * reach), axis=1) - r_e
-    ex1 = np.max(np.maximum(cx, cx + ux * reach), axis=1) + r_e
-    ey0 = np.min(np.minimum(cy, cy + uy * reach), axis=1) - r_e
-    ey1 = np.max(np.maximum(cy, cy + uy * reach), axis=1) + r_e
-    n_frames = obs.present.shape[1]
-    last_frame = min(n_frames, t_all + max(offsets))
-    pres = obs.present[:, :last_frame]
-    big = 1e18
     r_a = obs.radius
-    ax0 = np.where(pres, obs.x[:, :last_frame], big).min(axis=1) - r_a
-    ax1 = np.where(pres, obs.x[:, :last_frame], -big).max(axis=1) + r_a
-    ay0 = np.where(pres, obs.y[:, :last_frame], big).min(axis=1) - r_a
-    ay1 = np.where(pres, obs.y[:, :last_frame], -big).max(axis=1) + r_a
-    pair = (ex0[:, None] <= ax1[None]) & (ex1[:, None] >= ax0[None]) & (ey0[:, None] <= ay1[None]) & (
-        ey1[:, None] >= ay0[None]
-    )
-    pm, pa = np.nonzero(pair)
+    n_frames = obs.present.shape[1]
     out_m, out_a, out_t, out_k = [], [], [], []
-    t_idx = np.arange(t_all)
-    for start in range(0, len(pm), chunk):
-        cm, ca = pm[start:start + chunk], pa[start:start + chunk]
-        for ki, off in enumerate(offsets):
-            frame = t_idx + off  # [T]
-            valid_t = frame < n_frames
-            fr = np.minimum(frame, n_frames - 1)
-            d = off * dt
-            px = cx[cm] + ux[cm] * speed[cm] * d  # [P, T]
-            py = cy[cm] + uy[cm] * speed[cm] * d
-            ox = obs.x[ca][:, fr]
-            oy = obs.y[ca][:, fr]
-            ok = obs.present[ca][:, fr] & valid_t[None]
-            rr = (r_e + r_a[ca])[:, None]
-            ok &= (px - ox) ** 2 + (py - oy) ** 2 <= rr * rr
-            ii, tt = np.nonzero(ok)
-            if len(ii) == 0:
+    for ki, off in enumerate(offsets):
+        d = off * dt
+        px_all = cx + ux * speed * d if off else cx
+        py_all = cy + uy * speed * d if off else cy
+        for t in range(t_all):
+            f = t + off
+            if f >= n_frames:
+                break
+            objs = np.flatnonzero(obs.present[:, f])
+            if len(objs) == 0:
                 continue
-            aa = ca[ii]
-            hit = boxes_overlap(px[ii, tt], py[ii, tt], heading[cm[ii], tt], half_length, half_width,
-                                ox[ii, tt], oy[ii, tt], obs.heading[aa, fr[tt]], obs.half_length[aa],
+            px, py = px_all[:, t], py_all[:, t]
+            order = np.argsort(px)
+            xs = px[order]
+            ox, oy = obs.x[objs, f], obs.y[objs, f]
+            reach = r_e + r_a[objs]
+            lo = np.searchsorted(xs, ox - reach, side="left")
+            hi = np.searchsorted(xs, ox + reach, side="right")
+            cnt = hi - lo
+            total = int(cnt.sum())
+            if total == 0:
+                continue
+            which = np.repeat(np.arange(len(objs)), cnt)  # object slot of each candidate
+            starts = np.repeat(lo - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt)
+            ego = order[np.arange(total) + starts]
+            dx = px[ego] - ox[which]
+            dy = py[ego] - oy[which]
+            near = dx * dx + dy * dy <= reach[which] ** 2
+            if not np.any(near):
+                continue
+            ego, which = ego[near], which[near]
+            aa = objs[which]
+            hit = boxes_overlap(px[ego], py[ego], heading[ego, t], half_length, half_width,
+                                obs.x[aa, f], obs.y[aa, f], obs.heading[aa, f], obs.half_length[aa],
                                 obs.half_width[aa])
-            out_m.append(cm[ii][hit])
-            out_a.append(aa[hit])
-            out_t.append(tt[hit])
-            out_k.append(np.full(int(hit.sum()), ki))
+            n_hit = int(hit.sum())
+            if n_hit:
+                out_m.append(ego[hit])
+                out_a.append(aa[hit])
+                out_t.append(np.full(n_hit, t))
+                out_k.append(np.full(n_hit, ki))
     if not out_m:
-        e = np.zeros(0, dtype=np.int64)
-        return e, e, e, e
+        return empty, empty, empty, empty
     m = np.concatenate(out_m)
     a = np.concatenate(out_a)
     t = np.concatenate(out_t)

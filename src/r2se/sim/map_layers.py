@@ -12,6 +12,9 @@ Boundary cells are found by sampling every edge at half the cell size and markin
 cell and its 8 neighbours; every cell a segment passes through is then marked (a segment point
 is within a quarter cell of a sample). The grid therefore never changes an answer, only the
 time it takes (``tests/sim/test_map_layers.py`` checks it against shapely on random points).
+
+All layers of a scene share one :class:`GridFrame` (a square window around the ego), so the cell
+of a point is computed once and looked up in every layer.
 """
 
 from __future__ import annotations
@@ -21,35 +24,48 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-GRID_MIN_POINTS = 20_000  # below this, querying shapely directly is cheaper than building the grid
+GRID_MIN_POINTS = 20_000  # below this, querying shapely directly is cheaper than building grids
 
 
-@dataclass
-class _Grid:
+@dataclass(frozen=True)
+class GridFrame:
+    """A square cell grid: cell (ix, iy) covers [x0 + ix h, x0 + (ix + 1) h) x [y0 + iy h, ...)."""
+
     x0: float
     y0: float
-    cell: float
+    cell: float  # [m]
     nx: int
     ny: int
-    boundary: np.ndarray  # [ny, nx] bool
-    bits: np.ndarray  # [ny * nx, W] uint64, valid where not boundary
+
+    @classmethod
+    def around(cls, cx: float, cy: float, radius: float = 100.0, cell: float = 0.25) -> "GridFrame":
+        n = int(np.ceil(2 * radius / cell))
+        return cls(cx - radius, cy - radius, cell, n, n)
+
+    def cells(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Flat cell index [N] of each point, -1 outside the grid."""
+        inv = 1.0 / self.cell
+        fx = (px - self.x0) * inv
+        fy = (py - self.y0) * inv
+        inside = (fx >= 0) & (fx < self.nx) & (fy >= 0) & (fy < self.ny)
+        flat = fy.astype(np.int64) * self.nx + fx.astype(np.int64)
+        return np.where(inside, flat, -1)
 
 
 class PolygonLayer:
     """A set of polygons; answers which of them strictly contain given points."""
 
-    def __init__(self, polygons: list[np.ndarray], cell_size: float = 0.5,
-                 window_center: tuple[float, float] | None = None, window_radius: float = 150.0):
+    def __init__(self, polygons: list[np.ndarray], frame: GridFrame | None = None):
         self.polygons = [shapely.Polygon(np.asarray(p, dtype=np.float64)) for p in polygons]
         for p in self.polygons:
             shapely.prepare(p)
         self.n = len(self.polygons)
         self.words = max(1, (self.n + 63) // 64)
         self.bounds = np.array([p.bounds for p in self.polygons]) if self.n else np.zeros((0, 4))
-        self.cell = float(cell_size)
-        self.window_center = window_center
-        self.window_radius = float(window_radius)
-        self._grid: _Grid | None = None
+        self.frame = frame
+        self._boundary: np.ndarray | None = None  # [cells] bool; True = answer exactly
+        self._bits: np.ndarray | None = None  # [cells, W] uint64 (valid where not boundary)
+        self._any: np.ndarray | None = None  # [cells] bool
 
     # ------------------------------------------------------------------ exact
     def _exact_bits(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
@@ -63,35 +79,25 @@ class PolygonLayer:
         return out
 
     # ------------------------------------------------------------------ grid
-    def _build_grid(self) -> _Grid | None:
-        if self.n == 0:
-            return None
-        bx0, by0 = self.bounds[:, 0].min(), self.bounds[:, 1].min()
-        bx1, by1 = self.bounds[:, 2].max(), self.bounds[:, 3].max()
-        if self.window_center is not None:
-            cx, cy = self.window_center
-            r = self.window_radius
-            bx0, by0, bx1, by1 = max(bx0, cx - r), max(by0, cy - r), min(bx1, cx + r), min(by1, cy + r)
-        if bx1 <= bx0 or by1 <= by0:
-            return None
-        h = self.cell
-        x0, y0 = bx0 - h, by0 - h
-        nx = int(np.ceil((bx1 - x0) / h)) + 2
-        ny = int(np.ceil((by1 - y0) / h)) + 2
-        boundary = np.zeros((ny, nx), dtype=bool)
+    def _build(self) -> None:
+        g = self.frame
+        assert g is not None
+        h = g.cell
+        boundary = np.zeros((g.ny, g.nx), dtype=bool)
         for poly in self.polygons:
             for ring in [poly.exterior, *poly.interiors]:
                 pts = np.asarray(ring.coords)
                 a, b = pts[:-1], pts[1:]
                 seg_len = np.hypot(*(b - a).T)
-                n_s = np.maximum(1, np.ceil(seg_len / (h / 2.0)).astype(int))
+                n_s = np.maximum(1, np.ceil(seg_len / (h / 2.0)).astype(np.int64))
                 seg_id = np.repeat(np.arange(len(a)), n_s + 1)
-                frac = np.concatenate([np.arange(k + 1) / k for k in n_s])
+                first = np.repeat(np.concatenate([[0], np.cumsum(n_s + 1)[:-1]]), n_s + 1)
+                frac = (np.arange(len(seg_id)) - first) / n_s[seg_id]
                 sx = a[seg_id, 0] + (b[seg_id, 0] - a[seg_id, 0]) * frac
                 sy = a[seg_id, 1] + (b[seg_id, 1] - a[seg_id, 1]) * frac
-                ix = np.floor((sx - x0) / h).astype(int)
-                iy = np.floor((sy - y0) / h).astype(int)
-                ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+                ix = np.floor((sx - g.x0) / h).astype(np.int64)
+                iy = np.floor((sy - g.y0) / h).astype(np.int64)
+                ok = (ix >= 0) & (ix < g.nx) & (iy >= 0) & (iy < g.ny)
                 boundary[iy[ok], ix[ok]] = True
         dil = boundary.copy()
         dil[1:, :] |= boundary[:-1, :]
@@ -101,39 +107,71 @@ class PolygonLayer:
         b2[:, :-1] |= dil[:, 1:]
         b2[0, :] = b2[-1, :] = True  # grid rim: always exact
         b2[:, 0] = b2[:, -1] = True
-        bits = np.zeros((ny * nx, self.words), dtype=np.uint64)
-        free = np.flatnonzero(~b2.reshape(-1))
-        cx = x0 + (free % nx + 0.5) * h
-        cy = y0 + (free // nx + 0.5) * h
-        bits[free] = self._exact_bits(cx, cy)
-        return _Grid(x0, y0, h, nx, ny, b2, bits)
+        flat_b = b2.reshape(-1)
+        bits = np.zeros((g.nx * g.ny, self.words), dtype=np.uint64)
+        # only cells inside some polygon's bounding box can be inside a polygon
+        lo_x = np.clip(np.floor((self.bounds[:, 0] - g.x0) / h).astype(np.int64), 0, g.nx - 1)
+        hi_x = np.clip(np.floor((self.bounds[:, 2] - g.x0) / h).astype(np.int64), 0, g.nx - 1)
+        lo_y = np.clip(np.floor((self.bounds[:, 1] - g.y0) / h).astype(np.int64), 0, g.ny - 1)
+        hi_y = np.clip(np.floor((self.bounds[:, 3] - g.y0) / h).astype(np.int64), 0, g.ny - 1)
+        for i, poly in enumerate(self.polygons):
+            if hi_x[i] < lo_x[i] or hi_y[i] < lo_y[i]:
+                continue
+            iy, ix = np.mgrid[lo_y[i]:hi_y[i] + 1, lo_x[i]:hi_x[i] + 1]
+            flat = (iy * g.nx + ix).reshape(-1)
+            flat = flat[~flat_b[flat]]
+            if len(flat) == 0:
+                continue
+            cx = g.x0 + (flat % g.nx + 0.5) * h
+            cy = g.y0 + (flat // g.nx + 0.5) * h
+            inside = shapely.contains_xy(poly, cx, cy)
+            bits[flat[inside], i // 64] |= np.uint64(1) << np.uint64(i % 64)
+        self._boundary = flat_b
+        self._bits = bits
+        self._any = np.any(bits != 0, axis=1)
+
+    def _ready(self) -> bool:
+        if self.frame is None or self.n == 0:
+            return False
+        if self._boundary is None:
+            self._build()
+        return True
 
     # ------------------------------------------------------------------ queries
-    def bits(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        """[N, W] uint64 bitmask: bit i set iff polygon i strictly contains the point."""
-        px = np.ascontiguousarray(px, dtype=np.float64).reshape(-1)
-        py = np.ascontiguousarray(py, dtype=np.float64).reshape(-1)
+    def bits(self, px: np.ndarray, py: np.ndarray, cells: np.ndarray | None = None) -> np.ndarray:
+        """[N, W] uint64 bitmask: bit i set iff polygon i strictly contains the point.
+
+        ``cells`` (from ``frame.cells``) may be passed to share the cell computation across layers.
+        """
+        px = np.asarray(px, dtype=np.float64).reshape(-1)
+        py = np.asarray(py, dtype=np.float64).reshape(-1)
         if self.n == 0:
             return np.zeros((len(px), 1), dtype=np.uint64)
-        if len(px) < GRID_MIN_POINTS:
+        if len(px) < GRID_MIN_POINTS or not self._ready():
             return self._exact_bits(px, py)
-        if self._grid is None:
-            self._grid = self._build_grid()
-        g = self._grid
-        if g is None:
-            return self._exact_bits(px, py)
-        ix = np.floor((px - g.x0) / g.cell).astype(np.int64)
-        iy = np.floor((py - g.y0) / g.cell).astype(np.int64)
-        inside = (ix >= 0) & (ix < g.nx) & (iy >= 0) & (iy < g.ny)
-        flat = np.where(inside, iy * g.nx + ix, 0)
-        fast = inside & ~g.boundary.reshape(-1)[flat]
-        out = np.empty((len(px), self.words), dtype=np.uint64)
-        out[fast] = g.bits[flat[fast]]
-        slow = np.flatnonzero(~fast)
-        if len(slow):
-            out[slow] = self._exact_bits(px[slow], py[slow])
+        if cells is None:
+            cells = self.frame.cells(px, py)
+        slow = (cells < 0) | self._boundary[np.maximum(cells, 0)]
+        out = self._bits[np.maximum(cells, 0)]
+        idx = np.flatnonzero(slow)
+        if len(idx):
+            out[idx] = self._exact_bits(px[idx], py[idx])
         return out
 
-    def any(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    def any(self, px: np.ndarray, py: np.ndarray, cells: np.ndarray | None = None) -> np.ndarray:
         """[N] bool: some polygon strictly contains the point."""
-        return np.any(self.bits(px, py) != 0, axis=1)
+        px = np.asarray(px, dtype=np.float64).reshape(-1)
+        py = np.asarray(py, dtype=np.float64).reshape(-1)
+        if self.n == 0:
+            return np.zeros(len(px), dtype=bool)
+        if len(px) < GRID_MIN_POINTS or not self._ready():
+            return np.any(self._exact_bits(px, py) != 0, axis=1)
+        if cells is None:
+            cells = self.frame.cells(px, py)
+        safe = np.maximum(cells, 0)
+        slow = (cells < 0) | self._boundary[safe]
+        out = self._any[safe]
+        idx = np.flatnonzero(slow)
+        if len(idx):
+            out[idx] = np.any(self._exact_bits(px[idx], py[idx]) != 0, axis=1)
+        return out

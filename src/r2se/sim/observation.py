@@ -84,3 +84,25 @@ def build_observation(scene: Scene) -> Observation:
         is_agent=np.array([a.type in AGENT_TYPES for a in scene.agents], dtype=bool),
         stopped=stopped,
     )
+
+
+def constant_velocity_observation(obs: Observation, velocities: np.ndarray) -> Observation:
+    """Objects present at t0 moved at constant velocity [N, 2] (global, m/s) over all 51 frames.
+
+    PDM-Closed plans and scores its proposals against such forecasts, not the logged future.
+    """
+    keep = np.flatnonzero(obs.present[:, 0])
+    t = np.arange(N_FRAMES) * FRAME_DT_S
+    v = velocities[keep]
+    return Observation(
+        ids=tuple(obs.ids[i] for i in keep),
+        types=tuple(obs.types[i] for i in keep),
+        present=np.ones((len(keep), N_FRAMES), dtype=bool),
+        x=obs.x[keep, :1] + v[:, :1] * t,
+        y=obs.y[keep, :1] + v[:, 1:] * t,
+        heading=np.repeat(obs.heading[keep, :1], N_FRAMES, axis=1),
+        half_length=obs.half_length[keep],
+        half_width=obs.half_width[keep],
+        is_agent=obs.is_agent[keep],
+        stopped=obs.stopped[keep],
+    )

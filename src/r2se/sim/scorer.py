@@ -25,7 +25,8 @@ import numpy as np
 from r2se.data.geometry import box_corners
 from r2se.data.scene import ReferenceTrajectory, Scene
 from r2se.sim import subscores as S
-from r2se.sim.map_layers import PolygonLayer
+from r2se.sim.collision import find_hits
+from r2se.sim.map_layers import GridFrame, PolygonLayer
 from r2se.sim.observation import Observation, build_observation
 from r2se.sim.pdms import ScoreTable, aggregate, ep_against_reference, normalized_progress
 from r2se.sim.rollout import SIM_DT_S, check_plans, finite_mask, interpolate_plans, rollout, sample_reference
@@ -39,13 +40,15 @@ class MapLayers:
     lanes: PolygonLayer  # all lane / lane-connector polygons
     route_lanes: PolygonLayer  # on-route lanes
     intersections: PolygonLayer
+    frame: GridFrame | None = None  # shared cell grid of all layers
 
     @classmethod
     def from_scene(cls, scene: Scene, center: tuple[float, float]) -> "MapLayers":
         m = scene.map
         route = set(scene.route.lane_ids)
-        kw = {"window_center": center}
-        return cls(
+        frame = GridFrame.around(center[0], center[1])
+        kw = {"frame": frame}
+        return cls(frame=frame,
             drivable=PolygonLayer(list(m.drivable_areas) + list(m.intersections), **kw),
             lanes=PolygonLayer([lane.polygon for lane in m.lanes], **kw),
             route_lanes=PolygonLayer([lane.polygon for lane in m.lanes if lane.id in route], **kw),
@@ -93,8 +96,11 @@ class MetricCache:
     # ---------------------------------------------------------------- simulation
     def simulate(self, poses: np.ndarray) -> np.ndarray:
         """Ego-frame plans [M, 8, 3] -> simulated states [M, 41, 9] (global, rear axle)."""
-        glob = interpolate_plans(self.origin, poses)
-        return rollout(self.initial_state, glob, self.vehicle.wheel_base, self.tracker)
+        return self.rollout_global(interpolate_plans(self.origin, poses))
+
+    def rollout_global(self, global_poses: np.ndarray) -> np.ndarray:
+        """Global rear-axle reference poses [M, 41, 3] at 10 Hz -> simulated states [M, 41, 9]."""
+        return rollout(self.initial_state, global_poses, self.vehicle.wheel_base, self.tracker)
 
     def _geometry(self, states: np.ndarray):
         v = self.vehicle
@@ -105,12 +111,18 @@ class MetricCache:
         corners = box_corners(center[..., 0], center[..., 1], h, v.half_length, v.half_width)
         return center, corners
 
-    def _evaluate(self, states: np.ndarray) -> _Evaluated:
-        v, cfg, obs, dt = self.vehicle, self.cfg, self.observation, SIM_DT_S
+    def _evaluate(self, states: np.ndarray, observation: Observation | None = None) -> _Evaluated:
+        v, cfg, dt = self.vehicle, self.cfg, SIM_DT_S
+        obs = self.observation if observation is None else observation
         center, corners = self._geometry(states)
         flags = S.ego_area_flags(corners, center, states[..., :2], self.layers)
-        nc, _ = S.no_at_fault_collision(states, center, v.half_length, v.half_width, obs, flags, dt)
-        ttc, _ = S.time_to_collision(states, center, v.half_length, v.half_width, obs, flags, dt, cfg)
+        speed = np.hypot(states[..., 3], states[..., 4])
+        hits = None
+        if cfg.ttc_offsets_steps[0] == 0:  # one search serves TTC and (its offset-0 part) NC
+            hits = find_hits(center[..., 0], center[..., 1], states[..., 2], speed, v.half_length, v.half_width, obs,
+                             cfg.ttc_offsets_steps, dt)
+        nc, _ = S.no_at_fault_collision(states, center, v.half_length, v.half_width, obs, flags, dt, hits)
+        ttc, _ = S.time_to_collision(states, center, v.half_length, v.half_width, obs, flags, dt, cfg, hits)
         return _Evaluated(
             nc=nc,
             dac=S.drivable_area_compliance(flags["non_drivable"]),

@@ -7,6 +7,7 @@ constants and their order follow NAVSIM v1.1's ``PDMScorer`` (``docs/pdms.md``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -60,15 +61,19 @@ def ego_area_flags(corners: np.ndarray, center: np.ndarray, rear_axle: np.ndarra
     """
     m, t = corners.shape[:2]
     cx, cy = corners[..., 0].reshape(-1), corners[..., 1].reshape(-1)
-    corner_drivable = layers.drivable.any(cx, cy).reshape(m, t, 4)
+    frame = layers.frame
+    corner_cells = frame.cells(cx, cy) if frame is not None else None
+    corner_drivable = layers.drivable.any(cx, cy, corner_cells).reshape(m, t, 4)
     non_drivable = ~np.all(corner_drivable, axis=-1)
-    bits = layers.lanes.bits(cx, cy).reshape(m, t, 4, -1)
-    union = np.bitwise_or.reduce(bits, axis=2)
-    inter = np.bitwise_and.reduce(bits, axis=2)
+    bits = layers.lanes.bits(cx, cy, corner_cells).reshape(m, t, 4, -1)
+    union = bits[:, :, 0] | bits[:, :, 1] | bits[:, :, 2] | bits[:, :, 3]
+    inter = bits[:, :, 0] & bits[:, :, 1] & bits[:, :, 2] & bits[:, :, 3]
     n_union = np.bitwise_count(union).sum(axis=-1)
     multiple = (n_union > 1) & np.all(inter == 0, axis=-1)
-    oncoming = ~layers.route_lanes.any(center[..., 0].reshape(-1), center[..., 1].reshape(-1)).reshape(m, t)
-    in_inter = layers.intersections.any(rear_axle[..., 0].reshape(-1), rear_axle[..., 1].reshape(-1)).reshape(m, t)
+    ccx, ccy = center[..., 0].reshape(-1), center[..., 1].reshape(-1)
+    oncoming = ~layers.route_lanes.any(ccx, ccy).reshape(m, t)
+    rx, ry = rear_axle[..., 0].reshape(-1), rear_axle[..., 1].reshape(-1)
+    in_inter = layers.intersections.any(rx, ry).reshape(m, t)
     return {"multiple_lanes": multiple, "non_drivable": non_drivable, "oncoming": oncoming, "in_intersection": in_inter}
 
 
@@ -87,7 +92,8 @@ _BEHIND_RAD = np.deg2rad(150.0)
 
 # ------------------------------------------------------------------------------ NC
 def no_at_fault_collision(states: np.ndarray, center: np.ndarray, half_length: float, half_width: float,
-                          obs: Observation, flags: dict[str, np.ndarray], dt: float) -> tuple[np.ndarray, np.ndarray]:
+                          obs: Observation, flags: dict[str, np.ndarray], dt: float,
+                          hits: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """NC [M] in {0, 0.5, 1} and the first at-fault collision step [M] (inf if none).
 
     For each (trajectory, object) only the first overlap matters: a non-at-fault first overlap
@@ -99,7 +105,11 @@ def no_at_fault_collision(states: np.ndarray, center: np.ndarray, half_length: f
     heading = states[..., 2]
     nc = np.ones(m_all)
     first_step = np.full(m_all, np.inf)
-    m, a, t, _ = find_hits(center[..., 0], center[..., 1], heading, speed, half_length, half_width, obs, (0,), dt)
+    if hits is None:
+        m, a, t, _ = find_hits(center[..., 0], center[..., 1], heading, speed, half_length, half_width, obs, (0,), dt)
+    else:  # hits of a TTC search: keep offset 0 (index 0 of the offsets, which must be 0)
+        m, a, t, k = hits
+        m, a, t = m[k == 0], a[k == 0], t[k == 0]
     idx = first_per_pair(m, a)
     if len(idx) == 0:
         return nc, first_step
@@ -125,7 +135,7 @@ def no_at_fault_collision(states: np.ndarray, center: np.ndarray, half_length: f
 # ------------------------------------------------------------------------------ TTC
 def time_to_collision(states: np.ndarray, center: np.ndarray, half_length: float, half_width: float,
                       obs: Observation, flags: dict[str, np.ndarray], dt: float,
-                      cfg: ScorerConfig) -> tuple[np.ndarray, np.ndarray]:
+                      cfg: ScorerConfig, hits: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """TTC [M] in {0, 1} and the first violating step [M] (inf if none).
 
     The ego box at step t, moved ahead by speed * k * dt for k in {0, 3, 6, 9}, is checked against
@@ -140,7 +150,9 @@ def time_to_collision(states: np.ndarray, center: np.ndarray, half_length: float
     ttc = np.ones(m_all)
     first_step = np.full(m_all, np.inf)
     offsets = cfg.ttc_offsets_steps
-    m, a, t, k = find_hits(center[..., 0], center[..., 1], heading, speed, half_length, half_width, obs, offsets, dt)
+    if hits is None:
+        hits = find_hits(center[..., 0], center[..., 1], heading, speed, half_length, half_width, obs, offsets, dt)
+    m, a, t, k = hits
     keep = speed[m, t] >= cfg.ttc_stopped_speed
     m, a, t, k = m[keep], a[keep], t[keep], k[keep]
     idx = first_per_pair(m, a)
@@ -180,35 +192,50 @@ def driving_direction_compliance(center: np.ndarray, oncoming: np.ndarray, dt: f
 
 
 # ------------------------------------------------------------------------------ EP
-def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 2048) -> np.ndarray:
+def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512) -> np.ndarray:
     """Arc length [N] of the nearest point of polyline ``line`` [S+1, 2] to each point [N, 2].
 
-    Same as shapely's ``LineString.project``: the first segment at minimum distance wins.
+    Same as shapely's ``LineString.project``: the first segment at minimum distance wins. Exact:
+    a point's distance to its nearest vertex bounds its distance to the line, so per chunk of
+    points (ordered by nearest vertex) only segments within that bound are examined.
     """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     a = line[:-1]
-    ab = line[1:] - a  # [S, 2]
+    b = line[1:]
+    ab = b - a  # [S, 2]
     seg_len2 = np.einsum("ij,ij->i", ab, ab)
     seg_len = np.sqrt(seg_len2)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
     safe = np.where(seg_len2 > 0, seg_len2, 1.0)
+    seg_lo = np.minimum(a, b)
+    seg_hi = np.maximum(a, b)
+    d_vertex, nearest = cKDTree(line).query(points)
+    order = np.argsort(nearest, kind="stable")
     out = np.empty(len(points))
     for s in range(0, len(points), chunk):
-        p = points[s:s + chunk]
-        ap = p[:, None, :] - a[None]  # [n, S, 2]
-        u = np.clip((ap[..., 0] * ab[:, 0] + ap[..., 1] * ab[:, 1]) / safe, 0.0, 1.0)
-        u = np.where(seg_len2 > 0, u, 0.0)
-        dx = ap[..., 0] - u * ab[:, 0]
-        dy = ap[..., 1] - u * ab[:, 1]
-        d2 = dx * dx + dy * dy
-        best = np.argmin(d2, axis=1)
+        sel = order[s:s + chunk]
+        p = points[sel]
+        bound = float(d_vertex[sel].max()) + 1e-9
+        lo, hi = p.min(axis=0) - bound, p.max(axis=0) + bound
+        segs = np.flatnonzero(np.all(seg_hi >= lo, axis=1) & np.all(seg_lo <= hi, axis=1))
+        aa, abv = a[segs], ab[segs]
+        ap = p[:, None, :] - aa[None]  # [n, S', 2]
+        u = np.clip((ap[..., 0] * abv[:, 0] + ap[..., 1] * abv[:, 1]) / safe[segs], 0.0, 1.0)
+        u = np.where(seg_len2[segs] > 0, u, 0.0)
+        dx = ap[..., 0] - u * abv[:, 0]
+        dy = ap[..., 1] - u * abv[:, 1]
+        best = np.argmin(dx * dx + dy * dy, axis=1)
         rows = np.arange(len(p))
-        out[s:s + chunk] = cum[best] + u[rows, best] * seg_len[best]
+        out[sel] = cum[segs[best]] + u[rows, best] * seg_len[segs[best]]
     return out
 
 
 def raw_progress(center: np.ndarray, centerline: np.ndarray) -> np.ndarray:
     """Progress [M] in [m] of the box centre along the route centerline, t = 0 -> end, >= 0."""
-    s0 = project_on_polyline(center[:, 0], centerline)
+    starts, inverse = np.unique(center[:, 0], axis=0, return_inverse=True)  # candidates share t0
+    s0 = project_on_polyline(starts, centerline)[inverse.reshape(-1)]
     s1 = project_on_polyline(center[:, -1], centerline)
     return np.clip(s1 - s0, 0.0, None)
 
@@ -230,10 +257,19 @@ def _phase_unwrap(h: np.ndarray) -> np.ndarray:
     return h - 2 * np.pi * adj
 
 
+@lru_cache(maxsize=32)
+def _savgol_operator(n: int, window: int, poly: int, deriv: int, delta: float) -> np.ndarray:
+    """[n, n] matrix K with savgol_filter(y) == y @ K for signals of length n (the filter is linear)."""
+    op = savgol_filter(np.eye(n), window_length=window, polyorder=poly, deriv=deriv, delta=delta, axis=-1)
+    op.setflags(write=False)
+    return op
+
+
 def _savgol(y: np.ndarray, window: int, poly: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
+    """scipy's ``savgol_filter`` (mode 'interp') along the last axis, as one matrix product."""
     window = min(window, y.shape[-1])
     poly = min(poly, window - 1)
-    return savgol_filter(y, window_length=window, polyorder=poly, deriv=deriv, delta=delta, axis=-1)
+    return y @ _savgol_operator(y.shape[-1], window, poly, deriv, float(delta))
 
 
 def comfort_checks(states: np.ndarray, dt: float) -> dict[str, np.ndarray]:

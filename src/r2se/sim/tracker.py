@@ -57,6 +57,32 @@ class TrackerConfig:
                 raise ValueError(f"TrackerConfig.{name} must be > 0")
 
 
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Wrap to [-pi, pi]; equals atan2(sin a, cos a) up to rounding, without the trigonometry."""
+    return a - _TWO_PI * np.round(a / _TWO_PI)
+
+
+_TWO_PI = 2.0 * np.pi
+
+
+def _principal_value(a: np.ndarray) -> np.ndarray:
+    """nuPlan's ``principal_value`` ((a + pi) mod 2 pi - pi), without the modulo where |a| < pi."""
+    out = a.copy()
+    big = np.abs(a) >= np.pi
+    if big.any():
+        out[big] = principal_value(a[big])
+    return out
+
+
+def _prefix_sum(a: np.ndarray) -> np.ndarray:
+    """Cumulative sum along axis 0 of a short [H, M] array (numpy's cumsum is slow on axis 0)."""
+    out = np.empty_like(a)
+    out[0] = a[0]
+    for j in range(1, len(a)):
+        np.add(out[j - 1], a[j], out=out[j])
+    return out
+
+
 @lru_cache(maxsize=8)
 def _velocity_solver(n: int, dt: float, jerk_penalty: float) -> np.ndarray:
     """G [n, n] with x = G @ d, x = [v0, a_0..a_{n-2}], d_k = displacement k along heading k."""
@@ -136,8 +162,6 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
     m, n, _ = ref_poses.shape
     dt, hz = cfg.dt, cfg.horizon
     init = np.broadcast_to(np.asarray(initial_state, dtype=np.float64), (m, 7))
-    states = np.zeros((m, n, N_STATE))
-    states[:, 0, :7] = init
     vel = velocity_profile(ref_poses, dt, cfg.jerk_penalty)  # [M, n-1]
     kap = curvature_profile(ref_poses, vel, cfg)  # [M, n-1]
     n_prof = n - 1
@@ -147,52 +171,57 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
     a_f = dt / (dt + cfg.accel_time_constant)
     s_f = dt / (dt + cfg.steering_time_constant)
     j_steps = np.arange(hz, dtype=np.float64)
+    jdt = (j_steps * dt)[:, None]
+    kap_t = np.ascontiguousarray(kap.T)  # [n-1, M]
+
+    # Time-major, contiguous copies: every per-step slice below is a contiguous [M] row.
+    ref_x = np.ascontiguousarray(ref_poses[..., 0].T)  # [n, M]
+    ref_y = np.ascontiguousarray(ref_poses[..., 1].T)
+    ref_h = np.ascontiguousarray(ref_poses[..., 2].T)
+    sin_ref, cos_ref = np.sin(ref_h), np.cos(ref_h)
+    vel_t = np.ascontiguousarray(vel.T)  # [n-1, M]
+    out = np.zeros((n, N_STATE, m))  # [n, 9, M], transposed to [M, n, 9] at the end
+    out[0, :7] = init.T
 
     x, y, th = init[:, 0].copy(), init[:, 1].copy(), init[:, 2].copy()
     v, acc = init[:, 3].copy(), init[:, 5].copy()
     delta = np.zeros(m)
+    kwin = np.empty((hz, m))  # [hz, M]: time first, so prefix sums run across the batch
     for i in range(n - 1):
-        rx, ry, rth = ref_poses[:, i, 0], ref_poses[:, i, 1], ref_poses[:, i, 2]
-        sin_r, cos_r = np.sin(rth), np.cos(rth)
-        e_lat = -(x - rx) * sin_r + (y - ry) * cos_r
-        e_head = wrap_angle(th - rth)
+        e_lat = -(x - ref_x[i]) * sin_ref[i] + (y - ref_y[i]) * cos_ref[i]
+        e_head = _wrap(th - ref_h[i])
         r_idx = min(i + hz, n_prof - 1)
-        v_ref = vel[:, r_idx]
+        v_ref = vel_t[r_idx]
         length = r_idx - i
-        kwin = np.empty((m, hz))
-        kwin[:, :length] = kap[:, i:r_idx]
-        kwin[:, length:] = kap[:, r_idx, None]
+        kwin[:length] = kap_t[i:r_idx]
+        kwin[length:] = kap_t[r_idx]
 
         stop = (v_ref <= cfg.stopping_velocity) & (v <= cfg.stopping_velocity)
         a_cmd = np.where(stop, -cfg.stopping_gain * (v - v_ref), k_lon * (v - v_ref))
 
         # Lateral LTV system over the horizon, composed in closed form:
-        # Phi_j = [[1, vj dt, 0], [0, 1, vj dt / L], [0, 0, 1]], b = [0, 0, dt], g_j = [0, -vj kj dt, 0].
-        vj = v[:, None] + dt * a_cmd[:, None] * j_steps  # [M, hz]
-        pa = vj * dt
-        pb = vj * dt / wheel_base
-        gj = -vj * kwin * dt
-        a01 = np.zeros(m)
-        a02 = np.zeros(m)
-        a12 = np.zeros(m)
-        b0 = np.zeros(m)
-        b1 = np.zeros(m)
-        b2 = np.zeros(m)
-        g0 = np.zeros(m)
-        g1 = np.zeros(m)
-        for j in range(hz):
-            pa_j, pb_j = pa[:, j], pb[:, j]
-            a02 = a02 + pa_j * a12
-            a01 = a01 + pa_j
-            a12 = a12 + pb_j
-            b0 = b0 + pa_j * b1
-            b1 = b1 + pb_j * b2
-            b2 = b2 + dt
-            g0 = g0 + pa_j * g1
-            g1 = g1 + gj[:, j]
+        # Phi_j = [[1, pa_j, 0], [0, 1, pb_j], [0, 0, 1]], b = [0, 0, dt], g_j = [0, gj, 0] with
+        # pa_j = v_j dt, pb_j = v_j dt / L, gj = -v_j kappa_j dt, v_j = v + j a dt. Products of such
+        # matrices are prefix sums: a01 = sum pa, a12 = sum pb, a02 = sum_j pa_j sum_{i<j} pb_i;
+        # b2 = hz dt, b1 = sum_j pb_j (j dt), b0 = sum_j pa_j b1_{<j}; g1 = sum gj, g0 = sum_j pa_j g1_{<j}.
+        pa = (v + jdt * a_cmd) * dt  # [hz, M]
+        pb = pa / wheel_base
+        gj = -pa * kwin
+        pb_jdt = pb * jdt
+        cs_pb = _prefix_sum(pb)
+        cs_pbj = _prefix_sum(pb_jdt)
+        cs_g = _prefix_sum(gj)
+        a01 = pa.sum(axis=0)
+        a12 = cs_pb[-1]
+        a02 = (pa * (cs_pb - pb)).sum(axis=0)
+        b0 = (pa * (cs_pbj - pb_jdt)).sum(axis=0)
+        b1 = cs_pbj[-1]
+        b2 = hz * dt
+        g0 = (pa * (cs_g - gj)).sum(axis=0)
+        g1 = cs_g[-1]
         e0 = e_lat + a01 * e_head + a02 * delta + g0
-        e1 = wrap_angle(e_head + a12 * delta + g1)
-        e2 = wrap_angle(delta)
+        e1 = _wrap(e_head + a12 * delta + g1)
+        e2 = delta  # |steering| <= pi / 3: wrapping is the identity
         num = q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2
         den = q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2 + cfg.r_lateral
         steer_rate_cmd = np.where(stop, 0.0, -num / den)
@@ -202,15 +231,14 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
         delta_ideal = delta + dt * steer_rate_cmd
         delta_f = delta + s_f * (delta_ideal - delta)
         steer_rate = (delta_f - delta) / dt
-        x_new = x + v * np.cos(th) * dt
-        y_new = y + v * np.sin(th) * dt
-        th_new = principal_value(th + v * np.tan(delta) / wheel_base * dt)
-        v_new = v + acc_new * dt
-        delta_new = np.clip(delta + steer_rate * dt, -cfg.max_steering_angle, cfg.max_steering_angle)
-
-        x, y, th, v, acc, delta = x_new, y_new, th_new, v_new, acc_new, delta_new
-        row = states[:, i + 1]
-        row[:, X], row[:, Y], row[:, HEADING] = x, y, th
-        row[:, VX], row[:, AX] = v, acc
-        row[:, STEER], row[:, STEER_RATE] = delta, steer_rate
+        x = x + v * np.cos(th) * dt
+        y = y + v * np.sin(th) * dt
+        th = _principal_value(th + v * np.tan(delta) / wheel_base * dt)
+        v = v + acc_new * dt
+        acc = acc_new
+        delta = np.clip(delta + steer_rate * dt, -cfg.max_steering_angle, cfg.max_steering_angle)
+        row = out[i + 1]
+        row[X], row[Y], row[HEADING], row[VX], row[AX], row[STEER], row[STEER_RATE] = (
+            x, y, th, v, acc, delta, steer_rate)
+    states = out.transpose(2, 0, 1)  # a view [M, n, 9]; copying it costs more than the whole loop
     return states
