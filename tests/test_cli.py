@@ -1,0 +1,77 @@
+"""The r2se command line: score table, --json contract, exit codes, scene tools."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "examples" / "scene_junction.json"
+POSES = ROOT / "examples" / "candidates_junction.json"
+
+
+def r2se(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "r2se.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd)
+
+
+def test_help_and_version():
+    out = r2se("--help")
+    assert out.returncode == 0 and "score" in out.stdout
+    assert r2se("score", "--help").returncode == 0
+    assert r2se("--version").stdout.startswith("r2se ")
+
+
+def test_score_json_is_exactly_a_list_of_objects():
+    out = r2se("score", SCENE, POSES, "--json")
+    assert out.returncode == 0, out.stderr
+    rows = json.loads(out.stdout)
+    n = len(json.loads(POSES.read_text())["poses"])
+    assert len(rows) == n
+    assert all(set(r) == {"NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS"} for r in rows)
+
+
+def test_score_table_and_npy(tmp_path):
+    poses = np.array(json.loads(POSES.read_text())["poses"])
+    np.save(tmp_path / "p.npy", poses)
+    out = r2se("score", SCENE, tmp_path / "p.npy")
+    assert out.returncode == 0, out.stderr
+    assert "PDMS" in out.stdout and "mean" in out.stdout
+
+
+def test_bad_input_exit_code_and_empty_stdout(tmp_path):
+    np.save(tmp_path / "bad.npy", np.zeros((3, 7, 3)))
+    for args in [(SCENE, tmp_path / "bad.npy", "--json"), (tmp_path / "missing.json", POSES, "--json"),
+                 (SCENE, tmp_path / "none.npy", "--json")]:
+        out = r2se("score", *args)
+        assert out.returncode == 2, args
+        assert out.stdout == ""
+        assert "error" in out.stderr
+    bad_scene = json.loads(SCENE.read_text())
+    del bad_scene["ego"]["vx"]
+    (tmp_path / "s.json").write_text(json.dumps(bad_scene))
+    out = r2se("score", tmp_path / "s.json", POSES, "--json")
+    assert out.returncode == 2 and out.stdout == "" and "ego.vx" in out.stderr and "s.json" in out.stderr
+
+
+def test_nan_candidate_scores_zero_with_warning(tmp_path):
+    poses = np.array(json.loads(POSES.read_text())["poses"])
+    poses[0, 2, 1] = np.nan
+    np.save(tmp_path / "p.npy", poses)
+    out = r2se("score", SCENE, tmp_path / "p.npy", "--json")
+    assert out.returncode == 0
+    assert json.loads(out.stdout)[0]["PDMS"] == 0.0
+    assert "non_finite_pose" in out.stderr
+
+
+def test_scene_validate_and_convert(tmp_path):
+    d = tmp_path / "scenes"
+    d.mkdir()
+    (d / "a.json").write_text(SCENE.read_text())
+    assert r2se("scene", "validate", d / "a.json").returncode == 0
+    assert r2se("scene", "convert", d, tmp_path / "x.r2sb").returncode == 0
+    assert r2se("scene", "validate", tmp_path / "x.r2sb").returncode == 0
+    assert r2se("scene", "convert", tmp_path / "x.r2sb", tmp_path / "back").returncode == 0
+    assert (tmp_path / "back").glob("*.json")
