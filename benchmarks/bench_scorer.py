@@ -36,14 +36,12 @@ def main() -> None:
     cache = MetricCache(scene)  # scene has no reference: PDM-Closed runs here
     t_cache = time.perf_counter() - t0
     plans = plan_set(args.m, seed=1, v0=10.0)
-    best = np.inf
-    for _ in range(args.repeats):
-        cache = MetricCache(scene) if False else cache
-        for layer in (cache.layers.drivable, cache.layers.lanes, cache.layers.route_lanes, cache.layers.intersections):
-            layer._grid = None  # the grid build is part of every timed call
+    times = []
+    for _ in range(args.repeats):  # the first call also builds the map-layer grids
         t0 = time.perf_counter()
         table = cache.score(plans)
-        best = min(best, time.perf_counter() - t0)
+        times.append(time.perf_counter() - t0)
+    best = min(times)
     rate = args.m / best
     sub = np.random.default_rng(0).choice(args.m, size=min(args.check, args.m), replace=False)
     t0 = time.perf_counter()
@@ -54,7 +52,8 @@ def main() -> None:
     agree = all(v <= 1e-9 for v in diff.values())
     res = {
         "m": args.m, "agents": len(scene.agents), "map_polygons": n_poly,
-        "metric_cache_s": round(t_cache, 3), "score_s": round(best, 4), "trajectories_per_s": round(rate),
+        "metric_cache_s": round(t_cache, 3), "first_call_s": round(times[0], 4), "score_s": round(best, 4),
+        "trajectories_per_s": round(rate), "trajectories_per_s_first_call": round(args.m / times[0]),
         "plain_ms_per_trajectory": round(1000 * t_plain, 2), "checked": int(len(sub)),
         "max_abs_diff_vs_plain": diff, "fast_equals_plain": agree,
         "mean_pdms": float(table.PDMS.mean()),

@@ -44,7 +44,8 @@ def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.nda
     Returns:
         m, a, t, k: int arrays of equal length (k indexes ``offsets``), sorted by (m, a, t, k).
 
-    Broad phase per (step, offset): ego centres sorted by x; for each object the egos within
+    Broad phase per (step, offset): ego centres sorted by x (one small sort per step is faster
+    than one sort of all steps); for each object the egos within
     x +- (r_ego + r_obj) are found by binary search, then filtered by the bounding circles; the
     survivors get the exact separating axis test.
     """
@@ -52,15 +53,18 @@ def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.nda
     empty = np.zeros(0, dtype=np.int64)
     if obs.n == 0 or m_all == 0:
         return empty, empty, empty, empty
-    ux, uy = np.cos(heading), np.sin(heading)
+    # time-major [T, M] copies: each step below reads contiguous rows
+    hT = np.ascontiguousarray(heading.T)
+    cxT, cyT = np.ascontiguousarray(cx.T), np.ascontiguousarray(cy.T)
+    vxT, vyT = np.cos(hT) * speed.T, np.sin(hT) * speed.T
     r_e = float(np.hypot(half_length, half_width))
     r_a = obs.radius
     n_frames = obs.present.shape[1]
     out_m, out_a, out_t, out_k = [], [], [], []
     for ki, off in enumerate(offsets):
         d = off * dt
-        px_all = cx + ux * speed * d if off else cx
-        py_all = cy + uy * speed * d if off else cy
+        px_all = cxT + vxT * d if off else cxT
+        py_all = cyT + vyT * d if off else cyT
         for t in range(t_all):
             f = t + off
             if f >= n_frames:
@@ -68,7 +72,7 @@ def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.nda
             objs = np.flatnonzero(obs.present[:, f])
             if len(objs) == 0:
                 continue
-            px, py = px_all[:, t], py_all[:, t]
+            px, py = px_all[t], py_all[t]
             order = np.argsort(px)
             xs = px[order]
             ox, oy = obs.x[objs, f], obs.y[objs, f]
@@ -89,7 +93,7 @@ def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.nda
                 continue
             ego, which = ego[near], which[near]
             aa = objs[which]
-            hit = boxes_overlap(px[ego], py[ego], heading[ego, t], half_length, half_width,
+            hit = boxes_overlap(px[ego], py[ego], hT[t, ego], half_length, half_width,
                                 obs.x[aa, f], obs.y[aa, f], obs.heading[aa, f], obs.half_length[aa],
                                 obs.half_width[aa])
             n_hit = int(hit.sum())

@@ -146,12 +146,12 @@ class MetricCache:
         if len(idx):
             with np.errstate(over="ignore", invalid="ignore"):
                 states = self.simulate(poses[idx])
-            good = np.all(np.isfinite(states.reshape(len(idx), -1)), axis=1)
+            good = np.isfinite(states).all(axis=(1, 2))
             for i in idx[~good]:
                 reason[i] = "simulation_diverged"
             idx = idx[good]
             if len(idx):
-                ev = self._evaluate(states[good])
+                ev = self._evaluate(states if good.all() else states[good])
                 cols["NC"][idx], cols["DAC"][idx], cols["DDC"][idx] = ev.nc, ev.dac, ev.ddc
                 cols["TTC"][idx], cols["C"][idx], cols["raw"][idx] = ev.ttc, ev.c, ev.progress
         mult = cols["NC"] * cols["DAC"]

@@ -180,8 +180,8 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
     ref_h = np.ascontiguousarray(ref_poses[..., 2].T)
     sin_ref, cos_ref = np.sin(ref_h), np.cos(ref_h)
     vel_t = np.ascontiguousarray(vel.T)  # [n-1, M]
-    out = np.zeros((n, N_STATE, m))  # [n, 9, M], transposed to [M, n, 9] at the end
-    out[0, :7] = init.T
+    states = np.zeros((m, n, N_STATE))
+    states[:, 0, :7] = init
 
     x, y, th = init[:, 0].copy(), init[:, 1].copy(), init[:, 2].copy()
     v, acc = init[:, 3].copy(), init[:, 5].copy()
@@ -237,8 +237,7 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
         v = v + acc_new * dt
         acc = acc_new
         delta = np.clip(delta + steer_rate * dt, -cfg.max_steering_angle, cfg.max_steering_angle)
-        row = out[i + 1]
-        row[X], row[Y], row[HEADING], row[VX], row[AX], row[STEER], row[STEER_RATE] = (
+        row = states[:, i + 1]
+        row[:, X], row[:, Y], row[:, HEADING], row[:, VX], row[:, AX], row[:, STEER], row[:, STEER_RATE] = (
             x, y, th, v, acc, delta, steer_rate)
-    states = out.transpose(2, 0, 1)  # a view [M, n, 9]; copying it costs more than the whole loop
     return states
