@@ -53,12 +53,28 @@ def load_poses(path: str) -> np.ndarray:
         raise BadInput(str(exc)) from None
 
 
-def _format_table(rows: list[dict[str, float]], reasons: list[str]) -> str:
+def load_names(path: str, m: int) -> list[str]:
+    """Optional candidate names: the "names" list of a poses JSON object, else empty strings."""
+    if not str(path).endswith(".json"):
+        return [""] * m
+    try:
+        obj = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return [""] * m
+    if isinstance(obj, dict) and isinstance(obj.get("names"), list) and len(obj["names"]) == m:
+        return [str(n) for n in obj["names"]]
+    if isinstance(obj, dict) and isinstance(obj.get("cases"), list):
+        return [str(c.get("name", "")) for c in obj["cases"]][:m]
+    return [""] * m
+
+
+def _format_table(rows: list[dict[str, float]], reasons: list[str], names: list[str]) -> str:
     keys = ["NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS"]
-    head = f"{'#':>5} " + " ".join(f"{k:>6}" for k in keys) + "  note"
+    head = f"{'#':>5} " + " ".join(f"{k:>6}" for k in keys) + "  candidate"
     lines = [head, "-" * len(head)]
-    for i, (r, why) in enumerate(zip(rows, reasons)):
-        lines.append(f"{i:>5} " + " ".join(f"{r[k]:6.3f}" for k in keys) + (f"  {why}" if why else ""))
+    for i, (r, why, name) in enumerate(zip(rows, reasons, names)):
+        note = " ".join(x for x in (name, f"[{why}]" if why else "") if x)
+        lines.append(f"{i:>5} " + " ".join(f"{r[k]:6.3f}" for k in keys) + (f"  {note}" if note else ""))
     if rows:
         mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
         lines.append("-" * len(head))
@@ -84,7 +100,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     else:
         print(f"scene {scene.token}: {len(rows)} candidates, reference progress "
               f"{table.reference_raw_progress_m:.2f} m (EP normalisation: {args.ep_normalization})")
-        print(_format_table(rows, table.reason))
+        print(_format_table(rows, table.reason, load_names(args.poses, len(rows))))
     return EXIT_OK
 
 
