@@ -258,7 +258,7 @@ class _Packer:
         return {f"{name}_data": data, f"{name}_off": np.asarray(self.offsets, dtype=np.int64)}
 
 
-def pack_scenes(scenes: Iterable[Scene]) -> dict[str, np.ndarray]:
+def pack_scenes(scenes: Iterable[Scene], extra: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
     """Columnar arrays of many scenes (the content of a ``.r2sb`` file)."""
     ego, agents, polys, lines, ref = _Packer(8), _Packer(6), _Packer(2), _Packer(2), _Packer(8)
     index: list[dict[str, Any]] = []
@@ -293,7 +293,7 @@ def pack_scenes(scenes: Iterable[Scene]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for name, packer in (("ego", ego), ("agents", agents), ("poly", polys), ("line", lines), ("ref", ref)):
         out.update(packer.arrays(name))
-    header = {"format": BULK_FORMAT, "scenes": index}
+    header = {"format": BULK_FORMAT, "scenes": index, "extra": dict(extra or {})}
     out["index_json"] = np.frombuffer(json.dumps(header, allow_nan=False).encode("utf-8"), dtype=np.uint8)
     return out
 
@@ -362,11 +362,20 @@ def unpack_scenes(arrays: Mapping[str, np.ndarray], source: str | None = None) -
             raise SceneFormatError(f"scene {entry.get('token')!r}: {err.field}", err.problem, source) from None
 
 
-def save_bulk(path: str | os.PathLike[str], scenes: Iterable[Scene]) -> int:
-    """Write scenes to one ``.r2sb`` shard (atomic). Returns the number of scenes written."""
-    arrays = pack_scenes(scenes)
+def save_bulk(path: str | os.PathLike[str], scenes: Iterable[Scene], extra: Mapping[str, Any] | None = None) -> int:
+    """Write scenes to one ``.r2sb`` shard (atomic). Returns the number of scenes written.
+
+    The zip members get a fixed timestamp, so equal scenes give equal bytes (``np.savez`` would
+    stamp the current time).
+    """
+    arrays = pack_scenes(scenes, extra)
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.ascontiguousarray(arr), allow_pickle=False)
+            zf.writestr(info, member.getvalue())
     atomic_write_bytes(path, buf.getvalue())
     return len(json.loads(bytes(arrays["index_json"]).decode("utf-8"))["scenes"])
 

@@ -53,6 +53,8 @@ def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.nda
     empty = np.zeros(0, dtype=np.int64)
     if obs.n == 0 or m_all == 0:
         return empty, empty, empty, empty
+    if m_all * obs.n * t_all * len(offsets) <= DENSE_MAX_PAIRS:
+        return _find_hits_dense(cx, cy, heading, speed, half_length, half_width, obs, offsets, dt)
     # time-major [T, M] copies: each step below reads contiguous rows
     hT = np.ascontiguousarray(heading.T)
     cxT, cyT = np.ascontiguousarray(cx.T), np.ascontiguousarray(cy.T)
@@ -110,6 +112,36 @@ def find_hits(cx: np.ndarray, cy: np.ndarray, heading: np.ndarray, speed: np.nda
     k = np.concatenate(out_k)
     order = np.lexsort((k, t, a, m))
     return m[order], a[order], t[order], k[order]
+
+
+DENSE_MAX_PAIRS = 400_000  # below this many (trajectory, object, step, offset) cells, test all at once
+
+
+def _find_hits_dense(cx, cy, heading, speed, half_length, half_width, obs, offsets, dt):
+    """Same result as the sorted broad phase, for small batches: every cell in one vectorised pass."""
+    m_all, t_all = cx.shape
+    n_frames = obs.present.shape[1]
+    off = np.asarray(offsets)
+    frame = np.arange(t_all)[:, None] + off[None]  # [T, K]
+    valid = frame < n_frames
+    fr = np.minimum(frame, n_frames - 1)
+    d = off * dt  # [K]
+    px = cx[:, :, None] + (np.cos(heading) * speed)[:, :, None] * d  # [M, T, K]
+    py = cy[:, :, None] + (np.sin(heading) * speed)[:, :, None] * d
+    ox, oy = obs.x[:, fr], obs.y[:, fr]  # [N, T, K]
+    ok = obs.present[:, fr] & valid[None]
+    reach = np.hypot(half_length, half_width) + obs.radius  # [N]
+    dx = px[:, None] - ox[None]  # [M, N, T, K]
+    dy = py[:, None] - oy[None]
+    near = ok[None] & (dx * dx + dy * dy <= (reach ** 2)[None, :, None, None])
+    m, a, t, k = np.nonzero(near)
+    if len(m) == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e, e
+    f = fr[t, k]
+    hit = boxes_overlap(px[m, t, k], py[m, t, k], heading[m, t], half_length, half_width, obs.x[a, f], obs.y[a, f],
+                        obs.heading[a, f], obs.half_length[a], obs.half_width[a])
+    return m[hit], a[hit], t[hit], k[hit]  # np.nonzero order is (m, a, t, k) lexicographic
 
 
 def first_per_pair(m: np.ndarray, a: np.ndarray) -> np.ndarray:

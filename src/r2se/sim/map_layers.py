@@ -70,11 +70,17 @@ class PolygonLayer:
     # ------------------------------------------------------------------ exact
     def _exact_bits(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
         out = np.zeros((len(px), self.words), dtype=np.uint64)
-        for i, (poly, (bx0, by0, bx1, by1)) in enumerate(zip(self.polygons, self.bounds)):
+        if len(px) == 0:
+            return out
+        b = self.bounds
+        # polygons whose box meets the points' box at all
+        live = np.flatnonzero((b[:, 0] < px.max()) & (b[:, 2] > px.min()) & (b[:, 1] < py.max()) & (b[:, 3] > py.min()))
+        for i in live:
+            bx0, by0, bx1, by1 = b[i]
             cand = np.flatnonzero((px > bx0) & (px < bx1) & (py > by0) & (py < by1))
             if len(cand) == 0:
                 continue
-            inside = shapely.contains_xy(poly, px[cand], py[cand])
+            inside = shapely.contains_xy(self.polygons[i], px[cand], py[cand])
             out[cand[inside], i // 64] |= np.uint64(1) << np.uint64(i % 64)
         return out
 

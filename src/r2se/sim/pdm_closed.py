@@ -102,61 +102,74 @@ def object_velocities_t0(cache: "MetricCache") -> np.ndarray:
 
 
 def idm_proposals(cache: "MetricCache") -> np.ndarray:
-    """The 15 proposals as states [15, 51, 7] (x, y, heading, vx, vy, ax, ay), rear axle."""
+    """The 15 proposals as states [15, 51, 7] (x, y, heading, vx, vy, ax, ay), rear axle.
+
+    The IDM runs for all 15 proposals at once; object forecasts are projected on the path once.
+    """
     scene, v = cache.scene, cache.vehicle
     line, s_knots, path_heading = _polyline_frame(np.asarray(scene.route.centerline, dtype=np.float64))
     init = cache.initial_state
-    s0, _ = _project(line, init[None, :2])
-    s0 = float(s0[0])
+    s0 = float(_project(line, init[None, :2])[0][0])
     v0 = max(float(init[3]), 0.0)
     obs = cache.observation
-    # constant-velocity forecasts of the objects present at t0
-    present = obs.present[:, 0]
-    ids = np.flatnonzero(present)
+    ids = np.flatnonzero(obs.present[:, 0])
     vel = object_velocities_t0(cache)[ids]
-    ox0, oy0 = obs.x[ids, 0], obs.y[ids, 0]
     limit = _speed_limit(cache)
-    out = np.zeros((len(LATERAL_OFFSETS_M) * len(SPEED_FRACTIONS), N_STEPS + 1, 7))
-    row = 0
-    for offset in LATERAL_OFFSETS_M:
-        for frac in SPEED_FRACTIONS:
-            target = frac * limit
-            s, speed = s0, v0
-            ss, vs, accs = [s], [speed], [0.0]
-            for step in range(N_STEPS):
-                t = step * DT
-                gap, lead_v = np.inf, 0.0
-                if len(ids):
-                    px = ox0 + vel[:, 0] * t
-                    py = oy0 + vel[:, 1] * t
-                    ps, plat = _project(line, np.stack([px, py], axis=1))
-                    corridor = np.abs(plat - offset) < v.half_width + obs.half_width[ids]
-                    front = s + v.rear_axle_to_center + v.half_length
-                    ahead = corridor & (ps - obs.half_length[ids] > front - 0.5)
-                    if np.any(ahead):
-                        j = np.flatnonzero(ahead)[np.argmin(ps[ahead])]
-                        gap = max(ps[j] - obs.half_length[ids][j] - front, 0.0)
-                        lead_v = float(np.hypot(*vel[j]))
-                s_star = MIN_GAP + speed * HEADWAY + speed * (speed - lead_v) / (2 * np.sqrt(ACCEL_MAX * DECEL_MAX))
-                free = 1.0 - (speed / max(target, 1e-3)) ** IDM_DELTA
-                interact = (max(s_star, 0.0) / max(gap, 0.1)) ** 2 if np.isfinite(gap) else 0.0
-                acc = float(np.clip(ACCEL_MAX * (free - interact), -DECEL_MAX, ACCEL_MAX))
-                new_speed = max(speed + acc * DT, 0.0)
-                s = s + 0.5 * (speed + new_speed) * DT
-                speed = new_speed
-                ss.append(s)
-                vs.append(speed)
-                accs.append(acc)
-            x, y, h = _sample_path(line, s_knots, path_heading, np.asarray(ss), offset)
-            out[row, :, 0], out[row, :, 1], out[row, :, 2] = x, y, h
-            out[row, :, 3], out[row, :, 5] = vs, accs
-            out[row, 0, :3] = init[:3]
-            row += 1
+    offsets = np.repeat(np.asarray(LATERAL_OFFSETS_M), len(SPEED_FRACTIONS))  # [P]
+    targets = np.tile(np.asarray(SPEED_FRACTIONS), len(LATERAL_OFFSETS_M)) * limit  # [P]
+    n_p = len(offsets)
+    if len(ids):
+        t = np.arange(N_STEPS) * DT
+        px = obs.x[ids, 0][None] + vel[None, :, 0] * t[:, None]  # [T, N]
+        py = obs.y[ids, 0][None] + vel[None, :, 1] * t[:, None]
+        ps, plat = _project(line, np.stack([px.reshape(-1), py.reshape(-1)], axis=1))
+        ps, plat = ps.reshape(len(t), -1), plat.reshape(len(t), -1)
+        half_w = obs.half_width[ids]
+        half_l = obs.half_length[ids]
+        lead_speed = np.hypot(vel[:, 0], vel[:, 1])
+    s = np.full(n_p, s0)
+    speed = np.full(n_p, v0)
+    ss, vs, accs = [s.copy()], [speed.copy()], [np.zeros(n_p)]
+    sqrt_ab = 2 * np.sqrt(ACCEL_MAX * DECEL_MAX)
+    for step in range(N_STEPS):
+        gap = np.full(n_p, np.inf)
+        lead_v = np.zeros(n_p)
+        if len(ids):
+            front = s + v.rear_axle_to_center + v.half_length  # [P]
+            corridor = np.abs(plat[step][None] - offsets[:, None]) < v.half_width + half_w[None]  # [P, N]
+            rear_obj = ps[step][None] - half_l[None]
+            ahead = corridor & (rear_obj > front[:, None] - 0.5)
+            dist = np.where(ahead, rear_obj - front[:, None], np.inf)
+            j = np.argmin(dist, axis=1)
+            has = np.isfinite(dist[np.arange(n_p), j])
+            gap = np.where(has, np.maximum(dist[np.arange(n_p), j], 0.0), np.inf)
+            lead_v = np.where(has, lead_speed[j], 0.0)
+        s_star = np.maximum(MIN_GAP + speed * HEADWAY + speed * (speed - lead_v) / sqrt_ab, 0.0)
+        free = 1.0 - (speed / np.maximum(targets, 1e-3)) ** IDM_DELTA
+        interact = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
+        acc = np.clip(ACCEL_MAX * (free - interact), -DECEL_MAX, ACCEL_MAX)
+        new_speed = np.maximum(speed + acc * DT, 0.0)
+        s = s + 0.5 * (speed + new_speed) * DT
+        speed = new_speed
+        ss.append(s.copy())
+        vs.append(speed.copy())
+        accs.append(acc)
+    ss_a, vs_a, acc_a = np.stack(ss, axis=1), np.stack(vs, axis=1), np.stack(accs, axis=1)  # [P, 51]
+    out = np.zeros((n_p, N_STEPS + 1, 7))
+    for p in range(n_p):
+        x, y, h = _sample_path(line, s_knots, path_heading, ss_a[p], offsets[p])
+        out[p, :, 0], out[p, :, 1], out[p, :, 2] = x, y, h
+    out[:, :, 3], out[:, :, 5] = vs_a, acc_a
+    out[:, 0, :3] = init[:3]
     return out
 
 
-def pdm_closed_reference(cache: "MetricCache") -> ReferenceTrajectory:
-    """Best of the 15 IDM proposals by PDMS (EP normalised among them), unsimulated, 0 ... 5 s."""
+def pdm_closed_reference(cache: "MetricCache", return_states: bool = False):
+    """Best of the 15 IDM proposals by PDMS (EP normalised among them), unsimulated, 0 ... 5 s.
+
+    With ``return_states``, also the best proposal's simulated states [1, 41, 9] (they are what
+    simulating the returned reference gives, so the caller need not simulate it again).
+    """
     proposals = idm_proposals(cache)
     poses = proposals[:, : 41, :3]
     states = cache.rollout_global(poses)
@@ -170,5 +183,6 @@ def pdm_closed_reference(cache: "MetricCache") -> ReferenceTrajectory:
     best = int(np.argmax(pdms))
     p = proposals[best]
     t = np.arange(N_STEPS + 1) * DT
-    return ReferenceTrajectory(t=t, x=p[:, 0], y=p[:, 1], heading=p[:, 2], vx=p[:, 3], vy=np.zeros_like(t),
-                               ax=p[:, 5], ay=np.zeros_like(t))
+    ref = ReferenceTrajectory(t=t, x=p[:, 0], y=p[:, 1], heading=p[:, 2], vx=p[:, 3], vy=np.zeros_like(t),
+                              ax=p[:, 5], ay=np.zeros_like(t))
+    return (ref, states[best:best + 1]) if return_states else ref

@@ -83,10 +83,12 @@ class MetricCache:
         if reference is None:
             from r2se.sim.pdm_closed import pdm_closed_reference
 
-            reference = pdm_closed_reference(self)
+            reference, ref_states = pdm_closed_reference(self, return_states=True)
+        else:
+            ref_states = rollout(self.initial_state, sample_reference(reference), self.vehicle.wheel_base,
+                                 self.tracker)
         self.reference: ReferenceTrajectory = reference
-        self.reference_states = rollout(self.initial_state, sample_reference(reference), self.vehicle.wheel_base,
-                                        self.tracker)
+        self.reference_states = ref_states
         ref = self._evaluate(self.reference_states)
         self.reference_multiplier = float(ref.nc[0] * ref.dac[0])
         self.reference_raw_progress_m = float(ref.progress[0])

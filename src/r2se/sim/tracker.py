@@ -75,7 +75,10 @@ def _principal_value(a: np.ndarray) -> np.ndarray:
 
 
 def _prefix_sum(a: np.ndarray) -> np.ndarray:
-    """Cumulative sum along axis 0 of a short [H, M] array (numpy's cumsum is slow on axis 0)."""
+    """Cumulative sum along axis 0 of a short [H, M] array (numpy's cumsum is slow on axis 0 for
+    large M; for small M the loop's overhead is larger)."""
+    if a.shape[1] < 256:
+        return np.cumsum(a, axis=0)
     out = np.empty_like(a)
     out[0] = a[0]
     for j in range(1, len(a)):

@@ -1,0 +1,211 @@
+"""Build the embedded benchmark: presets, splits by episode, parallel resumable shards, manifest.
+
+Layout of a built benchmark (default ``data/<preset>``)::
+
+    manifest.json                 preset, seed, config hash, shards, counts, timing
+    train/<family>_<chunk>.r2sb   bulk shards of scenes (r2se.bulk/1)
+    val/...  test/...
+
+Every shard is written atomically (temporary file, then rename) with fixed zip timestamps, so
+the same preset and seed give the same bytes; a rerun skips shards that exist with the same
+config hash, and a shard interrupted mid-way is simply rebuilt.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from r2se.bench.episode import FAMILIES
+from r2se.data.io import atomic_write_bytes, load_bulk, save_bulk
+
+log = logging.getLogger("r2se.data")
+
+SPLITS = ("train", "val", "test")
+_SPLIT_OFFSET = {"train": 0, "val": 1_000_000, "test": 2_000_000}  # disjoint episode seeds
+
+
+@dataclass(frozen=True)
+class BenchPreset:
+    """How much data, per family and split. Validated on construction."""
+
+    name: str
+    episodes: dict = field(default_factory=lambda: {"train": 2, "val": 1, "test": 1})  # per family
+    episode_s: float = 12.0  # [s] logged per episode (after 1 s warm-up)
+    stride_frames: int = 5  # [0.1 s] between window starts (0.5 s)
+    episodes_per_shard: int = 2
+    families: tuple[str, ...] = tuple(FAMILIES)
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.families if f not in FAMILIES]
+        if unknown:
+            raise ValueError(f"BenchPreset {self.name}: unknown families {unknown}; known: {sorted(FAMILIES)}")
+        if self.episode_s < 7.1:
+            raise ValueError(f"BenchPreset {self.name}: episode_s must be >= 7.1 s (2 s history + 5 s future)")
+        if set(self.episodes) != set(SPLITS) or any(int(v) < 1 for v in self.episodes.values()):
+            raise ValueError(f"BenchPreset {self.name}: episodes needs >= 1 for each of {SPLITS}")
+        if self.stride_frames < 1 or self.episodes_per_shard < 1:
+            raise ValueError(f"BenchPreset {self.name}: stride_frames and episodes_per_shard must be >= 1")
+
+    @property
+    def windows_per_episode(self) -> int:
+        frames = int(round(self.episode_s / 0.1)) + 1
+        return max(0, (frames - 1 - 20 - 50) // self.stride_frames + 1)
+
+    def config_hash(self, seed: int) -> str:
+        blob = json.dumps({"preset": asdict(self), "seed": seed, "format": 1}, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+PRESETS: dict[str, BenchPreset] = {
+    "smoke": BenchPreset("smoke", {"train": 2, "val": 1, "test": 1}, episode_s=12.0, episodes_per_shard=2),
+    "default": BenchPreset("default", {"train": 24, "val": 4, "test": 8}, episode_s=20.0, episodes_per_shard=4),
+    "large": BenchPreset("large", {"train": 240, "val": 24, "test": 48}, episode_s=30.0, episodes_per_shard=8),
+}
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    split: str
+    family: str
+    chunk: int
+    seeds: tuple[int, ...]
+    path: str
+    preset: BenchPreset
+    config_hash: str
+
+
+def episode_seed(seed: int, split: str, family: str, i: int) -> int:
+    fam = sorted(FAMILIES).index(family)
+    return int(seed) * 10_000_019 + _SPLIT_OFFSET[split] + fam * 100_000 + i
+
+
+def plan_shards(preset: BenchPreset, out: Path, seed: int) -> list[ShardTask]:
+    h = preset.config_hash(seed)
+    tasks = []
+    for split in SPLITS:
+        for family in preset.families:
+            seeds = [episode_seed(seed, split, family, i) for i in range(preset.episodes[split])]
+            for c in range(0, len(seeds), preset.episodes_per_shard):
+                chunk = c // preset.episodes_per_shard
+                tasks.append(ShardTask(split, family, chunk, tuple(seeds[c:c + preset.episodes_per_shard]),
+                                       str(out / split / f"{family}_{chunk:03d}.r2sb"), preset, h))
+    return tasks
+
+
+def _shard_done(task: ShardTask) -> bool:
+    p = Path(task.path)
+    if not p.exists():
+        return False
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            header = json.loads(bytes(z["index_json"]).decode("utf-8"))
+        return header.get("extra", {}).get("config_hash") == task.config_hash
+    except Exception:  # unreadable (e.g. a foreign file): rebuild it
+        return False
+
+
+def build_shard(task: ShardTask) -> dict:
+    """Simulate the shard's episodes, cut and score the windows, write the shard."""
+    from r2se.bench.episode import run_episode
+    from r2se.bench.scenes import RoadGeometry, window_scene
+
+    t0 = time.perf_counter()
+    scenes = []
+    for s in task.seeds:
+        ep = run_episode(task.family, s, task.preset.episode_s)
+        roads = RoadGeometry(ep)
+        for w in range(task.preset.windows_per_episode):
+            f0 = 20 + w * task.preset.stride_frames
+            token = f"{task.family}_{s}_{f0:04d}"
+            scenes.append(window_scene(ep, roads, f0, token, task.split))
+    save_bulk(task.path, scenes, extra={"config_hash": task.config_hash, "split": task.split,
+                                        "family": task.family, "seeds": list(task.seeds)})
+    return {"path": task.path, "scenes": len(scenes), "seconds": time.perf_counter() - t0}
+
+
+def _init_worker() -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
+
+def build(preset_name: str = "default", out: str | Path | None = None, seed: int = 0, workers: int | None = None,
+          progress: bool = True) -> dict:
+    """Build (or complete) a benchmark; returns the manifest."""
+    if preset_name not in PRESETS:
+        raise ValueError(f"unknown preset {preset_name!r}; choose one of {', '.join(PRESETS)}")
+    preset = PRESETS[preset_name]
+    out = Path(out or Path("data") / preset_name)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = plan_shards(preset, out, seed)
+    todo = [t for t in tasks if not _shard_done(t)]
+    workers = workers or min(len(todo), os.cpu_count() or 1) or 1
+    log.info("benchmark %s (seed %d) in %s: %d shards, %d to build, %d workers", preset_name, seed, out, len(tasks),
+             len(todo), workers)
+    t0 = time.perf_counter()
+    built = []
+    if todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc=f"data build {preset_name}", unit="shard", disable=not progress)
+        if workers == 1:
+            for t in todo:
+                built.append(build_shard(t))
+                bar.update(1)
+                bar.set_postfix(scenes=sum(b["scenes"] for b in built))
+        else:
+            import multiprocessing as mp
+
+            import gymnasium  # noqa: F401  (imported once here, shared by the forked workers)
+            import highway_env  # noqa: F401
+
+            import r2se.bench.scenes  # noqa: F401
+            import r2se.sim.scorer  # noqa: F401
+
+            ctx = mp.get_context("fork")
+            with ctx.Pool(workers, initializer=_init_worker) as pool:
+                for res in pool.imap_unordered(build_shard, todo):
+                    built.append(res)
+                    bar.update(1)
+                    bar.set_postfix(scenes=sum(b["scenes"] for b in built))
+        bar.close()
+    wall = time.perf_counter() - t0
+    counts: dict[str, int] = {s: 0 for s in SPLITS}
+    shards = []
+    for t in tasks:
+        with np.load(t.path, allow_pickle=False) as z:
+            n = len(json.loads(bytes(z["index_json"]).decode("utf-8"))["scenes"])
+        counts[t.split] += n
+        shards.append({"split": t.split, "family": t.family, "path": str(Path(t.path).relative_to(out)), "scenes": n})
+    n_new = sum(b["scenes"] for b in built)
+    manifest = {"format": "r2se.benchmark/1", "preset": preset_name, "seed": seed,
+                "config_hash": preset.config_hash(seed), "preset_config": asdict(preset), "scenes": counts,
+                "shards": shards, "built_now": {"shards": len(built), "scenes": n_new, "wall_s": round(wall, 2),
+                                                "scenes_per_s": round(n_new / wall, 1) if built and wall > 0 else None,
+                                                "workers": workers}}
+    atomic_write_bytes(out / "manifest.json", json.dumps(manifest, indent=2).encode())
+    log.info("built %d new scenes in %.1f s; totals %s", n_new, wall, counts)
+    return manifest
+
+
+def load_manifest(out: str | Path) -> dict:
+    p = Path(out) / "manifest.json"
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no benchmark here; build one with `r2se data build --out {out}`")
+    return json.loads(p.read_text())
+
+
+def iter_scenes(out: str | Path, split: str | None = None) -> Iterator:
+    """Scenes of a built benchmark, shard by shard (optionally one split)."""
+    man = load_manifest(out)
+    for sh in man["shards"]:
+        if split is None or sh["split"] == split:
+            yield from load_bulk(Path(out) / sh["path"])

@@ -1,0 +1,165 @@
+"""Driving logs from highway-env: an IDM/MOBIL expert ego in reactive traffic, logged at 10 Hz.
+
+highway-env (``docs/benchmark.md`` says why it and not SUMO) is driven as a log generator: the
+env's controlled vehicle is replaced by an :class:`IDMVehicle` that keeps its route, and the road
+is stepped directly (no actions, no rewards). Traffic density, speeds, vehicle sizes and driver
+aggressiveness are drawn from the episode's seed, so the same seed gives the same log, bit for
+bit, and different seeds give cut-ins, sudden braking and junction conflicts.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # never 'dummy' (blank frames); no display needed
+
+DT = 0.1  # [s] simulation and logging step
+EGO_LENGTH, EGO_WIDTH = 5.176, 2.297  # [m] the Pacifica box NAVSIM scores with
+EGO_REAR_AXLE_TO_CENTER = 1.461  # [m]
+
+# IDM / MOBIL class constants of highway-env, restored before every episode (some envs change
+# them on the class, which would leak from one episode into the next).
+_IDM_DEFAULTS = {"COMFORT_ACC_MAX": 3.0, "COMFORT_ACC_MIN": -5.0, "TIME_WANTED": 1.5, "DISTANCE_WANTED": 10.0,
+                 "DELTA": 4.0, "POLITENESS": 0.0, "LANE_CHANGE_MIN_ACC_GAIN": 0.2, "LANE_CHANGE_DELAY": 1.0}
+
+
+@dataclass(frozen=True)
+class FamilySpec:
+    """One scenario family: a highway-env map and how traffic varies by seed."""
+
+    name: str
+    env_id: str
+    config: dict = field(default_factory=dict)
+    vehicles_count: tuple[int, int] | None = None  # drawn in [lo, hi] if the env has that key
+    speed_scale: tuple[float, float] = (0.8, 1.2)  # traffic target speed multiplier
+    crop_m: float = 120.0  # drop vehicles farther from the ego (O(n^2) steps)
+    spawn_every_s: float | None = None  # intersection: clear/spawn vehicles this often
+
+
+FAMILIES: dict[str, FamilySpec] = {
+    "highway": FamilySpec("highway", "highway-v0", {"lanes_count": 3, "duration": 10_000}, vehicles_count=(12, 28),
+                          speed_scale=(0.7, 1.1)),
+    "merge": FamilySpec("merge", "merge-v0", {}, speed_scale=(0.7, 1.2)),
+    "intersection": FamilySpec("intersection", "intersection-v0", {"duration": 10_000, "spawn_probability": 0.6},
+                               speed_scale=(0.8, 1.2), spawn_every_s=1.0),
+    "roundabout": FamilySpec("roundabout", "roundabout-v0", {"duration": 10_000}, speed_scale=(0.8, 1.2)),
+    "racetrack": FamilySpec("racetrack", "racetrack-v0", {"duration": 10_000, "other_vehicles": 4},
+                            speed_scale=(0.8, 1.2)),
+}
+
+
+@dataclass
+class EpisodeLog:
+    """Per-frame logs [F] of one episode, plus the static road."""
+
+    family: str
+    seed: int
+    t: np.ndarray  # [F] s from the first logged frame
+    ego: np.ndarray  # [F, 6] centre x, y, heading, speed, accel command, steering command
+    ego_lane: list  # [F] lane index (from, to, id) of the ego
+    ego_crashed: np.ndarray  # [F] bool
+    agents: dict[str, np.ndarray]  # id -> [F, 6] x, y, heading, speed, length, width (NaN when absent)
+    road: object  # highway_env Road (network for the map)
+
+
+def _seeded_idm(vehicle, rng: np.random.Generator, aggressive: float) -> None:
+    """Per-vehicle driver parameters (instance attributes shadow the class constants)."""
+    vehicle.TIME_WANTED = float(np.clip(1.5 - 0.9 * aggressive + rng.normal(0, 0.1), 0.4, 2.5))
+    vehicle.DISTANCE_WANTED = float(np.clip(6.0 - 3.0 * aggressive + rng.normal(0, 0.5), 2.0, 12.0))
+    vehicle.COMFORT_ACC_MAX = float(np.clip(2.0 + 2.0 * aggressive + rng.normal(0, 0.2), 1.0, 5.0))
+    vehicle.COMFORT_ACC_MIN = float(np.clip(-3.0 - 3.0 * aggressive + rng.normal(0, 0.3), -7.0, -2.0))
+    vehicle.POLITENESS = float(np.clip(0.5 - 0.5 * aggressive, 0.0, 1.0))
+    vehicle.LANE_CHANGE_MIN_ACC_GAIN = float(np.clip(0.3 - 0.25 * aggressive, 0.02, 1.0))
+
+
+def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0) -> EpisodeLog:
+    """Simulate one episode of ``duration_s`` seconds (after ``warmup_s``) and log it at 10 Hz."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the envs)
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    spec = FAMILIES[family]
+    for k, v in _IDM_DEFAULTS.items():
+        setattr(IDMVehicle, k, v)
+    rng = np.random.default_rng([seed, 0x52325345])
+    config = {"simulation_frequency": int(round(1 / DT)), "policy_frequency": int(round(1 / DT)), **spec.config}
+    if spec.vehicles_count is not None:
+        config["vehicles_count"] = int(rng.integers(spec.vehicles_count[0], spec.vehicles_count[1] + 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(spec.env_id, config=config, disable_env_checker=True)
+        env.reset(seed=int(seed))
+    u = env.unwrapped
+    road = u.road
+    old = u.vehicle
+    if hasattr(old, "target_lane_index"):
+        ego = IDMVehicle.create_from(old)
+    else:  # the racetrack's ego is a plain Vehicle
+        ego = IDMVehicle(road, old.position, old.heading, old.speed)
+    road.vehicles[road.vehicles.index(old)] = ego
+    u.controlled_vehicles[0] = ego
+    ego.LENGTH, ego.WIDTH = EGO_LENGTH, EGO_WIDTH
+    ego_aggr = float(rng.uniform(0.0, 0.6))
+    _seeded_idm(ego, rng, ego_aggr)
+    speed_scale = float(rng.uniform(*spec.speed_scale))
+    aggressiveness = float(rng.uniform(0.0, 1.0))  # of the traffic, episode-wide mean
+    styled: set[int] = {id(ego)}
+    keep_alive: list = [ego]
+
+    def style_new_vehicles() -> None:
+        for v in road.vehicles:
+            if id(v) in styled:
+                continue
+            styled.add(id(v))
+            keep_alive.append(v)  # ids are never reused while we hold the object
+            v.LENGTH = float(np.clip(rng.normal(4.8, 0.4), 3.8, 6.5))
+            v.WIDTH = float(np.clip(rng.normal(1.95, 0.1), 1.7, 2.3))
+            if isinstance(v, IDMVehicle):
+                _seeded_idm(v, rng, float(np.clip(aggressiveness + rng.normal(0, 0.25), 0, 1)))
+                v.target_speed = float(v.target_speed * speed_scale * rng.uniform(0.9, 1.1))
+
+    style_new_vehicles()
+    n_warm = int(round(warmup_s / DT))
+    n_log = int(round(duration_s / DT)) + 1
+    names: dict[int, str] = {}
+    ego_rows, lanes, crashed = [], [], []
+    agent_rows: dict[str, dict[int, tuple]] = {}
+    spawn_every = int(round(spec.spawn_every_s / DT)) if spec.spawn_every_s else 0
+    for step in range(n_warm + n_log):
+        if spawn_every and step % spawn_every == 0 and step > 0:
+            u._clear_vehicles()
+            u._spawn_vehicle(spawn_probability=u.config["spawn_probability"])
+            style_new_vehicles()
+        if spec.crop_m:
+            road.vehicles = [v for v in road.vehicles
+                             if v is ego or np.hypot(*(v.position - ego.position)) < spec.crop_m]
+        if step >= n_warm:
+            f = step - n_warm
+            act = getattr(ego, "action", {}) or {}
+            ego_rows.append((ego.position[0], ego.position[1], ego.heading, ego.speed,
+                             float(act.get("acceleration", 0.0)), float(act.get("steering", 0.0))))
+            lanes.append(tuple(ego.lane_index) if ego.lane_index is not None else None)
+            crashed.append(bool(ego.crashed))
+            for v in road.vehicles:
+                if v is ego:
+                    continue
+                if id(v) not in names:
+                    names[id(v)] = f"veh_{len(names):03d}"
+                agent_rows.setdefault(names[id(v)], {})[f] = (v.position[0], v.position[1], v.heading, v.speed,
+                                                              v.LENGTH, v.WIDTH)
+        road.act()
+        road.step(DT)
+        style_new_vehicles()
+    env.close()
+    agents = {}
+    for name, rows in agent_rows.items():
+        arr = np.full((n_log, 6), np.nan)
+        for f, row in rows.items():
+            arr[f] = row
+        agents[name] = arr
+    return EpisodeLog(family=family, seed=seed, t=np.arange(n_log) * DT, ego=np.asarray(ego_rows, dtype=np.float64),
+                      ego_lane=lanes, ego_crashed=np.asarray(crashed), agents=agents, road=road)

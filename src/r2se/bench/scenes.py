@@ -1,0 +1,278 @@
+"""Cut an episode log into ``r2se.scene/1`` windows: 2 s history, the current frame, 5 s future.
+
+Map: every lane of the road network sampled as a polygon (boundaries at +-width/2) with its
+centerline, cropped to the neighbourhood of the ego; the drivable area is the union of the lane
+polygons grown by a 1 m shoulder (this closes the gaps at roundabout entries, and the IDM expert's
+box, 2.3 m wide, touches the lane edges in tight curves; measured in shared/specs/ecosystem.md)
+and cut into hole-free pieces; junction areas
+(intersection connectors, the roundabout ring) are the intersections. The route is the chain of
+lanes the expert drives through. The reference is PDM-Closed, computed once here (the metric
+cache). Windows where the expert crashes stay in, flagged in ``meta``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import shapely
+from shapely.ops import split
+
+from r2se.bench.episode import DT, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, EpisodeLog
+from r2se.data.geometry import absolute_to_relative
+from r2se.data.scene import AgentTrack, EgoTrack, Lane, MapData, Route, Scene, VehicleParams
+
+HISTORY_FRAMES = 20  # 2 s
+FUTURE_FRAMES = 50  # 5 s
+MAP_RADIUS_M = 100.0  # as NAVSIM's metric cache
+LANE_STEP_M = 2.0
+
+
+def lane_name(index) -> str:
+    return f"{index[0]}>{index[1]}>{index[2]}"
+
+
+class RoadGeometry:
+    """Sampled lanes of an episode's road network (sampling restricted to near the ego's path)."""
+
+    def __init__(self, log: EpisodeLog, margin_m: float = 160.0):
+        net = log.road.network
+        path = log.ego[:, :2]
+        lo, hi = path.min(axis=0) - margin_m, path.max(axis=0) + margin_m
+        self.lanes: dict[str, dict] = {}
+        self.successors: dict[str, list[str]] = {}
+        for a, nexts in net.graph.items():
+            for b, lanes in nexts.items():
+                for k, lane in enumerate(lanes):
+                    name = lane_name((a, b, k))
+                    n = max(2, int(np.ceil(lane.length / LANE_STEP_M)) + 1)
+                    s = np.linspace(0.0, lane.length, n)
+                    c = np.array([lane.position(si, 0.0) for si in s])
+                    inside = np.all((c >= lo) & (c <= hi), axis=1)
+                    if not inside.any():
+                        continue
+                    w = np.array([lane.width_at(si) for si in s]) / 2.0
+                    h = np.array([lane.heading_at(si) for si in s])
+                    nrm = np.stack([-np.sin(h), np.cos(h)], axis=1)
+                    self.lanes[name] = {"s": s, "c": c, "left": c + nrm * w[:, None], "right": c - nrm * w[:, None],
+                                        "speed_limit": getattr(lane, "speed_limit", None), "edge": (a, b),
+                                        "junction": _is_junction(log.family, a, b)}
+        for name, d in self.lanes.items():
+            a, b = d["edge"]
+            self.successors[name] = [n for n, e in self.lanes.items() if e["edge"][0] == b]
+        # static per episode: the drivable area and the junctions, as hole-free shapely pieces
+        polys = [np.concatenate([d["left"], d["right"][::-1]]) for d in self.lanes.values()]
+        self.drivable = [shapely.Polygon(p) for p in _hole_free(_closed_union(polys))]
+        junction = [np.concatenate([d["left"], d["right"][::-1]]) for d in self.lanes.values() if d["junction"]]
+        self.junctions = [shapely.Polygon(p) for p in _hole_free(_closed_union(junction, 0.0))] if junction else []
+
+    @staticmethod
+    def clip(pieces: list, center: np.ndarray, radius: float) -> list[np.ndarray]:
+        """Pieces cut to the square of half-size ``radius`` around ``center`` (still hole-free)."""
+        box = shapely.box(center[0] - radius, center[1] - radius, center[0] + radius, center[1] + radius)
+        out = []
+        for p in pieces:
+            if not p.intersects(box):
+                continue
+            q = p if box.contains(p) else p.intersection(box)
+            out.extend(_hole_free(q))
+        return out
+
+    def cropped(self, name: str, center: np.ndarray, radius: float):
+        """(centerline, polygon) of the lane part within ``radius`` of ``center``, or None."""
+        d = self.lanes[name]
+        near = np.hypot(*(d["c"] - center).T) <= radius
+        if near.sum() < 2:
+            return None
+        idx = np.flatnonzero(near)
+        i0, i1 = max(idx[0] - 1, 0), min(idx[-1] + 1, len(d["s"]) - 1)
+        c = d["c"][i0:i1 + 1]
+        poly = np.concatenate([d["left"][i0:i1 + 1], d["right"][i0:i1 + 1][::-1]])
+        return c, poly
+
+
+def _is_junction(family: str, a: str, b: str) -> bool:
+    if family == "intersection":
+        return a.startswith("ir") and b.startswith("il")
+    if family == "roundabout":
+        ring = {"se", "ex", "ee", "nx", "ne", "wx", "we", "sx"}
+        return a in ring and b in ring
+    return False
+
+
+def _hole_free(geom) -> list[np.ndarray]:
+    """Exterior rings of ``geom`` cut so that no piece has a hole (the scene format has none)."""
+    polys = list(getattr(geom, "geoms", [geom]))
+    out: list[np.ndarray] = []
+    while polys:
+        p = polys.pop()
+        if p.is_empty or p.area < 1e-6:
+            continue
+        if not isinstance(p, shapely.Polygon):
+            polys.extend(getattr(p, "geoms", []))
+            continue
+        if len(p.interiors) == 0:
+            out.append(np.asarray(p.exterior.coords)[:-1])
+            continue
+        hx = shapely.Polygon(p.interiors[0]).centroid.x
+        y0, y1 = p.bounds[1] - 1, p.bounds[3] + 1
+        polys.extend(split(p, shapely.LineString([(hx, y0), (hx, y1)])).geoms)
+    return out
+
+
+def _closed_union(polys: list[np.ndarray], shoulder_m: float = 1.0):
+    """Union of lane polygons grown by a ``shoulder_m`` margin (closes the gaps between lanes)."""
+    if not polys:
+        return shapely.Polygon()
+    u = shapely.union_all([shapely.Polygon(p).buffer(0) for p in polys])
+    return u.buffer(shoulder_m, quad_segs=2).simplify(0.05)
+
+
+def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, split_name: str,
+                 with_reference: bool = True) -> Scene:
+    """The scene whose current frame is frame ``f0`` of the episode."""
+    fr = np.arange(f0 - HISTORY_FRAMES, f0 + FUTURE_FRAMES + 1)
+    t = np.round((fr - f0) * DT, 10)
+    e = log.ego[fr]
+    heading = np.unwrap(e[:, 2])
+    speed = e[:, 3]
+    rear_x = e[:, 0] - EGO_REAR_AXLE_TO_CENTER * np.cos(heading)
+    rear_y = e[:, 1] - EGO_REAR_AXLE_TO_CENTER * np.sin(heading)
+    ax = np.gradient(speed, DT)
+    ay = speed * np.gradient(heading, DT)
+    ego = EgoTrack(t=t, x=rear_x, y=rear_y, heading=np.arctan2(np.sin(heading), np.cos(heading)), vx=speed,
+                   vy=np.zeros_like(t), ax=ax, ay=ay)
+    center0 = log.ego[f0, :2]
+    # agents seen within the map radius during the window
+    agents = []
+    for name, arr in log.agents.items():
+        a = arr[fr]
+        ok = np.isfinite(a[:, 0])
+        if not ok.any():
+            continue
+        if np.min(np.hypot(a[ok, 0] - center0[0], a[ok, 1] - center0[1])) > MAP_RADIUS_M:
+            continue
+        a = a[ok]
+        h = np.unwrap(a[:, 2])
+        agents.append(AgentTrack(id=name, type="vehicle", length=float(a[0, 4]), width=float(a[0, 5]), t=t[ok],
+                                 x=a[:, 0], y=a[:, 1], heading=np.arctan2(np.sin(h), np.cos(h)),
+                                 vx=a[:, 3] * np.cos(h), vy=a[:, 3] * np.sin(h)))
+    # map around the ego
+    lanes = []
+    for name in roads.lanes:
+        crop = roads.cropped(name, center0, MAP_RADIUS_M + 20.0)
+        if crop is None:
+            continue
+        c, poly = crop
+        d = roads.lanes[name]
+        lanes.append(Lane(id=name, polygon=poly, centerline=c,
+                          successors=tuple(s for s in roads.successors[name]),
+                          speed_limit=float(d["speed_limit"]) if d["speed_limit"] else None))
+    kept = {lane.id for lane in lanes}
+    lanes = [Lane(id=lane.id, polygon=lane.polygon, centerline=lane.centerline,
+                  successors=tuple(s for s in lane.successors if s in kept), speed_limit=lane.speed_limit)
+             for lane in lanes]
+    drivable = roads.clip(roads.drivable, center0, MAP_RADIUS_M + 20.0)
+    intersections = roads.clip(roads.junctions, center0, MAP_RADIUS_M + 20.0)
+    # route: the lanes the expert drives through, from 2 s before t0 to the end of the episode
+    seq: list[str] = []
+    for li in log.ego_lane[max(f0 - HISTORY_FRAMES, 0):]:
+        if li is None:
+            continue
+        n = lane_name(li)
+        if n in kept and (not seq or roads.lanes[seq[-1]]["edge"] != roads.lanes[n]["edge"]):
+            seq.append(n)
+    if not seq:
+        seq = [min(kept, key=lambda n: np.min(np.hypot(*(roads.lanes[n]["c"] - center0).T)))]
+    while len(seq) < 12:  # extend ahead through successors so the centerline outlasts the window
+        nxt = [s for s in roads.successors.get(seq[-1], []) if s in kept and s not in seq]
+        if not nxt:
+            break
+        seq.append(nxt[0])
+    pieces = [roads.cropped(n, center0, MAP_RADIUS_M + 20.0)[0] for n in seq]
+    line = np.concatenate(pieces)
+    keep = np.concatenate([[True], np.hypot(*np.diff(line, axis=0).T) > 1e-6])
+    line = line[keep]
+    on_route = [n for n in kept if roads.lanes[n]["edge"] in {roads.lanes[s]["edge"] for s in seq}]
+    crashed_window = bool(log.ego_crashed[f0:f0 + 41].any())
+    scene = Scene(
+        token=token, dt=DT, ego=ego, agents=tuple(agents),
+        map=MapData(drivable_areas=tuple(drivable), intersections=tuple(intersections), lanes=tuple(lanes)),
+        route=Route(lane_ids=tuple(sorted(on_route)), centerline=line),
+        vehicle=VehicleParams(length=EGO_LENGTH, width=EGO_WIDTH, rear_axle_to_center=EGO_REAR_AXLE_TO_CENTER),
+        log=f"{log.family}_{log.seed}",
+        meta={"family": log.family, "episode_seed": int(log.seed), "frame": int(f0), "split": split_name,
+              "expert_crashed": crashed_window, "crashed_before_t0": bool(log.ego_crashed[:f0 + 1].any())},
+    )
+    hard = hard_case_reasons(scene)
+    meta = dict(scene.meta)
+    meta["hard_reasons"] = hard
+    meta["hard"] = bool(hard)
+    if with_reference:
+        from r2se.sim.scorer import MetricCache
+
+        cache = MetricCache(scene)
+        expert = cache.score(expert_plan(scene)[None]).records()[0]
+        meta["expert_scores"] = {k: round(v, 6) for k, v in expert.items()}
+        scene = replace(scene, reference=cache.reference, meta=meta)
+    else:
+        scene = replace(scene, meta=meta)
+    return scene
+
+
+def expert_plan(scene: Scene) -> np.ndarray:
+    """The logged expert future as a plan [8, 3] (ego frame at t0), i.e. the "human" submission."""
+    e = scene.ego
+    i0 = e.index_t0
+    idx = [int(np.argmin(np.abs(e.t - 0.5 * k))) for k in range(1, 9)]
+    poses = np.stack([e.x[idx], e.y[idx], e.heading[idx]], axis=1)
+    return absolute_to_relative(np.array([e.x[i0], e.y[i0], e.heading[i0]]), poses)
+
+
+def hard_case_reasons(scene: Scene) -> list[str]:
+    """Why the expert's situation is critical (navsafe-like), from the logs alone, no planner.
+
+    * ``ttc``: time to collision with an object ahead in the ego's path below 1.5 s in [0, 4] s;
+    * ``cut_in``: an object moves from beside (lateral > 2.5 m) into the path (< 1.5 m) less than
+      25 m ahead in [-1, 3] s;
+    * ``hard_brake``: the expert brakes harder than 3 m/s^2 in [0, 4] s;
+    * ``junction_conflict``: an object within 12 m while the expert is in a junction in [0, 4] s;
+    * ``expert_crash``: the expert collides within the scored 4 s.
+    """
+    e = scene.ego
+    reasons = []
+    fut = (e.t >= -1e-6) & (e.t <= 4.0 + 1e-6)
+    if np.min(e.ax[fut]) < -3.0:
+        reasons.append("hard_brake")
+    inters = [shapely.Polygon(p) for p in scene.map.intersections]
+    ttc_hit = cut = junction = False
+    for a in scene.agents:
+        for k, tk in enumerate(a.t):
+            if tk < -1.0 - 1e-6 or tk > 4.0 + 1e-6:
+                continue
+            j = int(np.argmin(np.abs(e.t - tk)))
+            h = e.heading[j]
+            dx, dy = a.x[k] - e.x[j], a.y[k] - e.y[j]
+            lon = np.cos(h) * dx + np.sin(h) * dy
+            lat = -np.sin(h) * dx + np.cos(h) * dy
+            if tk >= 0 and 0 < lon < 60 and abs(lat) < 1.5 + a.width / 2:
+                v_rel = e.vx[j] - (np.cos(h) * a.vx[k] + np.sin(h) * a.vy[k])
+                gap = lon - EGO_REAL_FRONT - a.length / 2
+                if v_rel > 0.1 and gap / v_rel < 1.5:
+                    ttc_hit = True
+            if 0 < lon < 25 and abs(lat) < 1.5 and k > 0:
+                j0 = int(np.argmin(np.abs(e.t - a.t[max(k - 10, 0)])))
+                h0 = e.heading[j0]
+                lat0 = -np.sin(h0) * (a.x[max(k - 10, 0)] - e.x[j0]) + np.cos(h0) * (a.y[max(k - 10, 0)] - e.y[j0])
+                if abs(lat0) > 2.5:
+                    cut = True
+            if tk >= 0 and inters and np.hypot(dx, dy) < 12.0:
+                if any(p.contains(shapely.Point(e.x[j], e.y[j])) for p in inters):
+                    junction = True
+    reasons += [r for r, hit in (("ttc", ttc_hit), ("cut_in", cut), ("junction_conflict", junction)) if hit]
+    if (scene.meta or {}).get("expert_crashed"):
+        reasons.append("expert_crash")
+    return reasons
+
+
+EGO_REAL_FRONT = EGO_LENGTH - 1.127  # [m] rear axle to front bumper (Pacifica: 4.049)
