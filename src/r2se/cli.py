@@ -132,6 +132,66 @@ def cmd_scene_convert(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_data_build(args: argparse.Namespace) -> int:
+    from r2se.bench.build import build
+
+    man = build(args.preset, args.out, seed=args.seed, workers=args.workers, progress=not args.no_progress)
+    b = man["built_now"]
+    print(f"benchmark {man['preset']} (seed {man['seed']}): scenes {man['scenes']}; built now {b['scenes']} scenes "
+          f"in {b['wall_s']} s ({b['scenes_per_s']} scenes/s, {b['workers']} workers)")
+    return EXIT_OK
+
+
+def _data_dir(args: argparse.Namespace) -> Path:
+    return Path(args.data or Path("data") / "default")
+
+
+def cmd_data_stats(args: argparse.Namespace) -> int:
+    from r2se.bench.stats import benchmark_stats, format_stats
+
+    d = Path(args.dir) if args.dir else _data_dir(args)
+    if not (d / "manifest.json").exists():
+        raise BadInput(f"{d}: no benchmark here (no manifest.json); build one with `r2se data build --out {d}`")
+    st = benchmark_stats(d)
+    print(json.dumps(st) if args.json else format_stats(st))
+    return EXIT_OK
+
+
+def _lookup(args: argparse.Namespace):
+    from r2se.bench.stats import find_scene
+
+    d = _data_dir(args)
+    if not (d / "manifest.json").exists():
+        raise BadInput(f"{d}: no benchmark here (no manifest.json); pass --data DIR or run `r2se data build`")
+    try:
+        return find_scene(d, args.token)
+    except KeyError as exc:
+        raise BadInput(str(exc.args[0])) from None
+
+
+def cmd_data_show(args: argparse.Namespace) -> int:
+    from r2se.bench.show import draw_scene
+
+    scene = _lookup(args)
+    cands = pdms = None
+    if args.candidates:
+        from r2se.sim.scorer import MetricCache
+
+        cands = load_poses(args.candidates)
+        pdms = MetricCache(scene).score(cands).PDMS
+    out = draw_scene(scene, args.output, candidates=cands, pdms=pdms, radius_m=args.radius)
+    print(f"wrote {out}")
+    return EXIT_OK
+
+
+def cmd_data_export(args: argparse.Namespace) -> int:
+    from r2se.data.io import save_scene
+
+    save_scene(args.output, _lookup(args), indent=None)
+    print(f"wrote {args.output}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="r2se",
@@ -163,6 +223,34 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("src")
     pc.add_argument("dst")
     pc.set_defaults(func=cmd_scene_convert)
+
+    pd = sub.add_parser("data", help="build, inspect and export the embedded benchmark (highway-env logs)")
+    dsub = pd.add_subparsers(dest="data_command", metavar="ACTION")
+    dsub.required = True
+    pb = dsub.add_parser("build", help="generate a preset's splits as resumable, parallel shards")
+    pb.add_argument("--preset", default="default", choices=["smoke", "default", "large"])
+    pb.add_argument("--out", help="output folder (default data/<preset>)")
+    pb.add_argument("--seed", type=int, default=0)
+    pb.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pb.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pb.set_defaults(func=cmd_data_build)
+    pst = dsub.add_parser("stats", help="scenario mix, agents, speeds, hard cases and expert PDMS per family")
+    pst.add_argument("dir", nargs="?", help="benchmark folder (default data/default)")
+    pst.add_argument("--data", help=argparse.SUPPRESS)
+    pst.add_argument("--json", action="store_true", help="print one JSON object")
+    pst.set_defaults(func=cmd_data_stats)
+    psh = dsub.add_parser("show", help="BEV picture of one scene (optionally candidates coloured by PDMS)")
+    psh.add_argument("token")
+    psh.add_argument("-o", "--output", required=True, help="PNG file to write")
+    psh.add_argument("--data", help="benchmark folder (default data/default)")
+    psh.add_argument("--candidates", help=".npy / .json plans [M, 8, 3] to draw, coloured by their PDMS")
+    psh.add_argument("--radius", type=float, default=60.0, help="half-size of the picture [m]")
+    psh.set_defaults(func=cmd_data_show)
+    pe = dsub.add_parser("export", help="write one scene as r2se.scene/1 JSON")
+    pe.add_argument("token")
+    pe.add_argument("-o", "--output", required=True)
+    pe.add_argument("--data", help="benchmark folder (default data/default)")
+    pe.set_defaults(func=cmd_data_export)
     return parser
 
 

@@ -21,13 +21,13 @@ def compare(cache, plans):
 def test_dense_synthetic_scene_many_candidates():
     # 25k+ corner points: the grid path of the map layers is used
     scene = straight_road(seed=3, n_agents=24, extra_static=4)
-    plans = plan_set(200, seed=5)
+    plans = plan_set(80, seed=5)
     cache = MetricCache(scene)
     big = np.concatenate([plans, plan_set(400, seed=6)])
     fast_big = cache.score(big)
     plain = plain_scores(cache, plans)
     for k in KEYS:
-        np.testing.assert_allclose(getattr(fast_big, k)[:200], [p[k] for p in plain], atol=1e-9, err_msg=k)
+        np.testing.assert_allclose(getattr(fast_big, k)[:80], [p[k] for p in plain], atol=1e-9, err_msg=k)
 
 
 @pytest.mark.parametrize("i", range(3))

@@ -184,7 +184,8 @@ def build(preset_name: str = "default", out: str | Path | None = None, seed: int
         with np.load(t.path, allow_pickle=False) as z:
             n = len(json.loads(bytes(z["index_json"]).decode("utf-8"))["scenes"])
         counts[t.split] += n
-        shards.append({"split": t.split, "family": t.family, "path": str(Path(t.path).relative_to(out)), "scenes": n})
+        shards.append({"split": t.split, "family": t.family, "path": str(Path(t.path).relative_to(out)), "scenes": n,
+                       "seeds": list(t.seeds)})
     n_new = sum(b["scenes"] for b in built)
     manifest = {"format": "r2se.benchmark/1", "preset": preset_name, "seed": seed,
                 "config_hash": preset.config_hash(seed), "preset_config": asdict(preset), "scenes": counts,

@@ -64,7 +64,20 @@ class RoadGeometry:
         polys = [np.concatenate([d["left"], d["right"][::-1]]) for d in self.lanes.values()]
         self.drivable = [shapely.Polygon(p) for p in _hole_free(_closed_union(polys))]
         junction = [np.concatenate([d["left"], d["right"][::-1]]) for d in self.lanes.values() if d["junction"]]
-        self.junctions = [shapely.Polygon(p) for p in _hole_free(_closed_union(junction, 0.0))] if junction else []
+        if junction and log.family == "intersection":  # the junction box: hull of its connectors
+            hull = shapely.union_all([shapely.Polygon(p).buffer(0) for p in junction]).convex_hull
+            self.junctions = [shapely.Polygon(p) for p in _hole_free(hull)]
+        else:  # the roundabout ring (its island is not drivable)
+            self.junctions = [shapely.Polygon(p) for p in _hole_free(_closed_union(junction, 0.0))] if junction else []
+
+    def continues(self, a: str, b: str, max_turn_rad: float = np.deg2rad(60)) -> bool:
+        """Lane ``b`` starts roughly where and in the direction that lane ``a`` ends (no U-turns)."""
+        ca, cb = self.lanes[a]["c"], self.lanes[b]["c"]
+        if np.hypot(*(ca[-1] - cb[0])) > 3.0:
+            return False
+        ha = np.arctan2(*(ca[-1] - ca[-2])[::-1])
+        hb = np.arctan2(*(cb[1] - cb[0])[::-1])
+        return abs(np.angle(np.exp(1j * (hb - ha)))) <= max_turn_rad
 
     @staticmethod
     def clip(pieces: list, center: np.ndarray, radius: float) -> list[np.ndarray]:
@@ -180,12 +193,18 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
         if li is None:
             continue
         n = lane_name(li)
-        if n in kept and (not seq or roads.lanes[seq[-1]]["edge"] != roads.lanes[n]["edge"]):
-            seq.append(n)
+        if n not in kept or (seq and roads.lanes[seq[-1]]["edge"] == roads.lanes[n]["edge"]):
+            continue
+        # highway-env assigns the closest lane; inside a junction that can briefly be a wrong
+        # connector: drop a lane that the next one does not continue from
+        while len(seq) >= 2 and not roads.continues(seq[-1], n) and roads.continues(seq[-2], n):
+            seq.pop()
+        seq.append(n)
     if not seq:
         seq = [min(kept, key=lambda n: np.min(np.hypot(*(roads.lanes[n]["c"] - center0).T)))]
     while len(seq) < 12:  # extend ahead through successors so the centerline outlasts the window
-        nxt = [s for s in roads.successors.get(seq[-1], []) if s in kept and s not in seq]
+        nxt = [s for s in roads.successors.get(seq[-1], []) if s in kept and s not in seq
+               and roads.continues(seq[-1], s)]
         if not nxt:
             break
         seq.append(nxt[0])
