@@ -230,8 +230,9 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
     if with_reference:
         from r2se.sim.scorer import MetricCache
 
-        cache = MetricCache(scene)
-        expert = cache.score(expert_plan(scene)[None]).records()[0]
+        plan = expert_plan(scene)[None]
+        cache = MetricCache(scene, presimulate=plan)  # one simulation batch: proposals + expert
+        expert = cache.score(plan).records()[0]
         meta["expert_scores"] = {k: round(v, 6) for k, v in expert.items()}
         scene = replace(scene, reference=cache.reference, meta=meta)
     else:
@@ -264,30 +265,34 @@ def hard_case_reasons(scene: Scene) -> list[str]:
     if np.min(e.ax[fut]) < -3.0:
         reasons.append("hard_brake")
     inters = [shapely.Polygon(p) for p in scene.map.intersections]
+    in_junction = np.zeros(len(e.t), dtype=bool)
+    for p in inters:
+        in_junction |= shapely.contains_xy(p, e.x, e.y)
     ttc_hit = cut = junction = False
     for a in scene.agents:
-        for k, tk in enumerate(a.t):
-            if tk < -1.0 - 1e-6 or tk > 4.0 + 1e-6:
-                continue
-            j = int(np.argmin(np.abs(e.t - tk)))
-            h = e.heading[j]
-            dx, dy = a.x[k] - e.x[j], a.y[k] - e.y[j]
-            lon = np.cos(h) * dx + np.sin(h) * dy
-            lat = -np.sin(h) * dx + np.cos(h) * dy
-            if tk >= 0 and 0 < lon < 60 and abs(lat) < 1.5 + a.width / 2:
-                v_rel = e.vx[j] - (np.cos(h) * a.vx[k] + np.sin(h) * a.vy[k])
-                gap = lon - EGO_REAL_FRONT - a.length / 2
-                if v_rel > 0.1 and gap / v_rel < 1.5:
-                    ttc_hit = True
-            if 0 < lon < 25 and abs(lat) < 1.5 and k > 0:
-                j0 = int(np.argmin(np.abs(e.t - a.t[max(k - 10, 0)])))
-                h0 = e.heading[j0]
-                lat0 = -np.sin(h0) * (a.x[max(k - 10, 0)] - e.x[j0]) + np.cos(h0) * (a.y[max(k - 10, 0)] - e.y[j0])
-                if abs(lat0) > 2.5:
-                    cut = True
-            if tk >= 0 and inters and np.hypot(dx, dy) < 12.0:
-                if any(p.contains(shapely.Point(e.x[j], e.y[j])) for p in inters):
-                    junction = True
+        sel = (a.t >= -1.0 - 1e-6) & (a.t <= 4.0 + 1e-6)
+        if not sel.any():
+            continue
+        tk, ax_, ay_, avx, avy = a.t[sel], a.x[sel], a.y[sel], a.vx[sel], a.vy[sel]
+        j = np.clip(np.searchsorted(e.t, tk - 1e-6), 0, len(e.t) - 1)  # ego sample at the same time
+        h = e.heading[j]
+        c, s_ = np.cos(h), np.sin(h)
+        dx, dy = ax_ - e.x[j], ay_ - e.y[j]
+        lon = c * dx + s_ * dy
+        lat = -s_ * dx + c * dy
+        now = tk >= -1e-6
+        in_path = now & (lon > 0) & (lon < 60) & (np.abs(lat) < 1.5 + a.width / 2)
+        v_rel = e.vx[j] - (c * avx + s_ * avy)
+        gap = lon - EGO_REAL_FRONT - a.length / 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ttc_hit |= bool(np.any(in_path & (v_rel > 0.1) & (gap / v_rel < 1.5)))
+        # cut-in: now in the path close ahead, 1 s earlier beside it
+        k_prev = np.arange(len(tk)) - 10
+        ok = (k_prev >= 0) & (lon > 0) & (lon < 25) & (np.abs(lat) < 1.5)
+        if ok.any():
+            kp = k_prev[ok]
+            cut |= bool(np.any(np.abs(lat[kp]) > 2.5))
+        junction |= bool(np.any(now & (np.hypot(dx, dy) < 12.0) & in_junction[j]))
     reasons += [r for r, hit in (("ttc", ttc_hit), ("cut_in", cut), ("junction_conflict", junction)) if hit]
     if (scene.meta or {}).get("expert_crashed"):
         reasons.append("expert_crash")

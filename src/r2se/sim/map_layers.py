@@ -55,10 +55,11 @@ class GridFrame:
 class PolygonLayer:
     """A set of polygons; answers which of them strictly contain given points."""
 
-    def __init__(self, polygons: list[np.ndarray], frame: GridFrame | None = None):
-        self.polygons = [shapely.Polygon(np.asarray(p, dtype=np.float64)) for p in polygons]
-        for p in self.polygons:
-            shapely.prepare(p)
+    def __init__(self, polygons: list, frame: GridFrame | None = None):
+        # shapely geometries are reused as they are; coordinate arrays [P, 2] become polygons
+        self.polygons = [p if isinstance(p, shapely.Geometry) else shapely.polygons(np.asarray(p, dtype=np.float64))
+                         for p in polygons]
+        shapely.prepare(self.polygons)
         self.n = len(self.polygons)
         self.words = max(1, (self.n + 63) // 64)
         self.bounds = np.array([p.bounds for p in self.polygons]) if self.n else np.zeros((0, 4))

@@ -156,23 +156,28 @@ def idm_proposals(cache: "MetricCache") -> np.ndarray:
         accs.append(acc)
     ss_a, vs_a, acc_a = np.stack(ss, axis=1), np.stack(vs, axis=1), np.stack(accs, axis=1)  # [P, 51]
     out = np.zeros((n_p, N_STEPS + 1, 7))
-    for p in range(n_p):
-        x, y, h = _sample_path(line, s_knots, path_heading, ss_a[p], offsets[p])
-        out[p, :, 0], out[p, :, 1], out[p, :, 2] = x, y, h
+    x, y, h = _sample_path(line, s_knots, path_heading, ss_a, offsets[:, None])  # all proposals at once
+    out[:, :, 0], out[:, :, 1], out[:, :, 2] = x, y, h
     out[:, :, 3], out[:, :, 5] = vs_a, acc_a
     out[:, 0, :3] = init[:3]
     return out
 
 
-def pdm_closed_reference(cache: "MetricCache", return_states: bool = False):
+def pdm_closed_reference(cache: "MetricCache", return_states: bool = False, extra_poses: np.ndarray | None = None):
     """Best of the 15 IDM proposals by PDMS (EP normalised among them), unsimulated, 0 ... 5 s.
 
     With ``return_states``, also the best proposal's simulated states [1, 41, 9] (they are what
     simulating the returned reference gives, so the caller need not simulate it again).
+    ``extra_poses`` [K, 41, 3] (global) are simulated in the same batch; their states come back
+    as a third value.
     """
     proposals = idm_proposals(cache)
     poses = proposals[:, : 41, :3]
-    states = cache.rollout_global(poses)
+    n_prop = len(poses)
+    if extra_poses is not None and len(extra_poses):
+        poses = np.concatenate([poses, extra_poses])
+    all_states = cache.rollout_global(poses)
+    states, extra_states = all_states[:n_prop], all_states[n_prop:]
     forecast: Observation = constant_velocity_observation(cache.observation, object_velocities_t0(cache))
     ev = cache._evaluate(states, forecast)
     mult = ev.nc * ev.dac
@@ -185,4 +190,6 @@ def pdm_closed_reference(cache: "MetricCache", return_states: bool = False):
     t = np.arange(N_STEPS + 1) * DT
     ref = ReferenceTrajectory(t=t, x=p[:, 0], y=p[:, 1], heading=p[:, 2], vx=p[:, 3], vy=np.zeros_like(t),
                               ax=p[:, 5], ay=np.zeros_like(t))
+    if extra_poses is not None:
+        return ref, states[best:best + 1], extra_states
     return (ref, states[best:best + 1]) if return_states else ref

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Iterable, Sequence
 
 import numpy as np
+import shapely
 
 from r2se.data.geometry import box_corners
 from r2se.data.scene import ReferenceTrajectory, Scene
@@ -48,12 +49,13 @@ class MapLayers:
         route = set(scene.route.lane_ids)
         frame = GridFrame.around(center[0], center[1])
         kw = {"frame": frame}
+        lanes = [shapely.polygons(lane.polygon) for lane in m.lanes]
+        inters = [shapely.polygons(p) for p in m.intersections]
         return cls(frame=frame,
-            drivable=PolygonLayer(list(m.drivable_areas) + list(m.intersections), **kw),
-            lanes=PolygonLayer([lane.polygon for lane in m.lanes], **kw),
-            route_lanes=PolygonLayer([lane.polygon for lane in m.lanes if lane.id in route], **kw),
-            intersections=PolygonLayer(list(m.intersections), **kw),
-        )
+                   drivable=PolygonLayer(list(m.drivable_areas) + inters, **kw),
+                   lanes=PolygonLayer(lanes, **kw),
+                   route_lanes=PolygonLayer([g for g, lane in zip(lanes, m.lanes) if lane.id in route], **kw),
+                   intersections=PolygonLayer(inters, **kw))
 
 
 @dataclass
@@ -69,7 +71,10 @@ class _Evaluated:
 class MetricCache:
     """Per-scene precomputation for scoring; build once, score many candidate sets."""
 
-    def __init__(self, scene: Scene, scorer: ScorerConfig | None = None, tracker: TrackerConfig | None = None):
+    def __init__(self, scene: Scene, scorer: ScorerConfig | None = None, tracker: TrackerConfig | None = None,
+                 presimulate: np.ndarray | None = None):
+        """``presimulate``: plans [K, 8, 3] to simulate in the same batch as PDM-Closed's proposals
+        (when the scene has no reference); a later ``score`` of exactly these plans reuses them."""
         self.scene = scene
         self.cfg = scorer or ScorerConfig()
         self.tracker = tracker or TrackerConfig()
@@ -80,10 +85,20 @@ class MetricCache:
         self.observation: Observation = build_observation(scene)
         self.centerline = scene.route.centerline
         reference = scene.reference
+        self._presimulated: dict[bytes, np.ndarray] = {}
         if reference is None:
             from r2se.sim.pdm_closed import pdm_closed_reference
 
-            reference, ref_states = pdm_closed_reference(self, return_states=True)
+            if presimulate is not None:
+                pre = check_plans(presimulate)
+                if np.all(np.isfinite(pre)):
+                    reference, ref_states, extra = pdm_closed_reference(
+                        self, extra_poses=interpolate_plans(self.origin, pre))
+                    self._presimulated[pre.tobytes()] = extra
+                else:
+                    reference, ref_states = pdm_closed_reference(self, return_states=True)
+            else:
+                reference, ref_states = pdm_closed_reference(self, return_states=True)
         else:
             ref_states = rollout(self.initial_state, sample_reference(reference), self.vehicle.wheel_base,
                                  self.tracker)
@@ -147,7 +162,9 @@ class MetricCache:
         idx = np.flatnonzero(ok)
         if len(idx):
             with np.errstate(over="ignore", invalid="ignore"):
-                states = self.simulate(poses[idx])
+                states = self._presimulated.get(poses[idx].tobytes())
+                if states is None:
+                    states = self.simulate(poses[idx])
             good = np.isfinite(states).all(axis=(1, 2))
             for i in idx[~good]:
                 reason[i] = "simulation_diverged"

@@ -74,6 +74,17 @@ def _principal_value(a: np.ndarray) -> np.ndarray:
     return out
 
 
+def _prefix_sum_stack(a: np.ndarray) -> np.ndarray:
+    """Cumulative sum along axis 1 of [K, H, M] (see :func:`_prefix_sum`)."""
+    if a.shape[2] < 256:
+        return np.cumsum(a, axis=1)
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 0]
+    for j in range(1, a.shape[1]):
+        np.add(out[:, j - 1], a[:, j], out=out[:, j])
+    return out
+
+
 def _prefix_sum(a: np.ndarray) -> np.ndarray:
     """Cumulative sum along axis 0 of a short [H, M] array (numpy's cumsum is slow on axis 0 for
     large M; for small M the loop's overhead is larger)."""
@@ -190,6 +201,7 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
     v, acc = init[:, 3].copy(), init[:, 5].copy()
     delta = np.zeros(m)
     kwin = np.empty((hz, m))  # [hz, M]: time first, so prefix sums run across the batch
+    terms = np.empty((4, hz, m))  # pa, pb, pb * j dt, gj
     for i in range(n - 1):
         e_lat = -(x - ref_x[i]) * sin_ref[i] + (y - ref_y[i]) * cos_ref[i]
         e_head = _wrap(th - ref_h[i])
@@ -208,20 +220,17 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
         # matrices are prefix sums: a01 = sum pa, a12 = sum pb, a02 = sum_j pa_j sum_{i<j} pb_i;
         # b2 = hz dt, b1 = sum_j pb_j (j dt), b0 = sum_j pa_j b1_{<j}; g1 = sum gj, g0 = sum_j pa_j g1_{<j}.
         pa = (v + jdt * a_cmd) * dt  # [hz, M]
-        pb = pa / wheel_base
-        gj = -pa * kwin
-        pb_jdt = pb * jdt
-        cs_pb = _prefix_sum(pb)
-        cs_pbj = _prefix_sum(pb_jdt)
-        cs_g = _prefix_sum(gj)
-        a01 = pa.sum(axis=0)
-        a12 = cs_pb[-1]
-        a02 = (pa * (cs_pb - pb)).sum(axis=0)
-        b0 = (pa * (cs_pbj - pb_jdt)).sum(axis=0)
-        b1 = cs_pbj[-1]
+        terms[0] = pa
+        np.divide(pa, wheel_base, out=terms[1])  # pb
+        np.multiply(terms[1], jdt, out=terms[2])  # pb * j dt
+        np.multiply(pa, kwin, out=terms[3])
+        np.negative(terms[3], out=terms[3])  # gj
+        cs = _prefix_sum_stack(terms)  # [4, hz, M]
+        sums = cs[:, -1]  # [4, M]: sum pa, sum pb, sum pb j dt, sum gj
+        cross = np.einsum("jm,kjm->km", pa, cs[1:] - terms[1:])  # a02, b0, g0
+        a01, a12, b1, g1 = sums[0], sums[1], sums[2], sums[3]
+        a02, b0, g0 = cross[0], cross[1], cross[2]
         b2 = hz * dt
-        g0 = (pa * (cs_g - gj)).sum(axis=0)
-        g1 = cs_g[-1]
         e0 = e_lat + a01 * e_head + a02 * delta + g0
         e1 = _wrap(e_head + a12 * delta + g1)
         e2 = delta  # |steering| <= pi / 3: wrapping is the identity
