@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from r2se.data.scene import ReferenceTrajectory
 from r2se.sim.observation import Observation, constant_velocity_observation
@@ -101,6 +102,43 @@ def object_velocities_t0(cache: "MetricCache") -> np.ndarray:
     return out
 
 
+@njit(cache=True)
+def _idm_unroll(s0, v0, offsets, targets, ps, plat, half_w, half_l, lead_speed, ego):  # pragma: no cover
+    """IDM along each proposal's path: arc length, speed and acceleration [P, N_STEPS + 1].
+
+    The leader is the closest object ahead whose projection lies in the proposal's corridor
+    (|lateral - offset| < ego half-width + object half-width) at that step.
+    """
+    n_p = len(offsets)
+    n_obj = ps.shape[1]
+    ss = np.zeros((n_p, N_STEPS + 1))
+    vs = np.zeros((n_p, N_STEPS + 1))
+    accs = np.zeros((n_p, N_STEPS + 1))
+    sqrt_ab = 2.0 * np.sqrt(ACCEL_MAX * DECEL_MAX)
+    for p in range(n_p):
+        s, speed = s0, v0
+        ss[p, 0], vs[p, 0] = s, speed
+        for step in range(N_STEPS):
+            front = s + ego[0]
+            gap = np.inf
+            lead_v = 0.0
+            for o in range(n_obj):
+                if abs(plat[step, o] - offsets[p]) < ego[1] + half_w[o]:
+                    rear = ps[step, o] - half_l[o]
+                    if rear > front - 0.5 and rear - front < gap:
+                        gap = rear - front
+                        lead_v = lead_speed[o]
+            s_star = max(MIN_GAP + speed * HEADWAY + speed * (speed - lead_v) / sqrt_ab, 0.0)
+            free = 1.0 - (speed / max(targets[p], 1e-3)) ** IDM_DELTA
+            interact = (s_star / max(max(gap, 0.0), 0.1)) ** 2 if np.isfinite(gap) else 0.0
+            acc = min(max(ACCEL_MAX * (free - interact), -DECEL_MAX), ACCEL_MAX)
+            new_speed = max(speed + acc * DT, 0.0)
+            s = s + 0.5 * (speed + new_speed) * DT
+            speed = new_speed
+            ss[p, step + 1], vs[p, step + 1], accs[p, step + 1] = s, speed, acc
+    return ss, vs, accs
+
+
 def idm_proposals(cache: "MetricCache") -> np.ndarray:
     """The 15 proposals as states [15, 51, 7] (x, y, heading, vx, vy, ax, ay), rear axle.
 
@@ -127,34 +165,12 @@ def idm_proposals(cache: "MetricCache") -> np.ndarray:
         half_w = obs.half_width[ids]
         half_l = obs.half_length[ids]
         lead_speed = np.hypot(vel[:, 0], vel[:, 1])
-    s = np.full(n_p, s0)
-    speed = np.full(n_p, v0)
-    ss, vs, accs = [s.copy()], [speed.copy()], [np.zeros(n_p)]
-    sqrt_ab = 2 * np.sqrt(ACCEL_MAX * DECEL_MAX)
-    for step in range(N_STEPS):
-        gap = np.full(n_p, np.inf)
-        lead_v = np.zeros(n_p)
-        if len(ids):
-            front = s + v.rear_axle_to_center + v.half_length  # [P]
-            corridor = np.abs(plat[step][None] - offsets[:, None]) < v.half_width + half_w[None]  # [P, N]
-            rear_obj = ps[step][None] - half_l[None]
-            ahead = corridor & (rear_obj > front[:, None] - 0.5)
-            dist = np.where(ahead, rear_obj - front[:, None], np.inf)
-            j = np.argmin(dist, axis=1)
-            has = np.isfinite(dist[np.arange(n_p), j])
-            gap = np.where(has, np.maximum(dist[np.arange(n_p), j], 0.0), np.inf)
-            lead_v = np.where(has, lead_speed[j], 0.0)
-        s_star = np.maximum(MIN_GAP + speed * HEADWAY + speed * (speed - lead_v) / sqrt_ab, 0.0)
-        free = 1.0 - (speed / np.maximum(targets, 1e-3)) ** IDM_DELTA
-        interact = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-        acc = np.clip(ACCEL_MAX * (free - interact), -DECEL_MAX, ACCEL_MAX)
-        new_speed = np.maximum(speed + acc * DT, 0.0)
-        s = s + 0.5 * (speed + new_speed) * DT
-        speed = new_speed
-        ss.append(s.copy())
-        vs.append(speed.copy())
-        accs.append(acc)
-    ss_a, vs_a, acc_a = np.stack(ss, axis=1), np.stack(vs, axis=1), np.stack(accs, axis=1)  # [P, 51]
+    if not len(ids):
+        ps = plat = np.zeros((N_STEPS, 0))
+        half_w = half_l = lead_speed = np.zeros(0)
+    ego = np.array([v.rear_axle_to_center + v.half_length, v.half_width])
+    ss_a, vs_a, acc_a = _idm_unroll(s0, v0, offsets, targets, np.ascontiguousarray(ps), np.ascontiguousarray(plat),
+                                    half_w, half_l, lead_speed, ego)  # [P, 51] each
     out = np.zeros((n_p, N_STEPS + 1, 7))
     x, y, h = _sample_path(line, s_knots, path_heading, ss_a, offsets[:, None])  # all proposals at once
     out[:, :, 0], out[:, :, 1], out[:, :, 2] = x, y, h

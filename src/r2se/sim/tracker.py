@@ -19,9 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-import numpy as np
+import math
 
-from r2se.data.geometry import principal_value, wrap_angle
+import numpy as np
+from numba import njit
+
+from r2se.data.geometry import wrap_angle
 
 # State layout of simulated rows (a subset of nuPlan's StateIndex that scoring needs).
 X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE = range(9)
@@ -55,46 +58,6 @@ class TrackerConfig:
         for name in ("jerk_penalty", "curvature_rate_penalty", "initial_curvature_penalty"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrackerConfig.{name} must be > 0")
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Wrap to [-pi, pi]; equals atan2(sin a, cos a) up to rounding, without the trigonometry."""
-    return a - _TWO_PI * np.round(a / _TWO_PI)
-
-
-_TWO_PI = 2.0 * np.pi
-
-
-def _principal_value(a: np.ndarray) -> np.ndarray:
-    """nuPlan's ``principal_value`` ((a + pi) mod 2 pi - pi), without the modulo where |a| < pi."""
-    out = a.copy()
-    big = np.abs(a) >= np.pi
-    if big.any():
-        out[big] = principal_value(a[big])
-    return out
-
-
-def _prefix_sum_stack(a: np.ndarray) -> np.ndarray:
-    """Cumulative sum along axis 1 of [K, H, M] (see :func:`_prefix_sum`)."""
-    if a.shape[2] < 256:
-        return np.cumsum(a, axis=1)
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 0]
-    for j in range(1, a.shape[1]):
-        np.add(out[:, j - 1], a[:, j], out=out[:, j])
-    return out
-
-
-def _prefix_sum(a: np.ndarray) -> np.ndarray:
-    """Cumulative sum along axis 0 of a short [H, M] array (numpy's cumsum is slow on axis 0 for
-    large M; for small M the loop's overhead is larger)."""
-    if a.shape[1] < 256:
-        return np.cumsum(a, axis=0)
-    out = np.empty_like(a)
-    out[0] = a[0]
-    for j in range(1, len(a)):
-        np.add(out[j - 1], a[j], out=out[j])
-    return out
 
 
 @lru_cache(maxsize=8)
@@ -159,6 +122,76 @@ def curvature_profile(poses: np.ndarray, speeds: np.ndarray, cfg: TrackerConfig)
     return kappa
 
 
+@njit(cache=True)
+def _track_kernel(init, ref, vel, kap, wheel_base, dt, hz, k_lon, stop_v, stop_gain, q0, q1, q2, r_lat, a_f, s_f,
+                  max_steer, out):  # pragma: no cover - compiled
+    """The LQR + bicycle loop, one trajectory after the other (numba; see :func:`simulate`).
+
+    Lateral LTV system over the horizon in closed form: Phi_j = [[1, pa_j, 0], [0, 1, pb_j],
+    [0, 0, 1]], b = [0, 0, dt], g_j = [0, -v_j kappa_j dt, 0] with pa_j = v_j dt, pb_j = pa_j / L,
+    v_j = v + j a dt; the products A = prod Phi_j, B, g reduce to running sums.
+    """
+    m, n = ref.shape[0], ref.shape[1]
+    n_prof = n - 1
+    for b in range(m):
+        x, y, th = init[b, 0], init[b, 1], init[b, 2]
+        v, acc = init[b, 3], init[b, 5]
+        delta = 0.0
+        for k in range(7):
+            out[b, 0, k] = init[b, k]
+        for i in range(n - 1):
+            rh = ref[b, i, 2]
+            e_lat = -(x - ref[b, i, 0]) * math.sin(rh) + (y - ref[b, i, 1]) * math.cos(rh)
+            d = th - rh
+            e_head = math.atan2(math.sin(d), math.cos(d))
+            r = min(i + hz, n_prof - 1)
+            v_ref = vel[b, r]
+            if v_ref <= stop_v and v <= stop_v:  # stopping P controller
+                a_cmd = -stop_gain * (v - v_ref)
+                sr_cmd = 0.0
+            else:
+                a_cmd = k_lon * (v - v_ref)
+                a01 = a02 = a12 = b0 = b1 = g0 = g1 = 0.0
+                for j in range(hz):
+                    kj = kap[b, i + j] if i + j < r else kap[b, r]
+                    pa = (v + j * dt * a_cmd) * dt
+                    pb = pa / wheel_base
+                    a02 += pa * a12
+                    a01 += pa
+                    a12 += pb
+                    b0 += pa * b1
+                    b1 += pb * (j * dt)
+                    g0 += pa * g1
+                    g1 += -pa * kj
+                b2 = hz * dt
+                e0 = e_lat + a01 * e_head + a02 * delta + g0
+                d = e_head + a12 * delta + g1
+                e1 = math.atan2(math.sin(d), math.cos(d))
+                e2 = math.atan2(math.sin(delta), math.cos(delta))
+                num = q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2
+                den = q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2 + r_lat
+                sr_cmd = -num / den
+            # kinematic bicycle with first-order actuator lag; Euler with the old v, heading, steering
+            acc_new = acc + a_f * (a_cmd - acc)
+            delta_f = delta + s_f * (dt * sr_cmd)
+            rate = (delta_f - delta) / dt
+            x_new = x + v * math.cos(th) * dt
+            y_new = y + v * math.sin(th) * dt
+            h = th + v * math.tan(delta) / wheel_base * dt
+            th = (h + math.pi) % (2.0 * math.pi) - math.pi
+            x, y = x_new, y_new
+            v = v + acc_new * dt
+            acc = acc_new
+            delta = min(max(delta + rate * dt, -max_steer), max_steer)
+            out[b, i + 1, 0] = x
+            out[b, i + 1, 1] = y
+            out[b, i + 1, 2] = th
+            out[b, i + 1, 3] = v
+            out[b, i + 1, 5] = acc
+            out[b, i + 1, 7] = delta
+            out[b, i + 1, 8] = rate
+
+
 def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float,
              cfg: TrackerConfig = TrackerConfig()) -> np.ndarray:
     """Track reference poses with the LQR + bicycle model.
@@ -184,72 +217,10 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
     k_lon = -(b_lon * cfg.q_longitudinal) / (b_lon * cfg.q_longitudinal * b_lon + cfg.r_longitudinal)
     a_f = dt / (dt + cfg.accel_time_constant)
     s_f = dt / (dt + cfg.steering_time_constant)
-    j_steps = np.arange(hz, dtype=np.float64)
-    jdt = (j_steps * dt)[:, None]
-    kap_t = np.ascontiguousarray(kap.T)  # [n-1, M]
 
-    # Time-major, contiguous copies: every per-step slice below is a contiguous [M] row.
-    ref_x = np.ascontiguousarray(ref_poses[..., 0].T)  # [n, M]
-    ref_y = np.ascontiguousarray(ref_poses[..., 1].T)
-    ref_h = np.ascontiguousarray(ref_poses[..., 2].T)
-    sin_ref, cos_ref = np.sin(ref_h), np.cos(ref_h)
-    vel_t = np.ascontiguousarray(vel.T)  # [n-1, M]
     states = np.zeros((m, n, N_STATE))
-    states[:, 0, :7] = init
-
-    x, y, th = init[:, 0].copy(), init[:, 1].copy(), init[:, 2].copy()
-    v, acc = init[:, 3].copy(), init[:, 5].copy()
-    delta = np.zeros(m)
-    kwin = np.empty((hz, m))  # [hz, M]: time first, so prefix sums run across the batch
-    terms = np.empty((4, hz, m))  # pa, pb, pb * j dt, gj
-    for i in range(n - 1):
-        e_lat = -(x - ref_x[i]) * sin_ref[i] + (y - ref_y[i]) * cos_ref[i]
-        e_head = _wrap(th - ref_h[i])
-        r_idx = min(i + hz, n_prof - 1)
-        v_ref = vel_t[r_idx]
-        length = r_idx - i
-        kwin[:length] = kap_t[i:r_idx]
-        kwin[length:] = kap_t[r_idx]
-
-        stop = (v_ref <= cfg.stopping_velocity) & (v <= cfg.stopping_velocity)
-        a_cmd = np.where(stop, -cfg.stopping_gain * (v - v_ref), k_lon * (v - v_ref))
-
-        # Lateral LTV system over the horizon, composed in closed form:
-        # Phi_j = [[1, pa_j, 0], [0, 1, pb_j], [0, 0, 1]], b = [0, 0, dt], g_j = [0, gj, 0] with
-        # pa_j = v_j dt, pb_j = v_j dt / L, gj = -v_j kappa_j dt, v_j = v + j a dt. Products of such
-        # matrices are prefix sums: a01 = sum pa, a12 = sum pb, a02 = sum_j pa_j sum_{i<j} pb_i;
-        # b2 = hz dt, b1 = sum_j pb_j (j dt), b0 = sum_j pa_j b1_{<j}; g1 = sum gj, g0 = sum_j pa_j g1_{<j}.
-        pa = (v + jdt * a_cmd) * dt  # [hz, M]
-        terms[0] = pa
-        np.divide(pa, wheel_base, out=terms[1])  # pb
-        np.multiply(terms[1], jdt, out=terms[2])  # pb * j dt
-        np.multiply(pa, kwin, out=terms[3])
-        np.negative(terms[3], out=terms[3])  # gj
-        cs = _prefix_sum_stack(terms)  # [4, hz, M]
-        sums = cs[:, -1]  # [4, M]: sum pa, sum pb, sum pb j dt, sum gj
-        cross = np.einsum("jm,kjm->km", pa, cs[1:] - terms[1:])  # a02, b0, g0
-        a01, a12, b1, g1 = sums[0], sums[1], sums[2], sums[3]
-        a02, b0, g0 = cross[0], cross[1], cross[2]
-        b2 = hz * dt
-        e0 = e_lat + a01 * e_head + a02 * delta + g0
-        e1 = _wrap(e_head + a12 * delta + g1)
-        e2 = delta  # |steering| <= pi / 3: wrapping is the identity
-        num = q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2
-        den = q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2 + cfg.r_lateral
-        steer_rate_cmd = np.where(stop, 0.0, -num / den)
-
-        # Kinematic bicycle with first-order actuator lag; Euler with the old v, heading, steering.
-        acc_new = acc + a_f * (a_cmd - acc)
-        delta_ideal = delta + dt * steer_rate_cmd
-        delta_f = delta + s_f * (delta_ideal - delta)
-        steer_rate = (delta_f - delta) / dt
-        x = x + v * np.cos(th) * dt
-        y = y + v * np.sin(th) * dt
-        th = _principal_value(th + v * np.tan(delta) / wheel_base * dt)
-        v = v + acc_new * dt
-        acc = acc_new
-        delta = np.clip(delta + steer_rate * dt, -cfg.max_steering_angle, cfg.max_steering_angle)
-        row = states[:, i + 1]
-        row[:, X], row[:, Y], row[:, HEADING], row[:, VX], row[:, AX], row[:, STEER], row[:, STEER_RATE] = (
-            x, y, th, v, acc, delta, steer_rate)
+    _track_kernel(np.ascontiguousarray(init), np.ascontiguousarray(ref_poses), np.ascontiguousarray(vel),
+                  np.ascontiguousarray(kap), float(wheel_base), float(dt), int(hz), float(k_lon),
+                  float(cfg.stopping_velocity), float(cfg.stopping_gain), float(q0), float(q1), float(q2),
+                  float(cfg.r_lateral), float(a_f), float(s_f), float(cfg.max_steering_angle), states)
     return states
