@@ -23,7 +23,7 @@ def _angle(ego_xy, heading, obj_xy) -> float:
     v = np.array([obj_xy[0] - ego_xy[0], obj_xy[1] - ego_xy[1]])
     e = np.array([np.cos(heading), np.sin(heading)])
     with np.errstate(invalid="ignore", divide="ignore"):
-        return float(np.arccos(np.dot(e, v / np.linalg.norm(v))))
+        return float(np.arccos(np.clip(np.dot(e, v / np.linalg.norm(v)), -1.0, 1.0)))
 
 
 def plain_scores(cache: MetricCache, poses: np.ndarray) -> list[dict[str, float]]:

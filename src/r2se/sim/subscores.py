@@ -78,12 +78,19 @@ def ego_area_flags(corners: np.ndarray, center: np.ndarray, rear_axle: np.ndarra
 
 
 def _relative_angle(rx, ry, heading, ox, oy) -> np.ndarray:
-    """nuPlan's ``get_agent_relative_angle``: arccos(ego heading . unit(ego rear axle -> object))."""
+    """nuPlan's ``get_agent_relative_angle``: arccos(ego heading . unit(ego rear axle -> object)).
+
+    Unlike nuPlan, the dot product is clipped into [-1, 1]: for an object exactly on the ego's
+    line it can round to 1 + 1e-16, and nuPlan's arccos then gives NaN (neither ahead nor behind)
+    depending on the last bit of the state. Clipped, the answer follows the geometry and does not
+    change under a rigid transform of the scene (docs/pdms.md, "Quirks"). An object exactly at
+    the rear axle still gives NaN (0 / 0), as in nuPlan.
+    """
     vx, vy = ox - rx, oy - ry
     with np.errstate(invalid="ignore", divide="ignore"):
         norm = np.hypot(vx, vy)
         dot = np.cos(heading) * (vx / norm) + np.sin(heading) * (vy / norm)
-        return np.arccos(dot)
+        return np.arccos(np.clip(dot, -1.0, 1.0))
 
 
 _AHEAD_RAD = np.deg2rad(30.0)
