@@ -13,9 +13,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The main job on the embedded default (for now: score the shipped example scene).
+# The main job on the embedded default (until the pipeline exists: build the benchmark, show its stats).
 run: $(STAMP)
-	$(BIN)/r2se score examples/scene_junction.json examples/candidates_junction.json
+	$(BIN)/r2se data build --preset default
+	$(BIN)/r2se data stats
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -67,7 +67,7 @@ class BenchPreset:
 
 PRESETS: dict[str, BenchPreset] = {
     "smoke": BenchPreset("smoke", {"train": 2, "val": 1, "test": 1}, episode_s=12.0, episodes_per_shard=2),
-    "default": BenchPreset("default", {"train": 24, "val": 4, "test": 8}, episode_s=20.0, episodes_per_shard=4),
+    "default": BenchPreset("default", {"train": 24, "val": 4, "test": 8}, episode_s=20.0, episodes_per_shard=2),
     "large": BenchPreset("large", {"train": 240, "val": 24, "test": 48}, episode_s=30.0, episodes_per_shard=8),
 }
 
@@ -146,7 +146,9 @@ def build(preset_name: str = "default", out: str | Path | None = None, seed: int
     out = Path(out or Path("data") / preset_name)
     out.mkdir(parents=True, exist_ok=True)
     tasks = plan_shards(preset, out, seed)
-    todo = [t for t in tasks if not _shard_done(t)]
+    # slowest families first, so that the last shards do not leave a core idle
+    cost = {"intersection": 0, "roundabout": 1, "highway": 2, "merge": 3, "racetrack": 4}
+    todo = sorted((t for t in tasks if not _shard_done(t)), key=lambda t: (cost.get(t.family, 9), t.split, t.chunk))
     workers = workers or min(len(todo), os.cpu_count() or 1) or 1
     log.info("benchmark %s (seed %d) in %s: %d shards, %d to build, %d workers", preset_name, seed, out, len(tasks),
              len(todo), workers)

@@ -82,13 +82,18 @@ class RoadGeometry:
     @staticmethod
     def clip(pieces: list, center: np.ndarray, radius: float) -> list[np.ndarray]:
         """Pieces cut to the square of half-size ``radius`` around ``center`` (still hole-free)."""
-        box = shapely.box(center[0] - radius, center[1] - radius, center[0] + radius, center[1] + radius)
+        x0, y0, x1, y1 = center[0] - radius, center[1] - radius, center[0] + radius, center[1] + radius
+        box = None
         out = []
         for p in pieces:
-            if not p.intersects(box):
+            bx0, by0, bx1, by1 = p.bounds
+            if bx1 <= x0 or bx0 >= x1 or by1 <= y0 or by0 >= y1:
                 continue
-            q = p if box.contains(p) else p.intersection(box)
-            out.extend(_hole_free(q))
+            if bx0 >= x0 and bx1 <= x1 and by0 >= y0 and by1 <= y1:  # wholly inside: no clipping
+                out.append(np.asarray(p.exterior.coords)[:-1])
+                continue
+            box = box if box is not None else shapely.box(x0, y0, x1, y1)
+            out.extend(_hole_free(p.intersection(box)))
         return out
 
     def cropped(self, name: str, center: np.ndarray, radius: float):

@@ -84,6 +84,9 @@ class MetricCache:
         self.layers = MapLayers.from_scene(scene, (float(self.origin[0]), float(self.origin[1])))
         self.observation: Observation = build_observation(scene)
         self.centerline = scene.route.centerline
+        from scipy.spatial import cKDTree
+
+        self._centerline_tree = cKDTree(self.centerline)
         reference = scene.reference
         self._presimulated: dict[bytes, np.ndarray] = {}
         if reference is None:
@@ -104,7 +107,14 @@ class MetricCache:
                                  self.tracker)
         self.reference: ReferenceTrajectory = reference
         self.reference_states = ref_states
-        ref = self._evaluate(self.reference_states)
+        self._preevaluated: dict[bytes, _Evaluated] = {}
+        if self._presimulated:  # evaluate the reference and the presimulated plans in one pass
+            key, extra = next(iter(self._presimulated.items()))
+            both = self._evaluate(np.concatenate([ref_states, extra]))
+            ref = _Evaluated(*(getattr(both, f)[:1] for f in _Evaluated.__dataclass_fields__))
+            self._preevaluated[key] = _Evaluated(*(getattr(both, f)[1:] for f in _Evaluated.__dataclass_fields__))
+        else:
+            ref = self._evaluate(self.reference_states)
         self.reference_multiplier = float(ref.nc[0] * ref.dac[0])
         self.reference_raw_progress_m = float(ref.progress[0])
         self.reference_metrics = {"NC": float(ref.nc[0]), "DAC": float(ref.dac[0]),
@@ -146,7 +156,7 @@ class MetricCache:
             ddc=S.driving_direction_compliance(center, flags["oncoming"], dt, cfg),
             ttc=ttc,
             c=S.comfort(states, dt),
-            progress=S.raw_progress(center, self.centerline),
+            progress=S.raw_progress(center, self.centerline, self._centerline_tree),
         )
 
     # ---------------------------------------------------------------- scoring
@@ -161,8 +171,9 @@ class MetricCache:
         cols = {k: np.zeros(m) for k in ("NC", "DAC", "DDC", "TTC", "C", "raw")}
         idx = np.flatnonzero(ok)
         if len(idx):
+            key = poses[idx].tobytes()
             with np.errstate(over="ignore", invalid="ignore"):
-                states = self._presimulated.get(poses[idx].tobytes())
+                states = self._presimulated.get(key)
                 if states is None:
                     states = self.simulate(poses[idx])
             good = np.isfinite(states).all(axis=(1, 2))
@@ -170,7 +181,9 @@ class MetricCache:
                 reason[i] = "simulation_diverged"
             idx = idx[good]
             if len(idx):
-                ev = self._evaluate(states if good.all() else states[good])
+                ev = self._preevaluated.get(key) if good.all() else None
+                if ev is None:
+                    ev = self._evaluate(states if good.all() else states[good])
                 cols["NC"][idx], cols["DAC"][idx], cols["DDC"][idx] = ev.nc, ev.dac, ev.ddc
                 cols["TTC"][idx], cols["C"][idx], cols["raw"][idx] = ev.ttc, ev.c, ev.progress
         mult = cols["NC"] * cols["DAC"]

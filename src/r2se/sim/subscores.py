@@ -199,7 +199,7 @@ def driving_direction_compliance(center: np.ndarray, oncoming: np.ndarray, dt: f
 
 
 # ------------------------------------------------------------------------------ EP
-def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512) -> np.ndarray:
+def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512, tree=None) -> np.ndarray:
     """Arc length [N] of the nearest point of polyline ``line`` [S+1, 2] to each point [N, 2].
 
     Same as shapely's ``LineString.project``: the first segment at minimum distance wins. Exact:
@@ -218,7 +218,7 @@ def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512) 
     safe = np.where(seg_len2 > 0, seg_len2, 1.0)
     seg_lo = np.minimum(a, b)
     seg_hi = np.maximum(a, b)
-    d_vertex, nearest = cKDTree(line).query(points)
+    d_vertex, nearest = (tree if tree is not None else cKDTree(line)).query(points)
     order = np.argsort(nearest, kind="stable")
     out = np.empty(len(points))
     for s in range(0, len(points), chunk):
@@ -239,11 +239,11 @@ def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512) 
     return out
 
 
-def raw_progress(center: np.ndarray, centerline: np.ndarray) -> np.ndarray:
+def raw_progress(center: np.ndarray, centerline: np.ndarray, tree=None) -> np.ndarray:
     """Progress [M] in [m] of the box centre along the route centerline, t = 0 -> end, >= 0."""
     starts, inverse = np.unique(center[:, 0], axis=0, return_inverse=True)  # candidates share t0
-    s0 = project_on_polyline(starts, centerline)[inverse.reshape(-1)]
-    s1 = project_on_polyline(center[:, -1], centerline)
+    s0 = project_on_polyline(starts, centerline, tree=tree)[inverse.reshape(-1)]
+    s1 = project_on_polyline(center[:, -1], centerline, tree=tree)
     return np.clip(s1 - s0, 0.0, None)
 
 
