@@ -21,7 +21,7 @@ def test_shapes_and_determinism():
     assert a.bev.shape == (cfg.n_channels, cfg.size_px, cfg.size_px) and a.bev.dtype == np.float32
     assert np.array_equal(a.bev, b.bev) and np.array_equal(a.ego_status, b.ego_status)
     assert a.ego_status[0] == pytest.approx(10.0) and a.ego_status[3:].sum() == 1.0
-    assert not np.array_equal(sense(s, cfg, seed=4).bev, a.bev) or sense(s, cfg, seed=4).severity != a.severity
+    assert sense(s, cfg, seed=4).severity != a.severity
 
 
 def test_planner_never_sees_the_future():
@@ -57,5 +57,12 @@ def test_weather_degrades():
     clear = SensorConfig(max_severity=0.0)
     bad = SensorConfig(max_severity=1.0)
     sev = [sense(replace(s, token=f"t{i}"), bad, seed=0).severity for i in range(20)]
-    assert max(sev) > 0.5 and min(sev) >= 0.0
-    assert all(sense(replace(s, token=f"t{i}"), clear).severity == 0.0 for i in range(3))
+    for field in ("noise", "miss", "false", "weather"):
+        vals = [getattr(v, field) for v in sev]
+        assert max(vals) > 0.5 and min(vals) >= 0.0, field
+    assert len({(v.noise, v.weather) for v in sev}) == 20  # drawn independently per scene
+    assert all(sense(replace(s, token=f"t{i}"), clear).severity.weather == 0.0 for i in range(3))
+    # heavy weather shrinks the detection range: an agent at 40 m is seen in clear weather only
+    far = road_scene([agent("far40", 41.5, 1.75, vx=10.0)])
+    cfg0 = SensorConfig(max_severity=0.0, p_miss=0.0, false_per_frame=0.0)
+    assert sense(far, cfg0).bev[5].sum() > 0

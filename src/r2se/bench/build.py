@@ -67,7 +67,7 @@ class BenchPreset:
 
 PRESETS: dict[str, BenchPreset] = {
     "smoke": BenchPreset("smoke", {"train": 2, "val": 1, "test": 1}, episode_s=12.0, episodes_per_shard=2),
-    "default": BenchPreset("default", {"train": 24, "val": 4, "test": 8}, episode_s=20.0, episodes_per_shard=2),
+    "default": BenchPreset("default", {"train": 16, "val": 3, "test": 6}, episode_s=30.0, episodes_per_shard=2),
     "large": BenchPreset("large", {"train": 240, "val": 24, "test": 48}, episode_s=30.0, episodes_per_shard=8),
 }
 

@@ -3,7 +3,7 @@
 The sensor model is separate from the ground truth: it uses only samples at t <= 0 (never the
 future), and it degrades them with range limits, occlusion (an agent hidden behind nearer ones
 from the ego's viewpoint), detection noise, missed and false detections and a weather-like
-degradation, each with a severity drawn from ``seed`` and the scene token (deterministic).
+degradation, each with its own severity drawn from ``seed`` and the scene token (deterministic).
 Ground-truth targets for perception heads (agent boxes, BEV semantic map) come from
 :func:`perception_targets`, without any of the degradations.
 
@@ -53,10 +53,20 @@ class SensorConfig:
 
 
 @dataclass(frozen=True)
+class Severity:
+    """Per-scene severities in [0, max_severity], each drawn from the seed and the token."""
+
+    noise: float  # scales detection position / heading noise by (1 + 2 s)
+    miss: float  # adds 0.3 s to the miss probability
+    false: float  # scales the false-detection rate by (1 + 2 s)
+    weather: float  # shrinks the range by 0.5 s, fades lane markings / route pixels
+
+
+@dataclass(frozen=True)
 class SensorFrame:
     bev: np.ndarray  # [C, H, W] float32 in [0, 1]
     ego_status: np.ndarray  # [6] float32: speed [m/s], ax, ay [m/s^2], command one-hot (left, straight, right)
-    severity: float  # weather severity used
+    severity: Severity
 
 
 @dataclass(frozen=True)
@@ -152,7 +162,7 @@ def _occluded(rel: np.ndarray) -> np.ndarray:
     return out
 
 
-def detections(scene: Scene, t: float, cfg: SensorConfig, rng: np.random.Generator, severity: float) -> np.ndarray:
+def detections(scene: Scene, t: float, cfg: SensorConfig, rng: np.random.Generator, sev: Severity) -> np.ndarray:
     """Detected boxes [K, 5] (x, y, heading, length, width) in the ego frame at t0, for time t <= 0."""
     origin = _origin(scene)
     boxes = _agent_boxes_at(scene, t)
@@ -162,17 +172,17 @@ def detections(scene: Scene, t: float, cfg: SensorConfig, rng: np.random.Generat
         rel = np.column_stack([rel, arr[:, 3:]])
     else:
         rel = np.zeros((0, 5))
-    rng_m = cfg.range_m * (1.0 - 0.5 * severity)
+    rng_m = cfg.range_m * (1.0 - 0.5 * sev.weather)
     dist = np.hypot(rel[:, 0], rel[:, 1])
     keep = dist <= rng_m
     if cfg.occlusion and len(rel):
         keep &= ~_occluded(rel)
-    keep &= rng.random(len(rel)) >= min(1.0, cfg.p_miss + 0.3 * severity)
+    keep &= rng.random(len(rel)) >= min(1.0, cfg.p_miss + 0.3 * sev.miss)
     det = rel[keep].copy()
-    scale = (1.0 + 2.0 * severity) * np.maximum(np.hypot(det[:, 0], det[:, 1]) / 10.0, 0.5)
+    scale = (1.0 + 2.0 * sev.noise) * np.maximum(np.hypot(det[:, 0], det[:, 1]) / 10.0, 0.5)
     det[:, :2] += rng.normal(0.0, 1.0, (len(det), 2)) * (cfg.pos_noise_m * scale)[:, None]
-    det[:, 2] += rng.normal(0.0, cfg.heading_noise_rad * (1 + severity), len(det))
-    n_false = rng.poisson(cfg.false_per_frame * (1.0 + 2.0 * severity))
+    det[:, 2] += rng.normal(0.0, cfg.heading_noise_rad * (1 + sev.noise), len(det))
+    n_false = rng.poisson(cfg.false_per_frame * (1.0 + 2.0 * sev.false))
     if n_false:
         r = rng.uniform(5.0, rng_m, n_false)
         a = rng.uniform(-np.pi, np.pi, n_false)
@@ -201,16 +211,16 @@ def driving_command(scene: Scene) -> int:
 def sense(scene: Scene, cfg: SensorConfig = SensorConfig(), seed: int = 0) -> SensorFrame:
     """The planner's input for ``scene``: BEV raster [C, H, W] and ego status [6]."""
     rng = _rng(scene, seed)
-    severity = float(rng.uniform(0.0, cfg.max_severity))
+    sev = Severity(*(float(v) for v in rng.uniform(0.0, cfg.max_severity, 4)))
     origin = _origin(scene)
     h = cfg.size_px
     bev = np.zeros((cfg.n_channels, h, h), dtype=np.float32)
     bev[:3] = _map_layers(scene, cfg, origin)
-    if severity > 0:  # weather: markings and route fade, pixel dropout
-        drop = rng.random((2, h, h)) < 0.15 * severity
+    if sev.weather > 0:  # weather: markings and route fade, pixel dropout
+        drop = rng.random((2, h, h)) < 0.15 * sev.weather
         bev[1:3][drop] = 0.0
     for c, t in enumerate(cfg.history_s):
-        det = detections(scene, t, cfg, rng, severity)
+        det = detections(scene, t, cfg, rng, sev)
         if len(det) == 0:
             continue
         im = Image.new("L", (h, h), 0)
@@ -224,7 +234,7 @@ def sense(scene: Scene, cfg: SensorConfig = SensorConfig(), seed: int = 0) -> Se
     status = np.zeros(6, dtype=np.float32)
     status[:3] = e.vx[i], e.ax[i], e.ay[i]
     status[3 + driving_command(scene)] = 1.0
-    return SensorFrame(bev=bev, ego_status=status, severity=severity)
+    return SensorFrame(bev=bev, ego_status=status, severity=sev)
 
 
 def perception_targets(scene: Scene, cfg: SensorConfig = SensorConfig()) -> PerceptionTargets:

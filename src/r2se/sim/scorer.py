@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from typing import Iterable, Sequence
 
 import numpy as np
-import shapely
 
 from r2se.data.geometry import box_corners
 from r2se.data.scene import ReferenceTrajectory, Scene
@@ -35,12 +34,20 @@ from r2se.sim.subscores import ScorerConfig
 from r2se.sim.tracker import TrackerConfig
 
 
+def _bit_mask(indices: list[int], n: int) -> np.ndarray:
+    """uint64 words [W] with the given polygon indices set (layout of PolygonLayer.bits)."""
+    mask = np.zeros(max(1, (n + 63) // 64), dtype=np.uint64)
+    for i in indices:
+        mask[i // 64] |= np.uint64(1) << np.uint64(i % 64)
+    return mask
+
+
 @dataclass
 class MapLayers:
-    drivable: PolygonLayer  # drivable areas + intersections
+    drivable: PolygonLayer  # drivable areas, then intersections (which are drivable too)
     lanes: PolygonLayer  # all lane / lane-connector polygons
-    route_lanes: PolygonLayer  # on-route lanes
-    intersections: PolygonLayer
+    intersection_mask: np.ndarray  # bits of ``drivable`` that are intersections
+    route_mask: np.ndarray  # bits of ``lanes`` that are on the route
     frame: GridFrame | None = None  # shared cell grid of all layers
 
     @classmethod
@@ -48,14 +55,12 @@ class MapLayers:
         m = scene.map
         route = set(scene.route.lane_ids)
         frame = GridFrame.around(center[0], center[1])
-        kw = {"frame": frame}
-        lanes = [shapely.polygons(lane.polygon) for lane in m.lanes]
-        inters = [shapely.polygons(p) for p in m.intersections]
+        n_d, n_i = len(m.drivable_areas), len(m.intersections)
         return cls(frame=frame,
-                   drivable=PolygonLayer(list(m.drivable_areas) + inters, **kw),
-                   lanes=PolygonLayer(lanes, **kw),
-                   route_lanes=PolygonLayer([g for g, lane in zip(lanes, m.lanes) if lane.id in route], **kw),
-                   intersections=PolygonLayer(inters, **kw))
+                   drivable=PolygonLayer(list(m.drivable_areas) + list(m.intersections), frame),
+                   lanes=PolygonLayer([lane.polygon for lane in m.lanes], frame),
+                   intersection_mask=_bit_mask(list(range(n_d, n_d + n_i)), n_d + n_i),
+                   route_mask=_bit_mask([i for i, lane in enumerate(m.lanes) if lane.id in route], len(m.lanes)))
 
 
 @dataclass

@@ -50,8 +50,9 @@ def ego_area_flags(corners: np.ndarray, center: np.ndarray, rear_axle: np.ndarra
 
     Args:
         corners: [M, T, 4, 2] ego box corners (FL, RL, RR, FR); center, rear_axle: [M, T, 2].
-        layers: an object with ``drivable``, ``lanes``, ``route_lanes``, ``intersections``
-            (:class:`r2se.sim.map_layers.PolygonLayer`).
+        layers: :class:`r2se.sim.scorer.MapLayers` (``drivable`` and ``lanes`` polygon layers,
+            bit masks ``intersection_mask`` and ``route_mask`` of their intersection / on-route
+            members).
 
     Returns:
         ``multiple_lanes``: > 1 lane polygon holds a corner and no lane holds all four;
@@ -60,20 +61,21 @@ def ego_area_flags(corners: np.ndarray, center: np.ndarray, rear_axle: np.ndarra
         ``in_intersection``: the rear axle lies in an intersection polygon.
     """
     m, t = corners.shape[:2]
-    cx, cy = corners[..., 0].reshape(-1), corners[..., 1].reshape(-1)
-    frame = layers.frame
-    corner_cells = frame.cells(cx, cy) if frame is not None else None
-    corner_drivable = layers.drivable.any(cx, cy, corner_cells).reshape(m, t, 4)
-    non_drivable = ~np.all(corner_drivable, axis=-1)
-    bits = layers.lanes.bits(cx, cy, corner_cells).reshape(m, t, 4, -1)
+    n_c = m * t * 4
+    # two queries: drivable polygons (intersections among them) for corners + rear axles, and
+    # lane polygons (on-route ones among them) for corners + centres
+    pd = np.concatenate([corners.reshape(-1, 2), rear_axle.reshape(-1, 2)])
+    bits_d = layers.drivable.bits(pd[:, 0], pd[:, 1])
+    non_drivable = ~np.all(np.any(bits_d[:n_c] != 0, axis=1).reshape(m, t, 4), axis=-1)
+    in_inter = np.any((bits_d[n_c:] & layers.intersection_mask) != 0, axis=1).reshape(m, t)
+    pl = np.concatenate([corners.reshape(-1, 2), center.reshape(-1, 2)])
+    bits_l = layers.lanes.bits(pl[:, 0], pl[:, 1])
+    bits = bits_l[:n_c].reshape(m, t, 4, -1)
     union = bits[:, :, 0] | bits[:, :, 1] | bits[:, :, 2] | bits[:, :, 3]
     inter = bits[:, :, 0] & bits[:, :, 1] & bits[:, :, 2] & bits[:, :, 3]
     n_union = np.bitwise_count(union).sum(axis=-1)
     multiple = (n_union > 1) & np.all(inter == 0, axis=-1)
-    ccx, ccy = center[..., 0].reshape(-1), center[..., 1].reshape(-1)
-    oncoming = ~layers.route_lanes.any(ccx, ccy).reshape(m, t)
-    rx, ry = rear_axle[..., 0].reshape(-1), rear_axle[..., 1].reshape(-1)
-    in_inter = layers.intersections.any(rx, ry).reshape(m, t)
+    oncoming = ~np.any((bits_l[n_c:] & layers.route_mask) != 0, axis=1).reshape(m, t)
     return {"multiple_lanes": multiple, "non_drivable": non_drivable, "oncoming": oncoming, "in_intersection": in_inter}
 
 
