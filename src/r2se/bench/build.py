@@ -123,8 +123,7 @@ def build_shard(task: ShardTask) -> dict:
     for s in task.seeds:
         ep = run_episode(task.family, s, task.preset.episode_s)
         roads = RoadGeometry(ep)
-        for w in range(task.preset.windows_per_episode):
-            f0 = 20 + w * task.preset.stride_frames
+        for f0 in roads.valid_windows(ep, task.preset.stride_frames):
             token = f"{task.family}_{s}_{f0:04d}"
             scenes.append(window_scene(ep, roads, f0, token, task.split))
     save_bulk(task.path, scenes, extra={"config_hash": task.config_hash, "split": task.split,

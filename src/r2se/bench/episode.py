@@ -38,14 +38,15 @@ class FamilySpec:
     speed_scale: tuple[float, float] = (0.8, 1.2)  # traffic target speed multiplier
     crop_m: float = 120.0  # drop vehicles farther from the ego (O(n^2) steps)
     spawn_every_s: float | None = None  # intersection: clear/spawn vehicles this often
+    max_episode_s: float | None = None  # the road ends: the expert leaves the map after about this long
 
 
 FAMILIES: dict[str, FamilySpec] = {
     "highway": FamilySpec("highway", "highway-v0", {"lanes_count": 3, "duration": 10_000}, vehicles_count=(12, 28),
                           speed_scale=(0.7, 1.1)),
-    "merge": FamilySpec("merge", "merge-v0", {}, speed_scale=(0.7, 1.2)),
+    "merge": FamilySpec("merge", "merge-v0", {}, speed_scale=(0.7, 1.2), max_episode_s=22.0),
     "intersection": FamilySpec("intersection", "intersection-v0", {"duration": 10_000, "spawn_probability": 0.6},
-                               speed_scale=(0.8, 1.2), spawn_every_s=1.0),
+                               speed_scale=(0.8, 1.2), spawn_every_s=1.0, max_episode_s=24.0),
     "roundabout": FamilySpec("roundabout", "roundabout-v0", {"duration": 10_000}, speed_scale=(0.8, 1.2)),
     "racetrack": FamilySpec("racetrack", "racetrack-v0", {"duration": 10_000, "other_vehicles": 4},
                             speed_scale=(0.8, 1.2)),
@@ -83,6 +84,8 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     from highway_env.vehicle.behavior import IDMVehicle
 
     spec = FAMILIES[family]
+    if spec.max_episode_s is not None:
+        duration_s = min(duration_s, spec.max_episode_s)
     for k, v in _IDM_DEFAULTS.items():
         setattr(IDMVehicle, k, v)
     rng = np.random.default_rng([seed, 0x52325345])

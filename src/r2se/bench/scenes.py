@@ -45,12 +45,17 @@ class RoadGeometry:
             for b, lanes in nexts.items():
                 for k, lane in enumerate(lanes):
                     name = lane_name((a, b, k))
-                    n = max(2, int(np.ceil(lane.length / LANE_STEP_M)) + 1)
-                    s = np.linspace(0.0, lane.length, n)
-                    c = np.array([lane.position(si, 0.0) for si in s])
-                    inside = np.all((c >= lo) & (c <= hi), axis=1)
-                    if not inside.any():
+                    # coarse pass (every 20 m) to find the part of the lane near the ego's path
+                    coarse = np.linspace(0.0, lane.length, max(2, int(np.ceil(lane.length / 20.0)) + 1))
+                    cc = np.array([lane.position(si, 0.0) for si in coarse])
+                    near = np.flatnonzero(np.all((cc >= lo) & (cc <= hi), axis=1))
+                    if len(near) == 0:
                         continue
+                    s_lo = coarse[max(near[0] - 1, 0)]
+                    s_hi = coarse[min(near[-1] + 1, len(coarse) - 1)]
+                    n = max(2, int(np.ceil((s_hi - s_lo) / LANE_STEP_M)) + 1)
+                    s = np.linspace(s_lo, s_hi, n)
+                    c = np.array([lane.position(si, 0.0) for si in s])
                     w = np.array([lane.width_at(si) for si in s]) / 2.0
                     h = np.array([lane.heading_at(si) for si in s])
                     nrm = np.stack([-np.sin(h), np.cos(h)], axis=1)
@@ -78,6 +83,24 @@ class RoadGeometry:
         ha = np.arctan2(*(ca[-1] - ca[-2])[::-1])
         hb = np.arctan2(*(cb[1] - cb[0])[::-1])
         return abs(np.angle(np.exp(1j * (hb - ha)))) <= max_turn_rad
+
+    def on_map(self, xy: np.ndarray) -> np.ndarray:
+        """[F] True where the points [F, 2] lie on the episode's drivable area (shoulder included)."""
+        out = np.zeros(len(xy), dtype=bool)
+        for p in self.drivable + self.junctions:
+            out |= shapely.contains_xy(p, xy[:, 0], xy[:, 1])
+        return out
+
+    def valid_windows(self, log: EpisodeLog, stride: int) -> list[int]:
+        """Current frames of the windows whose whole span keeps the expert on the map.
+
+        highway-env roads end (merge, junction and roundabout exits): once the expert drives past
+        the last lane its scenes would score it off-road, so such windows are not cut.
+        """
+        ok = self.on_map(log.ego[:, :2])
+        n = len(ok)
+        return [f0 for f0 in range(HISTORY_FRAMES, n - FUTURE_FRAMES, stride)
+                if ok[f0 - HISTORY_FRAMES:f0 + FUTURE_FRAMES + 1].all()]
 
     @staticmethod
     def clip(pieces: list, center: np.ndarray, radius: float) -> list[np.ndarray]:
