@@ -35,6 +35,7 @@ class FamilySpec:
     env_id: str
     config: dict = field(default_factory=dict)
     vehicles_count: tuple[int, int] | None = None  # drawn in [lo, hi] if the env has that key
+    vehicles_density: tuple[float, float] | None = None  # drawn in [lo, hi] (highway-env's spacing factor)
     speed_scale: tuple[float, float] = (0.8, 1.2)  # traffic target speed multiplier
     crop_m: float = 120.0  # drop vehicles farther from the ego (O(n^2) steps)
     spawn_every_s: float | None = None  # intersection: clear/spawn vehicles this often
@@ -42,8 +43,8 @@ class FamilySpec:
 
 
 FAMILIES: dict[str, FamilySpec] = {
-    "highway": FamilySpec("highway", "highway-v0", {"lanes_count": 3, "duration": 10_000}, vehicles_count=(12, 28),
-                          speed_scale=(0.7, 1.1)),
+    "highway": FamilySpec("highway", "highway-v0", {"lanes_count": 3, "duration": 10_000}, vehicles_count=(14, 24),
+                          vehicles_density=(1.3, 2.5), speed_scale=(0.7, 1.1), crop_m=100.0),
     "merge": FamilySpec("merge", "merge-v0", {}, speed_scale=(0.7, 1.2), max_episode_s=22.0),
     "intersection": FamilySpec("intersection", "intersection-v0", {"duration": 10_000, "spawn_probability": 0.6},
                                speed_scale=(0.8, 1.2), spawn_every_s=1.0, max_episode_s=24.0),
@@ -92,6 +93,8 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     config = {"simulation_frequency": int(round(1 / DT)), "policy_frequency": int(round(1 / DT)), **spec.config}
     if spec.vehicles_count is not None:
         config["vehicles_count"] = int(rng.integers(spec.vehicles_count[0], spec.vehicles_count[1] + 1))
+    if spec.vehicles_density is not None:
+        config["vehicles_density"] = float(rng.uniform(*spec.vehicles_density))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         env = gym.make(spec.env_id, config=config, disable_env_checker=True)

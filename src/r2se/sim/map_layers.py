@@ -56,13 +56,22 @@ class PolygonLayer:
     """A set of polygons; answers which of them strictly contain given points."""
 
     def __init__(self, polygons: list, frame: GridFrame | None = None):
-        # shapely geometries are reused as they are; coordinate arrays [P, 2] become polygons
-        self.polygons = [p if isinstance(p, shapely.Geometry) else shapely.polygons(np.asarray(p, dtype=np.float64))
-                         for p in polygons]
+        # shapely geometries are reused as they are; coordinate arrays [P, 2] become polygons, all
+        # in one vectorised call (flat coordinates + ring indices)
+        arrays = [i for i, p in enumerate(polygons) if not isinstance(p, shapely.Geometry)]
+        geoms = list(polygons)
+        if arrays:
+            coords = [np.asarray(polygons[i], dtype=np.float64) for i in arrays]
+            coords = [np.concatenate([c, c[:1]]) if not np.array_equal(c[0], c[-1]) else c for c in coords]
+            rings = shapely.linearrings(np.concatenate(coords), indices=np.repeat(np.arange(len(coords)),
+                                                                                  [len(c) for c in coords]))
+            for i, g in zip(arrays, shapely.polygons(rings)):
+                geoms[i] = g
+        self.polygons = geoms
         shapely.prepare(self.polygons)
         self.n = len(self.polygons)
         self.words = max(1, (self.n + 63) // 64)
-        self.bounds = np.array([p.bounds for p in self.polygons]) if self.n else np.zeros((0, 4))
+        self.bounds = shapely.bounds(np.asarray(self.polygons, dtype=object)) if self.n else np.zeros((0, 4))
         self.frame = frame
         self._boundary: np.ndarray | None = None  # [cells] bool; True = answer exactly
         self._bits: np.ndarray | None = None  # [cells, W] uint64 (valid where not boundary)
