@@ -18,6 +18,7 @@ import numpy as np
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # never 'dummy' (blank frames); no display needed
 
 DT = 0.1  # [s] simulation and logging step
+OFF_ROAD_STOP_STEPS = 10  # stop an episode after the expert has been off the lanes this long
 EGO_LENGTH, EGO_WIDTH = 5.176, 2.297  # [m] the Pacifica box NAVSIM scores with
 EGO_REAR_AXLE_TO_CENTER = 1.461  # [m]
 
@@ -135,6 +136,7 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     ego_rows, lanes, crashed = [], [], []
     agent_rows: dict[str, dict[int, tuple]] = {}
     spawn_every = int(round(spec.spawn_every_s / DT)) if spec.spawn_every_s else 0
+    off_road = 0
     for step in range(n_warm + n_log):
         if spawn_every and step % spawn_every == 0 and step > 0:
             u._clear_vehicles()
@@ -157,10 +159,16 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
                     names[id(v)] = f"veh_{len(names):03d}"
                 agent_rows.setdefault(names[id(v)], {})[f] = (v.position[0], v.position[1], v.heading, v.speed,
                                                               v.LENGTH, v.WIDTH)
+            # the road ended (merge, junction and roundabout exits): once the expert has been off
+            # its lanes for 1 s no further window can keep it on the map, so stop simulating
+            off_road = 0 if ego.on_road else off_road + 1
+            if off_road >= OFF_ROAD_STOP_STEPS:
+                break
         road.act()
         road.step(DT)
         style_new_vehicles()
     env.close()
+    n_log = len(ego_rows)
     agents = {}
     for name, rows in agent_rows.items():
         arr = np.full((n_log, 6), np.nan)
