@@ -63,21 +63,10 @@ def _sample_path(line: np.ndarray, s_knots: np.ndarray, heading: np.ndarray, s: 
 
 
 def _project(line: np.ndarray, pts: np.ndarray):
-    """Arc length and signed lateral offset of points [N, 2] on the polyline."""
-    a, b = line[:-1], line[1:]
-    ab = b - a
-    l2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-    ap = pts[:, None, :] - a[None]
-    u = np.clip((ap[..., 0] * ab[:, 0] + ap[..., 1] * ab[:, 1]) / l2, 0, 1)
-    dx, dy = ap[..., 0] - u * ab[:, 0], ap[..., 1] - u * ab[:, 1]
-    d2 = dx * dx + dy * dy
-    k = np.argmin(d2, axis=1)
-    rows = np.arange(len(pts))
-    seg_len = np.sqrt(l2)
-    s = np.concatenate([[0.0], np.cumsum(seg_len)])[k] + u[rows, k] * seg_len[k]
-    cross = ab[k, 0] * ap[rows, k, 1] - ab[k, 1] * ap[rows, k, 0]
-    lat = np.sign(cross) * np.sqrt(d2[rows, k])
-    return s, lat
+    """Arc length and signed lateral offset (left positive) of points [N, 2] on the polyline."""
+    from r2se.sim.subscores import project_on_polyline
+
+    return project_on_polyline(pts, line, with_lateral=True)
 
 
 def _speed_limit(cache: "MetricCache") -> float:

@@ -201,7 +201,8 @@ def driving_direction_compliance(center: np.ndarray, oncoming: np.ndarray, dt: f
 
 
 # ------------------------------------------------------------------------------ EP
-def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512, tree=None) -> np.ndarray:
+def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512, tree=None,
+                        with_lateral: bool = False):
     """Arc length [N] of the nearest point of polyline ``line`` [S+1, 2] to each point [N, 2].
 
     Same as shapely's ``LineString.project``: the first segment at minimum distance wins. Exact:
@@ -223,6 +224,7 @@ def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512, 
     d_vertex, nearest = (tree if tree is not None else cKDTree(line)).query(points)
     order = np.argsort(nearest, kind="stable")
     out = np.empty(len(points))
+    lateral = np.empty(len(points)) if with_lateral else None
     for s in range(0, len(points), chunk):
         sel = order[s:s + chunk]
         p = points[sel]
@@ -235,10 +237,14 @@ def project_on_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 512, 
         u = np.where(seg_len2[segs] > 0, u, 0.0)
         dx = ap[..., 0] - u * abv[:, 0]
         dy = ap[..., 1] - u * abv[:, 1]
-        best = np.argmin(dx * dx + dy * dy, axis=1)
+        d2 = dx * dx + dy * dy
+        best = np.argmin(d2, axis=1)
         rows = np.arange(len(p))
         out[sel] = cum[segs[best]] + u[rows, best] * seg_len[segs[best]]
-    return out
+        if with_lateral:  # signed distance, positive to the left of the line's direction
+            cross = abv[best, 0] * ap[rows, best, 1] - abv[best, 1] * ap[rows, best, 0]
+            lateral[sel] = np.sign(cross) * np.sqrt(d2[rows, best])
+    return (out, lateral) if with_lateral else out
 
 
 def raw_progress(center: np.ndarray, centerline: np.ndarray, tree=None) -> np.ndarray:
