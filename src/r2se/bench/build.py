@@ -131,6 +131,14 @@ def build_shard(task: ShardTask) -> dict:
     return {"path": task.path, "scenes": len(scenes), "seconds": time.perf_counter() - t0}
 
 
+def _warm_numba() -> None:
+    """Run the numba kernels on a tiny input (compiles them, or loads them from the on-disk cache)."""
+    from r2se.data.synthetic import plan_set, straight_road
+    from r2se.sim.scorer import MetricCache
+
+    MetricCache(straight_road(seed=0, n_agents=2).with_reference(None)).score(plan_set(2))
+
+
 def _init_worker() -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
@@ -170,6 +178,8 @@ def build(preset_name: str = "default", out: str | Path | None = None, seed: int
 
             import r2se.bench.scenes  # noqa: F401
             import r2se.sim.scorer  # noqa: F401
+
+            _warm_numba()  # compile the kernels once here; the forked workers inherit them
 
             ctx = mp.get_context("fork")
             with ctx.Pool(workers, initializer=_init_worker) as pool:
