@@ -38,3 +38,19 @@ def test_more_than_64_polygons_use_more_words(rng):
     inside = (pts[:, 0] - idx) < 0.9
     have = (bits[np.arange(len(pts)), idx // 64] >> (idx % 64).astype(np.uint64)) & np.uint64(1)
     np.testing.assert_array_equal(have.astype(bool), inside)
+
+
+def test_small_queries_equal_shapely_including_edges(rng):
+    # small point sets take the ray-casting path; points on edges and vertices must be outside
+    polys = [np.array([[0, 0], [10, 0], [10, 3.5], [0, 3.5]], dtype=float),
+             np.stack([5 + 4 * np.cos(np.linspace(0, 2 * np.pi, 40, endpoint=False)),
+                       20 + 4 * np.sin(np.linspace(0, 2 * np.pi, 40, endpoint=False))], 1),
+             np.array([[0, 0], [4, 8], [8, 0], [4, 4]], dtype=float)]  # concave
+    layer = PolygonLayer(polys)
+    pts = np.concatenate([rng.uniform(-2, 12, (3000, 2)) * [1, 2.2],
+                          np.array([[0, 1.0], [10, 2.0], [5, 0.0], [5, 3.5], [0, 0], [10, 3.5], [4, 4], [2, 4]])])
+    bits = layer.bits(pts[:, 0], pts[:, 1])
+    for i, p in enumerate(polys):
+        want = shapely.contains_xy(shapely.Polygon(p), pts[:, 0], pts[:, 1])
+        have = ((bits[:, 0] >> np.uint64(i)) & np.uint64(1)).astype(bool)
+        assert np.array_equal(have, want), i
