@@ -55,11 +55,6 @@ class BenchPreset:
         if self.stride_frames < 1 or self.episodes_per_shard < 1:
             raise ValueError(f"BenchPreset {self.name}: stride_frames and episodes_per_shard must be >= 1")
 
-    @property
-    def windows_per_episode(self) -> int:
-        frames = int(round(self.episode_s / 0.1)) + 1
-        return max(0, (frames - 1 - 20 - 50) // self.stride_frames + 1)
-
     def config_hash(self, seed: int) -> str:
         blob = json.dumps({"preset": asdict(self), "seed": seed, "format": 1}, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
