@@ -121,3 +121,22 @@ def test_cli_stats_show_export(smoke, tmp_path):
     assert load_scene(tmp_path / "s.json").token == token
     bad = run("data", "show", "nope_1_0000", "--data", out, "-o", png)
     assert bad.returncode == 2 and "nope_1_0000" in bad.stderr
+
+
+def test_score_cache_matches_direct_scoring_and_resumes(smoke, tmp_path):
+    from r2se.bench.score_cache import build_score_cache, load_score_cache
+    from r2se.data.vocabulary import build_vocabulary
+    from r2se.sim.pdms import SUBSCORES
+
+    out, _ = smoke
+    voc = build_vocabulary(iter_scenes(out, "train"), m=16, seed=0)
+    res = build_score_cache(out, voc.poses, tmp_path / "cache", split="val", workers=2, progress=False)
+    assert res["built_now"] == res["shards"] and res["scenes_now"] > 0
+    tokens, scores = load_score_cache(tmp_path / "cache", "val")
+    assert scores.shape == (len(tokens), 16, len(SUBSCORES))
+    scene = next(iter_scenes(out, "val"))
+    i = tokens.index(scene.token)
+    direct = MetricCache(scene).score(voc.poses)
+    np.testing.assert_allclose(scores[i, :, -1], direct.PDMS, atol=1e-6)
+    again = build_score_cache(out, voc.poses, tmp_path / "cache", split="val", workers=1, progress=False)
+    assert again["built_now"] == 0
