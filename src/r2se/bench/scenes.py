@@ -119,11 +119,24 @@ class RoadGeometry:
             out.extend(_hole_free(p.intersection(box)))
         return out
 
+    def _near(self, center: np.ndarray, radius: float) -> dict[str, np.ndarray]:
+        """Per lane, which centerline samples lie within ``radius`` (one vectorised pass, memoised)."""
+        key = (float(center[0]), float(center[1]), float(radius))
+        if getattr(self, "_near_key", None) != key:
+            if not hasattr(self, "_all_c"):
+                self._names = list(self.lanes)
+                self._all_c = np.concatenate([self.lanes[n]["c"] for n in self._names])
+                self._cuts = np.cumsum([len(self.lanes[n]["c"]) for n in self._names])[:-1]
+            d2 = ((self._all_c - center) ** 2).sum(axis=1) <= radius * radius
+            self._near_cache = dict(zip(self._names, np.split(d2, self._cuts)))
+            self._near_key = key
+        return self._near_cache
+
     def cropped(self, name: str, center: np.ndarray, radius: float):
         """(centerline, polygon) of the lane part within ``radius`` of ``center``, or None."""
         d = self.lanes[name]
-        near = np.hypot(*(d["c"] - center).T) <= radius
-        if near.sum() < 2:
+        near = self._near(center, radius)[name]
+        if np.count_nonzero(near) < 2:
             return None
         idx = np.flatnonzero(near)
         i0, i1 = max(idx[0] - 1, 0), min(idx[-1] + 1, len(d["s"]) - 1)

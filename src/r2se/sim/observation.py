@@ -57,6 +57,16 @@ def build_observation(scene: Scene) -> Observation:
         else:
             mask = (times >= a.t[0] - _EPS_S) & (times <= a.t[-1] + _EPS_S)
             present[i] = mask
+            frames = np.flatnonzero(mask)
+            # fast path: the track has a sample exactly at every frame it spans (10 Hz logs)
+            k = np.rint(a.t / FRAME_DT_S).astype(np.int64)
+            on_frame = (np.abs(a.t - k * FRAME_DT_S) <= _EPS_S) & (k >= 0) & (k < N_FRAMES)
+            if len(frames) and np.count_nonzero(on_frame) == len(frames) and np.array_equal(k[on_frame], frames):
+                sel = np.flatnonzero(on_frame)
+                xs[i, frames], ys[i, frames], hs[i, frames] = a.x[sel], a.y[sel], a.heading[sel]
+                vx0, vy0 = a.vx[sel[0]], a.vy[sel[0]]
+                stopped[i] = a.is_static_type or float(np.hypot(vx0, vy0)) <= STOPPED_SPEED_THRESHOLD
+                continue
             tq = np.clip(times[mask], a.t[0], a.t[-1])
             xs[i, mask] = np.interp(tq, a.t, a.x)
             ys[i, mask] = np.interp(tq, a.t, a.y)
