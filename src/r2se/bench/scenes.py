@@ -212,20 +212,17 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
                                  x=a[:, 0], y=a[:, 1], heading=np.arctan2(np.sin(h), np.cos(h)),
                                  vx=a[:, 3] * np.cos(h), vy=a[:, 3] * np.sin(h)))
     # map around the ego
+    crops = {name: roads.cropped(name, center0, MAP_RADIUS_M + 20.0) for name in roads.lanes}
+    kept = {name for name, crop in crops.items() if crop is not None}
     lanes = []
     for name in roads.lanes:
-        crop = roads.cropped(name, center0, MAP_RADIUS_M + 20.0)
-        if crop is None:
+        if name not in kept:
             continue
-        c, poly = crop
+        c, poly = crops[name]
         d = roads.lanes[name]
         lanes.append(Lane(id=name, polygon=poly, centerline=c,
-                          successors=tuple(s for s in roads.successors[name]),
+                          successors=tuple(s for s in roads.successors[name] if s in kept),
                           speed_limit=float(d["speed_limit"]) if d["speed_limit"] else None))
-    kept = {lane.id for lane in lanes}
-    lanes = [Lane(id=lane.id, polygon=lane.polygon, centerline=lane.centerline,
-                  successors=tuple(s for s in lane.successors if s in kept), speed_limit=lane.speed_limit)
-             for lane in lanes]
     drivable = roads.clip(roads.drivable, center0, MAP_RADIUS_M + 20.0)
     intersections = roads.clip(roads.junctions, center0, MAP_RADIUS_M + 20.0)
     # route: the lanes the expert drives through, from 2 s before t0 to the end of the episode
@@ -249,7 +246,7 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
         if not nxt:
             break
         seq.append(nxt[0])
-    pieces = [roads.cropped(n, center0, MAP_RADIUS_M + 20.0)[0] for n in seq]
+    pieces = [crops[n][0] for n in seq]
     line = np.concatenate(pieces)
     keep = np.concatenate([[True], np.hypot(*np.diff(line, axis=0).T) > 1e-6])
     line = line[keep]
