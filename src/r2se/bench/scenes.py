@@ -291,8 +291,8 @@ def hard_case_reasons(scene: Scene) -> list[str]:
     """Why the expert's situation is critical (navsafe-like), from the logs alone, no planner.
 
     * ``ttc``: time to collision with an object ahead in the ego's path below 1.5 s in [0, 4] s;
-    * ``cut_in``: an object moves from beside (lateral > 2.5 m) into the path (< 1.5 m) less than
-      25 m ahead in [-1, 3] s;
+    * ``cut_in``: an object in the path (lateral < 1.5 m) less than 25 m ahead in [0, 4] s that was
+      beside it (lateral > 2.5 m) 1 s earlier;
     * ``hard_brake``: the expert brakes harder than 3 m/s^2 in [0, 4] s;
     * ``junction_conflict``: an object within 12 m while the expert is in a junction in [0, 4] s;
     * ``expert_crash``: the expert collides within the scored 4 s.
@@ -307,30 +307,32 @@ def hard_case_reasons(scene: Scene) -> list[str]:
     for p in inters:
         in_junction |= shapely.contains_xy(p, e.x, e.y)
     ttc_hit = cut = junction = False
-    for a in scene.agents:
-        sel = (a.t >= -1.0 - 1e-6) & (a.t <= 4.0 + 1e-6)
-        if not sel.any():
-            continue
-        tk, ax_, ay_, avx, avy = a.t[sel], a.x[sel], a.y[sel], a.vx[sel], a.vy[sel]
+    parts = [(i, np.flatnonzero((a.t >= -1.0 - 1e-6) & (a.t <= 4.0 + 1e-6))) for i, a in enumerate(scene.agents)]
+    parts = [(i, sel) for i, sel in parts if len(sel)]
+    if parts:  # all agents' samples in [-1, 4] s at once
+        ags = scene.agents
+        aid = np.concatenate([np.full(len(sel), i) for i, sel in parts])
+        cat = lambda f: np.concatenate([getattr(ags[i], f)[sel] for i, sel in parts])  # noqa: E731
+        tk, ax_, ay_, avx, avy = cat("t"), cat("x"), cat("y"), cat("vx"), cat("vy")
+        length = np.array([a.length for a in ags])[aid]
+        width = np.array([a.width for a in ags])[aid]
         j = np.clip(np.searchsorted(e.t, tk - 1e-6), 0, len(e.t) - 1)  # ego sample at the same time
-        h = e.heading[j]
-        c, s_ = np.cos(h), np.sin(h)
+        c, s_ = np.cos(e.heading[j]), np.sin(e.heading[j])
         dx, dy = ax_ - e.x[j], ay_ - e.y[j]
         lon = c * dx + s_ * dy
         lat = -s_ * dx + c * dy
         now = tk >= -1e-6
-        in_path = now & (lon > 0) & (lon < 60) & (np.abs(lat) < 1.5 + a.width / 2)
+        in_path = now & (lon > 0) & (lon < 60) & (np.abs(lat) < 1.5 + width / 2)
         v_rel = e.vx[j] - (c * avx + s_ * avy)
-        gap = lon - EGO_REAL_FRONT - a.length / 2
+        gap = lon - EGO_REAL_FRONT - length / 2
         with np.errstate(divide="ignore", invalid="ignore"):
-            ttc_hit |= bool(np.any(in_path & (v_rel > 0.1) & (gap / v_rel < 1.5)))
-        # cut-in: now in the path close ahead, 1 s earlier beside it
-        k_prev = np.arange(len(tk)) - 10
-        ok = (k_prev >= 0) & (lon > 0) & (lon < 25) & (np.abs(lat) < 1.5)
-        if ok.any():
-            kp = k_prev[ok]
-            cut |= bool(np.any(np.abs(lat[kp]) > 2.5))
-        junction |= bool(np.any(now & (np.hypot(dx, dy) < 12.0) & in_junction[j]))
+            ttc_hit = bool(np.any(in_path & (v_rel > 0.1) & (gap / v_rel < 1.5)))
+        # cut-in: now in the path close ahead, 1 s (10 samples of the same agent) earlier beside it
+        prev = np.arange(len(tk)) - 10
+        ok = (prev >= 0) & (lon > 0) & (lon < 25) & (np.abs(lat) < 1.5)
+        ok[ok] &= aid[prev[ok]] == aid[ok]
+        cut = bool(np.any(np.abs(lat[prev[ok]]) > 2.5))
+        junction = bool(np.any(now & (np.hypot(dx, dy) < 12.0) & in_junction[j]))
     reasons += [r for r, hit in (("ttc", ttc_hit), ("cut_in", cut), ("junction_conflict", junction)) if hit]
     if (scene.meta or {}).get("expert_crashed"):
         reasons.append("expert_crash")
