@@ -25,6 +25,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_scorer.py
 	$(BIN)/python benchmarks/bench_bulk.py
 	$(BIN)/python benchmarks/bench_datagen.py
+	$(BIN)/r2se data build --preset default --no-progress
+	$(BIN)/python benchmarks/bench_score_cache.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis
