@@ -140,3 +140,14 @@ def test_score_cache_matches_direct_scoring_and_resumes(smoke, tmp_path):
     np.testing.assert_allclose(scores[i, :, -1], direct.PDMS, atol=1e-6)
     again = build_score_cache(out, voc.poses, tmp_path / "cache", split="val", workers=1, progress=False)
     assert again["built_now"] == 0
+
+
+def test_cli_build_resume_and_bad_input(smoke, tmp_path):
+    out, man = smoke
+    run = lambda *a: subprocess.run([sys.executable, "-m", "r2se.cli", *map(str, a)], capture_output=True, text=True)
+    r = run("data", "build", "--preset", "smoke", "--out", out, "--workers", "1", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "built now 0 scenes" in r.stdout  # everything already there: nothing rebuilt
+    assert run("data", "build", "--preset", "huge").returncode == 2
+    bad = run("data", "stats", tmp_path / "nothing")
+    assert bad.returncode == 2 and "manifest" in bad.stderr and bad.stdout == ""
