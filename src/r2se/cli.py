@@ -192,6 +192,28 @@ def cmd_data_export(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from r2se.eval.baselines import BASELINES
+    from r2se.eval.benchmark import evaluate_baselines, format_table, summarize, write_results
+
+    d = _data_dir(args)
+    if not (d / "manifest.json").exists():
+        raise BadInput(f"{d}: no benchmark here (no manifest.json); pass --data DIR or run `r2se data build`")
+    unknown = [p for p in args.planners if p not in BASELINES]
+    if unknown:
+        raise BadInput(f"--planners: unknown {unknown}; available: {', '.join(BASELINES)}")
+    rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers)
+    summary = summarize(rows)
+    out = Path(args.out or Path("runs") / "eval" / args.split)
+    write_results(rows, summary, out)
+    subsets = ["all", "hard"] + sorted({k for v in summary.values() for k in v if k.startswith("family:")})
+    for sub in subsets:
+        print(format_table(summary, sub))
+        print()
+    print(f"wrote {out / 'per_scene.csv'} and {out / 'summary.json'}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="r2se",
@@ -251,6 +273,15 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("-o", "--output", required=True)
     pe.add_argument("--data", help="benchmark folder (default data/default)")
     pe.set_defaults(func=cmd_data_export)
+
+    pv = sub.add_parser("evaluate", help="score planners on a benchmark split: per-scene CSV, summary.json, table")
+    pv.add_argument("--split", default="test", choices=["train", "val", "test"])
+    pv.add_argument("--data", help="benchmark folder (default data/default)")
+    pv.add_argument("--out", help="results folder (default runs/eval/<split>)")
+    pv.add_argument("--planners", nargs="+", default=["constant_velocity", "expert", "pdm_closed"],
+                    help="baselines to evaluate (the learned planners arrive with the generalist)")
+    pv.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pv.set_defaults(func=cmd_evaluate)
     return parser
 
 

@@ -1,0 +1,106 @@
+"""Run planners over a split: a per-scene CSV of all sub-scores, a summary, a table like the paper's.
+
+Every planner's plan of a scene is scored in one call against the scene's reference (NAVSIM
+``pdm_score`` semantics), so adding planners costs little. Means are over scenes (the benchmark
+number is the mean of per-scene PDMS, not the formula applied to mean sub-scores).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from r2se.data.io import atomic_write_bytes
+from r2se.data.scene import Scene
+from r2se.sim.pdms import SUBSCORES
+from r2se.sim.scorer import MetricCache
+
+TABLE_KEYS = ("NC", "DAC", "TTC", "C", "EP", "PDMS")
+
+
+def score_planners(scenes: Iterable[Scene], planners: dict[str, Callable[[Scene], np.ndarray]]) -> list[dict]:
+    """One row per (scene, planner): token, family, hard, planner and every sub-score."""
+    rows = []
+    names = list(planners)
+    for scene in scenes:
+        plans = np.stack([np.asarray(planners[n](scene), dtype=np.float64) for n in names])
+        table = MetricCache(scene).score(plans)
+        meta = scene.meta or {}
+        for i, n in enumerate(names):
+            row = {"token": scene.token, "family": meta.get("family", ""), "hard": bool(meta.get("hard", False)),
+                   "planner": n}
+            row.update({k: float(getattr(table, k)[i]) for k in SUBSCORES})
+            row["reason"] = table.reason[i]
+            rows.append(row)
+    return rows
+
+
+def summarize(rows: list[dict]) -> dict:
+    """{planner: {subset: {NC, DAC, DDC, TTC, EP, C, PDMS, scenes}}}, subsets: all, hard, each family."""
+    groups: dict = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        for subset in ("all", f"family:{r['family']}") + (("hard",) if r["hard"] else ()):
+            groups[r["planner"]][subset].append(r)
+    out: dict = {}
+    for planner, subsets in groups.items():
+        out[planner] = {}
+        for subset, rs in sorted(subsets.items()):
+            d = {k: float(np.mean([r[k] for r in rs])) for k in SUBSCORES}
+            d["scenes"] = len(rs)
+            out[planner][subset] = d
+    return out
+
+
+def format_table(summary: dict, subset: str = "all") -> str:
+    head = f"{'planner':<20}" + "".join(f"{k:>7}" for k in TABLE_KEYS) + f"{'scenes':>8}"
+    lines = [f"[{subset}]", head, "-" * len(head)]
+    for planner, subsets in summary.items():
+        if subset in subsets:
+            d = subsets[subset]
+            lines.append(f"{planner:<20}" + "".join(f"{100 * d[k]:7.1f}" for k in TABLE_KEYS) + f"{d['scenes']:>8}")
+    return "\n".join(lines)
+
+
+def write_results(rows: list[dict], summary: dict, out: str | Path) -> None:
+    """``per_scene.csv`` and ``summary.json`` in ``out`` (both written atomically)."""
+    out = Path(out)
+    buf = io.StringIO()
+    fields = ["token", "family", "hard", "planner", *SUBSCORES, "reason"]
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_bytes(out / "per_scene.csv", buf.getvalue().encode())
+    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+
+
+def _score_shard(args) -> list[dict]:
+    path, names = args
+    from r2se.data.io import load_bulk
+    from r2se.eval.baselines import BASELINES
+
+    return score_planners(load_bulk(path), {n: BASELINES[n] for n in names})
+
+
+def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "test",
+                       workers: int | None = None) -> list[dict]:
+    """Score the named baselines on every scene of a built benchmark split, in parallel."""
+    from r2se.bench.build import load_manifest
+
+    man = load_manifest(benchmark)
+    jobs = [(str(Path(benchmark) / sh["path"]), names) for sh in man["shards"] if sh["split"] == split]
+    workers = workers or min(len(jobs), os.cpu_count() or 1) or 1
+    if workers == 1:
+        parts = [_score_shard(j) for j in jobs]
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(workers) as pool:
+            parts = pool.map(_score_shard, jobs)
+    return [r for p in parts for r in p]
