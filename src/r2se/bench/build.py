@@ -25,6 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from r2se.bench.episode import FAMILIES
+from r2se.bench.parallel import run_tasks
 from r2se.data.io import atomic_write_bytes, load_bulk, save_bulk
 
 log = logging.getLogger("r2se.data")
@@ -134,11 +135,6 @@ def _warm_numba() -> None:
     MetricCache(straight_road(seed=0, n_agents=2).with_reference(None)).score(plan_set(2))
 
 
-def _init_worker() -> None:
-    os.environ["OMP_NUM_THREADS"] = "1"
-    os.environ["OPENBLAS_NUM_THREADS"] = "1"
-
-
 def build(preset_name: str = "default", out: str | Path | None = None, seed: int = 0, workers: int | None = None,
           progress: bool = True) -> dict:
     """Build (or complete) a benchmark; returns the manifest."""
@@ -155,34 +151,16 @@ def build(preset_name: str = "default", out: str | Path | None = None, seed: int
     log.info("benchmark %s (seed %d) in %s: %d shards, %d to build, %d workers", preset_name, seed, out, len(tasks),
              len(todo), workers)
     t0 = time.perf_counter()
-    built = []
-    if todo:
-        from tqdm import tqdm
+    if todo and workers > 1:
+        import gymnasium  # noqa: F401  (imported once here, shared by the forked workers)
+        import highway_env  # noqa: F401
 
-        bar = tqdm(total=len(todo), desc=f"data build {preset_name}", unit="shard", disable=not progress)
-        if workers == 1:
-            for t in todo:
-                built.append(build_shard(t))
-                bar.update(1)
-                bar.set_postfix(scenes=sum(b["scenes"] for b in built))
-        else:
-            import multiprocessing as mp
+        import r2se.bench.scenes  # noqa: F401
+        import r2se.sim.scorer  # noqa: F401
 
-            import gymnasium  # noqa: F401  (imported once here, shared by the forked workers)
-            import highway_env  # noqa: F401
-
-            import r2se.bench.scenes  # noqa: F401
-            import r2se.sim.scorer  # noqa: F401
-
-            _warm_numba()  # compile the kernels once here; the forked workers inherit them
-
-            ctx = mp.get_context("fork")
-            with ctx.Pool(workers, initializer=_init_worker) as pool:
-                for res in pool.imap_unordered(build_shard, todo):
-                    built.append(res)
-                    bar.update(1)
-                    bar.set_postfix(scenes=sum(b["scenes"] for b in built))
-        bar.close()
+        _warm_numba()  # compile the kernels once here; the forked workers inherit them
+    built = run_tasks(build_shard, todo, workers, desc=f"data build {preset_name}", progress=progress,
+                      postfix=lambda done: {"scenes": sum(b["scenes"] for b in done)})
     wall = time.perf_counter() - t0
     counts: dict[str, int] = {s: 0 for s in SPLITS}
     shards = []

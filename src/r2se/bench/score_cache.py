@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se.bench.build import load_manifest
+from r2se.bench.parallel import run_tasks
 from r2se.data.io import atomic_write_bytes, load_bulk
 from r2se.sim.pdms import SUBSCORES
 from r2se.sim.scorer import MetricCache
@@ -87,23 +88,7 @@ def build_score_cache(benchmark: str | Path, vocab: np.ndarray, out: str | Path,
     _VOCAB, _SCORER = np.asarray(vocab, dtype=np.float64), scorer
     workers = workers or min(len(todo), os.cpu_count() or 1) or 1
     t0 = time.perf_counter()
-    done = []
-    if todo:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(todo), desc=f"score cache {split} (M={len(vocab)})", unit="shard", disable=not progress)
-        if workers == 1:
-            for t in todo:
-                done.append(_score_shard(t))
-                bar.update(1)
-        else:
-            import multiprocessing as mp
-
-            with mp.get_context("fork").Pool(workers) as pool:
-                for r in pool.imap_unordered(_score_shard, todo):
-                    done.append(r)
-                    bar.update(1)
-        bar.close()
+    done = run_tasks(_score_shard, todo, workers, desc=f"score cache {split} (M={len(vocab)})", progress=progress)
     wall = time.perf_counter() - t0
     n = sum(d["scenes"] for d in done)
     res = {"split": split, "m": int(len(vocab)), "shards": len(tasks), "built_now": len(done), "scenes_now": n,

@@ -211,7 +211,6 @@ def simulate(initial_state: np.ndarray, ref_poses: np.ndarray, wheel_base: float
     init = np.broadcast_to(np.asarray(initial_state, dtype=np.float64), (m, 7))
     vel = velocity_profile(ref_poses, dt, cfg.jerk_penalty)  # [M, n-1]
     kap = curvature_profile(ref_poses, vel, cfg)  # [M, n-1]
-    n_prof = n - 1
     q0, q1, q2 = cfg.q_lateral
     b_lon = hz * dt
     k_lon = -(b_lon * cfg.q_longitudinal) / (b_lon * cfg.q_longitudinal * b_lon + cfg.r_longitudinal)
