@@ -19,7 +19,6 @@ def agent(aid, x0, y0, vx=0.0, vy=0.0, heading=0.0, typ="vehicle", length=4.8, w
 def straight_plan(v0, accel=0.0, lateral=0.0):
     """Plan [8, 3]: speed v0 + accel t (>= 0) along x, optional constant lateral offset."""
     t = np.arange(1, 9) * 0.5
-    v = np.maximum(v0 + accel * t, 0.0)
     t_stop = np.where(accel < 0, -v0 / accel if accel else np.inf, np.inf)
     tt = np.minimum(t, t_stop)
     x = v0 * tt + 0.5 * accel * tt**2

@@ -10,7 +10,7 @@ import pytest
 
 from r2se.bench.build import PRESETS, BenchPreset, build, episode_seed, iter_scenes, plan_shards
 from r2se.bench.episode import FAMILIES, run_episode
-from r2se.bench.scenes import RoadGeometry, expert_plan, window_scene
+from r2se.bench.scenes import expert_plan
 from r2se.data.io import scene_from_dict, scene_to_dict
 from r2se.sim.scorer import MetricCache
 

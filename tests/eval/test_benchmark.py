@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from r2se.eval.baselines import BASELINES, constant_velocity, pdm_closed
-from r2se.eval.benchmark import format_table, score_planners, summarize, write_results
+from r2se.eval.benchmark import format_table, score_planners, summarize
 from tests.scenes import road_scene
 
 

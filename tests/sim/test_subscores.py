@@ -7,7 +7,7 @@ from scipy.signal import savgol_filter
 from r2se.sim.pdms import aggregate, ep_against_reference, normalized_progress
 from r2se.sim.scorer import MetricCache
 from r2se.sim.subscores import _savgol, project_on_polyline
-from tests.scenes import agent, rect, road_scene, straight_plan
+from tests.scenes import agent, road_scene, straight_plan
 
 
 def score(scene, *plans):
