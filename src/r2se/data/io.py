@@ -56,6 +56,17 @@ def scene_from_dict(obj: Mapping[str, Any], source: str | None = None) -> Scene:
         raise err.with_source(source) if source else err
 
 
+def _objects(parent: Mapping[str, Any], key: str, prefix: str) -> list[tuple[int, Mapping[str, Any]]]:
+    """The list ``parent[key]`` of JSON objects, with their indices; errors name the field."""
+    items = _require(parent, key, prefix)
+    if not isinstance(items, list):
+        raise SceneFormatError(prefix + key, "expected a list of objects")
+    for i, item in enumerate(items):
+        if not isinstance(item, Mapping):
+            raise SceneFormatError(f"{prefix}{key}[{i}]", "expected an object")
+    return list(enumerate(items))
+
+
 def _scene_from_dict(obj: Mapping[str, Any]) -> Scene:
     if not isinstance(obj, Mapping):
         raise SceneFormatError("<root>", f"expected a JSON object, got {type(obj).__name__}")
@@ -65,13 +76,8 @@ def _scene_from_dict(obj: Mapping[str, Any]) -> Scene:
     ego_obj = _require(obj, "ego", "")
     ego = EgoTrack(**{name: _require(ego_obj, name, "ego.") for name in EGO_FIELDS})
     agents = []
-    agents_obj = _require(obj, "agents", "")
-    if not isinstance(agents_obj, list):
-        raise SceneFormatError("agents", "expected a list of agent objects")
-    for i, a in enumerate(agents_obj):
+    for i, a in _objects(obj, "agents", ""):
         prefix = f"agents[{i}]."
-        if not isinstance(a, Mapping):
-            raise SceneFormatError(f"agents[{i}]", "expected an object")
         agents.append(
             AgentTrack(
                 id=_require(a, "id", prefix),
@@ -83,13 +89,8 @@ def _scene_from_dict(obj: Mapping[str, Any]) -> Scene:
         )
     map_obj = _require(obj, "map", "")
     lanes = []
-    lanes_obj = _require(map_obj, "lanes", "map.")
-    if not isinstance(lanes_obj, list):
-        raise SceneFormatError("map.lanes", "expected a list of lane objects")
-    for i, lane in enumerate(lanes_obj):
+    for i, lane in _objects(map_obj, "lanes", "map."):
         prefix = f"map.lanes[{i}]."
-        if not isinstance(lane, Mapping):
-            raise SceneFormatError(f"map.lanes[{i}]", "expected an object")
         lanes.append(
             Lane(
                 id=_require(lane, "id", prefix),
