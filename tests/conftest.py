@@ -23,3 +23,13 @@ def parity():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def smoke_data(tmp_path_factory):
+    """The smoke preset of the embedded benchmark (seed 0), built once per test session. Read-only."""
+    from r2se.bench.build import build
+
+    out = tmp_path_factory.mktemp("smoke_session") / "smoke"
+    build("smoke", out, seed=0, workers=2, progress=False)
+    return out

@@ -192,17 +192,67 @@ def cmd_data_export(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _require_benchmark(d: Path) -> None:
+    if not (d / "manifest.json").exists():
+        raise BadInput(f"{d}: no benchmark here (no manifest.json); pass --data DIR or run `r2se data build`")
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    from r2se import pipeline
+    from r2se.config import ConfigError, PretrainConfig, load_config
+    from r2se.planner.imitation import pretrain
+
+    d = _data_dir(args)
+    _require_benchmark(d)
+    overrides = list(args.set or []) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    try:
+        cfg = load_config(PretrainConfig, args.config, overrides)
+    except ConfigError as exc:
+        raise BadInput(str(exc)) from None
+    out = Path(args.out or Path("runs") / "pretrain" / f"{args.planner}-s{cfg.seed}")
+    voc = pipeline.vocabulary(d, cfg.vocab_size, cfg.vocab_seed)
+    train = pipeline.features(d, "train", cfg.sensor_seed, workers=args.workers)
+    val = pipeline.features(d, "val", cfg.sensor_seed, workers=args.workers)
+    scores = None
+    if args.planner == "generalist" and cfg.model.subscore_heads:
+        scores = pipeline.score_cache(d, voc, "train", train.tokens, workers=args.workers)
+    pretrain(cfg, train, voc.poses, out, kind=args.planner, scores=scores, val=val,
+             progress=not args.no_progress, stop_after_epochs=args.stop_after_epochs)
+    print(f"wrote {out / ('model.safetensors' if (out / 'model.safetensors').exists() else 'last.safetensors')}")
+    return EXIT_OK
+
+
+def _learned_plans(d: Path, split: str, checkpoints: list[str], workers: int | None) -> dict:
+    from r2se import pipeline
+    from r2se.planner.imitation import load_planner, plan_all
+
+    out = {}
+    fs = None
+    for spec in checkpoints:
+        name, _, path = spec.rpartition("=")
+        try:
+            planner, meta = load_planner(path)
+        except ValueError as exc:
+            raise BadInput(f"--checkpoint {spec}: {exc}") from None
+        name = name or planner.name
+        fs = fs or pipeline.features(d, split, meta["config"].get("sensor_seed", 0), workers=workers)
+        plans = plan_all(planner, fs)
+        out[name] = {str(t): p for t, p in zip(fs.tokens, plans)}
+    return out
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from r2se.eval.baselines import BASELINES
     from r2se.eval.benchmark import evaluate_baselines, format_table, summarize, write_results
 
     d = _data_dir(args)
-    if not (d / "manifest.json").exists():
-        raise BadInput(f"{d}: no benchmark here (no manifest.json); pass --data DIR or run `r2se data build`")
+    _require_benchmark(d)
     unknown = [p for p in args.planners if p not in BASELINES]
     if unknown:
-        raise BadInput(f"--planners: unknown {unknown}; available: {', '.join(BASELINES)}")
-    rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers)
+        raise BadInput(f"--planners: unknown {unknown}; available: {', '.join(BASELINES)} "
+                       f"(learned planners: --checkpoint NAME=PATH)")
+    learned = _learned_plans(d, args.split, args.checkpoint or [], args.workers)
+    rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers, learned=learned)
     summary = summarize(rows)
     out = Path(args.out or Path("runs") / "eval" / args.split)
     write_results(rows, summary, out)
@@ -212,6 +262,36 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print()
     print(f"wrote {out / 'per_scene.csv'} and {out / 'summary.json'}")
     return EXIT_OK
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    import torch
+
+    from r2se import pipeline
+    from r2se.planner.base import check_planner
+    from r2se.planner.baselines import ConstantVelocity, LogReplay
+    from r2se.planner.imitation import load_planner, observation
+
+    d = _data_dir(args)
+    _require_benchmark(d)
+    fs = pipeline.features(d, args.split, 0)
+    idx = np.arange(min(args.batch, len(fs)))
+    ok = True
+    for spec in args.planners:
+        named = {"constant_velocity": ConstantVelocity, "expert": lambda: LogReplay("expert"),
+                 "pdm_closed": lambda: LogReplay("reference")}
+        if spec in named:
+            planner = named[spec]()
+        else:
+            try:
+                planner, _ = load_planner(spec)
+            except ValueError as exc:
+                raise BadInput(f"{spec}: {exc} (or name a baseline: {', '.join(named)})") from None
+        torch.manual_seed(0)
+        rep = check_planner(planner, observation(fs, idx, privileged=True))
+        print(rep)
+        ok &= rep.ok
+    return EXIT_OK if ok else EXIT_ERROR
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -278,10 +358,35 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--split", default="test", choices=["train", "val", "test"])
     pv.add_argument("--data", help="benchmark folder (default data/default)")
     pv.add_argument("--out", help="results folder (default runs/eval/<split>)")
-    pv.add_argument("--planners", nargs="+", default=["constant_velocity", "expert", "pdm_closed"],
-                    help="baselines to evaluate (the learned planners arrive with the generalist)")
+    pv.add_argument("--planners", nargs="*", default=["constant_velocity", "expert", "pdm_closed"],
+                    help="baselines to evaluate: constant_velocity, expert, pdm_closed")
+    pv.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH",
+                    help="a learned planner from r2se pretrain (repeatable), e.g. generalist=runs/pretrain/generalist-s0/model.safetensors")
     pv.add_argument("--workers", type=int, help="processes (default: one per core)")
     pv.set_defaults(func=cmd_evaluate)
+
+    pp = sub.add_parser("pretrain", help="imitation-pretrain the generalist (or the ego-status MLP) on a benchmark",
+                        description="Fits (or reuses) the vocabulary, the feature sets and the vocabulary score cache "
+                                    "under <data>/derived, then trains with AdamW + cosine schedule. Checkpoints "
+                                    "(safetensors) after every epoch; rerunning resumes. TensorBoard scalars in "
+                                    "<out>/tensorboard.")
+    pp.add_argument("--data", help="benchmark folder (default data/default)")
+    pp.add_argument("--out", help="run folder (default runs/pretrain/<planner>-s<seed>)")
+    pp.add_argument("--planner", default="generalist", choices=["generalist", "ego_mlp"])
+    pp.add_argument("--seed", type=int, help="training seed (overrides the config)")
+    pp.add_argument("--config", help="YAML file of PretrainConfig fields (e.g. configs/pretrain.yaml)")
+    pp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field, e.g. epochs=4 or model.d_model=128")
+    pp.add_argument("--workers", type=int, help="processes for features and the score cache (default: one per core)")
+    pp.add_argument("--stop-after-epochs", type=int, help=argparse.SUPPRESS)
+    pp.add_argument("--no-progress", action="store_true")
+    pp.set_defaults(func=cmd_pretrain)
+
+    pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
+    pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")
+    pk.add_argument("--data", help="benchmark folder (default data/default)")
+    pk.add_argument("--split", default="val", choices=["train", "val", "test"])
+    pk.add_argument("--batch", type=int, default=8)
+    pk.set_defaults(func=cmd_check)
     return parser
 
 

@@ -25,7 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from r2se.bench.episode import FAMILIES
-from r2se.bench.parallel import run_tasks
+from r2se.parallel import run_tasks
 from r2se.data.io import atomic_write_bytes, load_bulk, save_bulk
 
 log = logging.getLogger("r2se.data")

@@ -20,6 +20,7 @@ from shapely.ops import split
 
 from r2se.bench.episode import DT, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, EpisodeLog
 from r2se.data.geometry import absolute_to_relative
+from r2se.data.plans import expert_plan
 from r2se.data.scene import AgentTrack, EgoTrack, Lane, MapData, Route, Scene, VehicleParams
 
 HISTORY_FRAMES = 20  # 2 s
@@ -276,15 +277,6 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
     else:
         scene = replace(scene, meta=meta)
     return scene
-
-
-def expert_plan(scene: Scene) -> np.ndarray:
-    """The logged expert future as a plan [8, 3] (ego frame at t0), i.e. the "human" submission."""
-    e = scene.ego
-    i0 = e.index_t0
-    idx = [int(np.argmin(np.abs(e.t - 0.5 * k))) for k in range(1, 9)]
-    poses = np.stack([e.x[idx], e.y[idx], e.heading[idx]], axis=1)
-    return absolute_to_relative(np.array([e.x[i0], e.y[i0], e.heading[i0]]), poses)
 
 
 def hard_case_reasons(scene: Scene) -> list[str]:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se.bench.build import load_manifest
-from r2se.bench.parallel import run_tasks
+from r2se.parallel import run_tasks
 from r2se.data.io import atomic_write_bytes, load_bulk
 from r2se.sim.pdms import SUBSCORES
 from r2se.sim.scorer import MetricCache

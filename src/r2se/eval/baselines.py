@@ -13,11 +13,10 @@ from typing import Callable
 
 import numpy as np
 
-from r2se.bench.scenes import expert_plan
-from r2se.data.geometry import absolute_to_relative
+from r2se.data.plans import PLAN_T_S, expert_plan, reference_plan
 from r2se.data.scene import Scene
 
-PLAN_T = np.arange(1, 9) * 0.5  # [s]
+PLAN_T = PLAN_T_S
 
 
 def constant_velocity(scene: Scene) -> np.ndarray:
@@ -31,17 +30,13 @@ def expert(scene: Scene) -> np.ndarray:
 
 
 def pdm_closed(scene: Scene) -> np.ndarray:
-    ref = scene.reference
-    if ref is None:
+    if scene.reference is None:
+        from dataclasses import replace
+
         from r2se.sim.scorer import MetricCache
 
-        ref = MetricCache(scene).reference
-    e = scene.ego
-    i0 = e.index_t0
-    heading = np.unwrap(ref.heading)
-    poses = np.stack([np.interp(PLAN_T, ref.t, ref.x), np.interp(PLAN_T, ref.t, ref.y),
-                      np.interp(PLAN_T, ref.t, heading)], axis=1)
-    return absolute_to_relative(np.array([e.x[i0], e.y[i0], e.heading[i0]]), poses)
+        scene = replace(scene, reference=MetricCache(scene).reference)
+    return reference_plan(scene)
 
 
 BASELINES: dict[str, Callable[[Scene], np.ndarray]] = {

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 from collections import defaultdict
 from pathlib import Path
 from typing import Callable, Iterable
@@ -80,27 +79,39 @@ def write_results(rows: list[dict], summary: dict, out: str | Path) -> None:
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
 
 
+_LEARNED: dict[str, dict[str, np.ndarray]] = {}  # planner -> token -> plan [8, 3]; set before forking
+
+
 def _score_shard(args) -> list[dict]:
     path, names = args
     from r2se.data.io import load_bulk
     from r2se.eval.baselines import BASELINES
 
-    return score_planners(load_bulk(path), {n: BASELINES[n] for n in names})
+    planners: dict[str, Callable[[Scene], np.ndarray]] = {n: BASELINES[n] for n in names if n in BASELINES}
+    for n, plans in _LEARNED.items():
+        planners[n] = lambda scene, plans=plans, n=n: _lookup(plans, scene.token, n)
+    return score_planners(load_bulk(path), planners)
+
+
+def _lookup(plans: dict[str, np.ndarray], token: str, name: str) -> np.ndarray:
+    if token not in plans:
+        raise KeyError(f"planner {name}: no plan for scene {token} (features of another benchmark build?)")
+    return plans[token]
 
 
 def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "test",
-                       workers: int | None = None) -> list[dict]:
-    """Score the named baselines on every scene of a built benchmark split, in parallel."""
+                       workers: int | None = None, learned: dict[str, dict[str, np.ndarray]] | None = None) -> list[dict]:
+    """Score the named baselines and the precomputed plans of ``learned`` planners
+    ({name: {token: plan [8, 3]}}) on every scene of a built benchmark split, in parallel."""
+    global _LEARNED
     from r2se.bench.build import load_manifest
+    from r2se.parallel import run_tasks
 
     man = load_manifest(benchmark)
     jobs = [(str(Path(benchmark) / sh["path"]), names) for sh in man["shards"] if sh["split"] == split]
-    workers = workers or min(len(jobs), os.cpu_count() or 1) or 1
-    if workers == 1:
-        parts = [_score_shard(j) for j in jobs]
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("fork").Pool(workers) as pool:
-            parts = pool.map(_score_shard, jobs)
-    return [r for p in parts for r in p]
+    _LEARNED = dict(learned or {})
+    parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split}", progress=False)
+    rows = [r for p in parts for r in p]
+    rank = {n: k for k, n in enumerate(list(names) + list(_LEARNED))}
+    rows.sort(key=lambda r: (r["token"], rank.get(r["planner"], 99)))
+    return rows

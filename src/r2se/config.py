@@ -1,0 +1,172 @@
+"""Typed, frozen configs: the only source of defaults. YAML files and ``key=value`` overrides only
+override fields; every config validates itself on construction with a message that says the fix.
+
+    cfg = load_config(PretrainConfig, "configs/pretrain.yaml", ["epochs=4", "model.d_model=128"])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence, TypeVar
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config file or override that cannot be used; the message names the file, the field and the fix."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The generalist's sizes (small for CPU; the paper uses d = 256)."""
+
+    d_model: int = 64  # token / query width
+    n_heads: int = 4
+    d_ffn: int = 128
+    n_decoder_layers: int = 3  # planning decoder: vocabulary queries cross-attend to BEV tokens
+    vocab_self_attention: bool = False  # Hydra-MDP's O(M^2) self-attention among the queries
+    n_detection_queries: int = 16
+    subscore_heads: bool = True  # Hydra-style NC, DAC, TTC, C, EP heads distilled from the score cache
+    selection: str = "hydra"  # policy logits: "imi" (imitation head only) or "hydra" (weighted log-sum)
+    # Hydra-MDP / WorldEngine NAVSIM v1 selection weights (specs/anchors.md, section 1.6):
+    # w_imi log softmax(imi) + w_nc log s(NC) + w_dac log s(DAC) + w_bundle log(5 TTC + 2 C + 5 EP)
+    w_imi: float = 0.05
+    w_nc: float = 0.5
+    w_dac: float = 0.5
+    w_bundle: float = 8.0
+
+    def __post_init__(self) -> None:
+        if self.d_model % 8:
+            raise ConfigError(f"model.d_model = {self.d_model} must be a multiple of 8 (GroupNorm groups)")
+        if self.d_model % self.n_heads:
+            raise ConfigError(f"model.d_model = {self.d_model} must be a multiple of model.n_heads = {self.n_heads}")
+        if min(self.d_model, self.d_ffn, self.n_heads, self.n_decoder_layers, self.n_detection_queries) < 1:
+            raise ConfigError("model: d_model, d_ffn, n_heads, n_decoder_layers and n_detection_queries must be >= 1")
+        if self.selection not in ("imi", "hydra"):
+            raise ConfigError(f"model.selection = {self.selection!r}: use 'imi' or 'hydra'")
+        if self.selection == "hydra" and not self.subscore_heads:
+            raise ConfigError("model.selection = 'hydra' needs model.subscore_heads = true (or set selection = 'imi')")
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Imitation pretraining: L = w_det L_det + w_seg L_seg + alpha KL(pi_exp || pi_theta) + sub-score BCE."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    vocab_size: int = 256  # M; 8192 is supported (slow on CPU)
+    vocab_seed: int = 0
+    epochs: int = 16
+    batch_size: int = 64
+    lr: float = 2e-3  # AdamW peak learning rate (linear warm-up, then cosine to lr_min)
+    lr_min: float = 2e-5
+    warmup_steps: int = 50
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0  # max global grad norm; 0 disables
+    alpha: float = 1.0  # weight of the imitation KL
+    sigma: float = 0.5  # soft-target temperature [m^2 + rad^2]: pi_exp = softmax(-sum sq. dist / sigma) (GTRS)
+    w_det: float = 1.0
+    w_seg: float = 1.0
+    # BCE weights of the sub-score heads (WorldEngine: NC 3, DAC 3, TTC 2, C 1, EP 1)
+    w_subscores: tuple[float, float, float, float, float] = (3.0, 3.0, 2.0, 1.0, 1.0)
+    seed: int = 0
+    threads: int = 2  # torch intra-op threads (fixed: the thread count changes float reduction order)
+    sensor_seed: int = 0  # seed of the sensor degradations of the feature sets
+
+    def __post_init__(self) -> None:
+        if isinstance(self.model, dict):
+            object.__setattr__(self, "model", from_dict(ModelConfig, self.model))
+        object.__setattr__(self, "w_subscores", tuple(float(w) for w in self.w_subscores))
+        if self.vocab_size < 2:
+            raise ConfigError(f"vocab_size = {self.vocab_size}: a categorical planner needs at least 2 entries")
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ConfigError("epochs and batch_size must be >= 1")
+        if not 0 < self.lr_min <= self.lr:
+            raise ConfigError(f"need 0 < lr_min <= lr (got lr = {self.lr}, lr_min = {self.lr_min})")
+        if self.sigma <= 0:
+            raise ConfigError(f"sigma = {self.sigma}: the soft-target temperature must be > 0")
+        if len(self.w_subscores) != 5 or min(self.w_subscores) < 0:
+            raise ConfigError("w_subscores: five weights >= 0 in the order NC, DAC, TTC, C, EP")
+        if self.threads < 1:
+            raise ConfigError("threads must be >= 1")
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls: type[T], data: dict, source: str = "config") -> T:
+    """Build ``cls`` from a (nested) dict; unknown keys are errors naming the source and the field."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping for {cls.__name__}, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in data.items():
+        if k not in names:
+            raise ConfigError(f"{source}: unknown field {k!r} of {cls.__name__}; known: {', '.join(sorted(names))}")
+        sub = hints[k]
+        if dataclasses.is_dataclass(sub) and isinstance(v, dict):
+            v = from_dict(sub, v, f"{source}: {k}")
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[k] = v
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    except TypeError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def _parse_value(text: str) -> Any:
+    import yaml
+
+    return yaml.safe_load(text)
+
+
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
+    """``["epochs=4", "model.d_model=128"]`` applied to a nested dict (values parsed as YAML)."""
+    data = dict(data)
+    for ov in overrides:
+        if "=" not in ov:
+            raise ConfigError(f"override {ov!r}: write KEY=VALUE, e.g. epochs=4 or model.d_model=128")
+        key, val = ov.split("=", 1)
+        parts = key.strip().split(".")
+        node = data
+        for p in parts[:-1]:
+            node[p] = dict(node.get(p) or {})
+            node = node[p]
+        node[parts[-1]] = _parse_value(val)
+    return data
+
+
+def load_config(cls: type[T], path: str | Path | None = None, overrides: Sequence[str] = (),
+                base: dict | None = None) -> T:
+    """Defaults of ``cls`` <- ``base`` <- YAML file at ``path`` <- ``overrides``, validated."""
+    import yaml
+
+    data = dict(base or {})
+    source = "overrides"
+    if path is not None:
+        source = str(path)
+        try:
+            loaded = yaml.safe_load(Path(path).read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: expected a mapping of field: value at the top level")
+        data = _merge(data, loaded)
+    data = apply_overrides(data, overrides)
+    return from_dict(cls, data, source if not overrides else f"{source} + overrides")
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out

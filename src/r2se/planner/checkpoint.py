@@ -1,0 +1,72 @@
+"""Checkpoints as safetensors (loading runs no code): weights, optimizer state and JSON metadata
+(format, planner kind, config, git commit, data fingerprint, epoch). Written atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save
+
+FORMAT = "r2se.checkpoint/1"
+
+
+def git_commit() -> str:
+    """HEAD of the repository holding this package (+"-dirty" with uncommitted changes), else "unknown"."""
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return sha + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_checkpoint(path: str | Path, model: torch.nn.Module, meta: dict[str, Any],
+                    optimizer: torch.optim.Optimizer | None = None) -> None:
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    if optimizer is not None:
+        sd = optimizer.state_dict()
+        for i, st in sd["state"].items():
+            for k, v in st.items():
+                tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().clone().contiguous()
+        meta = {**meta, "optim_param_groups": sd["param_groups"]}
+    data = save(tensors, metadata={"r2se": json.dumps({"format": FORMAT, **meta})})
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], dict]:
+    """(model state, optimizer tensors, metadata) of a checkpoint; ValueError naming the file otherwise."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = json.loads((f.metadata() or {}).get("r2se", "{}"))
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: checkpoint not found") from None
+    except Exception as exc:
+        raise ValueError(f"{path}: not a safetensors checkpoint ({exc})") from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r} "
+                         f"(write checkpoints with r2se pretrain)")
+    model = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    optim = {k[len("optim."):]: v for k, v in tensors.items() if k.startswith("optim.")}
+    return model, optim, meta
+
+
+def optimizer_state(optim_tensors: dict[str, torch.Tensor], param_groups: list) -> dict:
+    state: dict[int, dict] = {}
+    for k, v in optim_tensors.items():
+        i, name = k.split(".", 1)
+        state.setdefault(int(i), {})[name] = v
+    return {"state": state, "param_groups": param_groups}

@@ -1,0 +1,226 @@
+"""Stage 1: imitation pretraining of a planner (the generalist or the ego-status MLP).
+
+AdamW with linear warm-up and a cosine schedule (a pure function of the step), a seeded data order
+per epoch ((seed, epoch) -> permutation), a checkpoint after every epoch with the optimizer state,
+so an interrupted run resumes to bit-identical weights; TensorBoard scalars and a progress bar.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from r2se.config import ModelConfig, PretrainConfig, from_dict, to_dict
+from r2se.planner.base import Observation, Planner
+from r2se.planner.baselines import EgoStatusMLP
+from r2se.planner.checkpoint import git_commit, optimizer_state, read_checkpoint, save_checkpoint
+from r2se.planner.features import FeatureSet
+from r2se.planner.losses import (CACHE_TO_HEADS, detection_loss, kl_divergence, segmentation_loss, soft_target,
+                                 subscore_loss)
+from r2se.planner.model import Generalist
+
+log = logging.getLogger("r2se.pretrain")
+KINDS = ("generalist", "ego_mlp")
+
+
+def build_planner(kind: str, vocabulary: np.ndarray, cfg: ModelConfig = ModelConfig(), seed: int = 0) -> Planner:
+    """A fresh planner of ``kind`` over ``vocabulary`` [M, 8, 3], initialised from ``seed``."""
+    torch.manual_seed(seed)
+    voc = torch.as_tensor(np.asarray(vocabulary), dtype=torch.float32)
+    if kind == "generalist":
+        return Generalist(voc, cfg)
+    if kind == "ego_mlp":
+        return EgoStatusMLP(voc)
+    raise ValueError(f"unknown planner kind {kind!r}; known: {', '.join(KINDS)}")
+
+
+def observation(fs: FeatureSet, idx: np.ndarray, privileged: bool = False) -> Observation:
+    priv = {}
+    if privileged:
+        priv = {"expert": torch.from_numpy(fs.expert[idx]), "reference": torch.from_numpy(fs.reference[idx])}
+    return Observation(torch.from_numpy(fs.bev[idx]), torch.from_numpy(fs.ego_status[idx]), priv)
+
+
+def lr_at(step: int, total_steps: int, cfg: PretrainConfig) -> float:
+    """Linear warm-up over ``warmup_steps`` to ``lr``, then cosine decay to ``lr_min`` at ``total_steps``."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    frac = min(1.0, (step - cfg.warmup_steps) / max(1, total_steps - cfg.warmup_steps))
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * frac))
+
+
+def pretrain_loss(planner: Planner, fs: FeatureSet, idx: np.ndarray, cfg: PretrainConfig,
+                  scores: np.ndarray | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_pretrain on the batch ``idx`` of ``fs``; ``scores`` [N, M, 7] is the score cache (or None)."""
+    obs = observation(fs, idx)
+    out = planner(obs)
+    target = soft_target(planner.vocabulary, torch.from_numpy(fs.expert[idx]), cfg.sigma)  # [B, M]
+    imi_log_q = torch.log_softmax(out.aux["imi_logits"], dim=1)
+    kl = kl_divergence(target, imi_log_q).mean()
+    total = cfg.alpha * kl
+    parts = {"kl": float(kl.detach())}
+    if "det_boxes" in out.aux:
+        cls, box = detection_loss(out.aux["det_boxes"], out.aux["det_logits"], torch.from_numpy(fs.boxes[idx]),
+                                  torch.from_numpy(fs.box_mask[idx]), planner.box_scale)
+        seg = segmentation_loss(out.aux["semantic_logits"], torch.from_numpy(fs.semantic[idx]))
+        total = total + cfg.w_det * (cls + box) + cfg.w_seg * seg
+        parts.update(det_cls=float(cls.detach()), det_l1=float(box.detach()), seg=float(seg.detach()))
+    if scores is not None and "subscore_logits" in out.aux:
+        tgt = torch.from_numpy(scores[idx][..., list(CACHE_TO_HEADS)]).float()  # [B, M, 5]
+        sc = subscore_loss(out.aux["subscore_logits"], tgt, torch.tensor(cfg.w_subscores))
+        total = total + sc
+        parts["subscores"] = float(sc.detach())
+    parts["loss"] = float(total.detach())
+    return total, parts
+
+
+def perception_error(planner: Planner, fs: FeatureSet, idx: np.ndarray) -> np.ndarray:
+    """Per-scene perception loss [B] (detection objectness + matched L1 + segmentation BCE), no grad.
+
+    F_per of hard-case allocation; zeros for planners without perception heads."""
+    with torch.no_grad():
+        out = planner(observation(fs, idx))
+        if "det_boxes" not in out.aux:
+            return np.zeros(len(idx))
+        res = []
+        for j in range(len(idx)):
+            sl = slice(j, j + 1)
+            cls, box = detection_loss(out.aux["det_boxes"][sl], out.aux["det_logits"][sl],
+                                      torch.from_numpy(fs.boxes[idx[sl]]), torch.from_numpy(fs.box_mask[idx[sl]]),
+                                      planner.box_scale)
+            seg = segmentation_loss(out.aux["semantic_logits"][sl], torch.from_numpy(fs.semantic[idx[sl]]))
+            res.append(float(cls + box + seg))
+    return np.asarray(res)
+
+
+def _meta(cfg: PretrainConfig, kind: str, fs: FeatureSet, epoch: int, history: list) -> dict:
+    return {"kind": kind, "config": to_dict(cfg), "git_commit": git_commit(), "data_fingerprint": fs.fingerprint,
+            "epoch": epoch, "epochs": cfg.epochs, "history": history}
+
+
+def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out_dir: str | Path,
+             kind: str = "generalist", scores: np.ndarray | None = None, val: FeatureSet | None = None,
+             progress: bool = True, stop_after_epochs: int | None = None, tensorboard: bool = True) -> Planner:
+    """Train ``kind`` on ``train``; checkpoints go to ``out_dir`` (``last.safetensors`` after every epoch,
+    ``model.safetensors`` at the end). Resumes from ``last.safetensors`` when its config and data match.
+    ``stop_after_epochs`` stops early (to test resumption)."""
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    planner = build_planner(kind, vocabulary, cfg.model, cfg.seed)
+    params = [p for p in planner.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    n = len(train)
+    steps_per_epoch = math.ceil(n / cfg.batch_size)
+    total = steps_per_epoch * cfg.epochs
+    start_epoch, history = 0, []
+    last = out_dir / "last.safetensors"
+    if last.exists():
+        model_sd, optim_t, meta = read_checkpoint(last)
+        if meta.get("config") == to_dict(cfg) and meta.get("data_fingerprint") == train.fingerprint \
+                and meta.get("kind") == kind:
+            planner.load_state_dict(model_sd)
+            opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
+            start_epoch, history = int(meta["epoch"]), list(meta.get("history", []))
+            log.info("resuming %s from %s at epoch %d/%d", kind, last, start_epoch, cfg.epochs)
+        else:
+            log.warning("%s: config or data differ from this run; starting from scratch", last)
+    writer = None
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start_epoch * steps_per_epoch)
+    bar = tqdm(total=total, initial=start_epoch * steps_per_epoch, desc=f"pretrain {kind}", unit="step",
+               disable=not progress)
+    weights_sc = scores if (kind == "generalist" and cfg.model.subscore_heads) else None
+    for epoch in range(start_epoch, cfg.epochs):
+        if stop_after_epochs is not None and epoch >= stop_after_epochs:
+            break
+        planner.train()
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+        t0, sums = time.perf_counter(), {}
+        for s in range(steps_per_epoch):
+            step = epoch * steps_per_epoch + s
+            idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, total, cfg)
+            loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + v
+            if writer is not None:
+                for k, v in parts.items():
+                    writer.add_scalar(f"train/{k}", v, step)
+                writer.add_scalar("train/lr", opt.param_groups[0]["lr"], step)
+            bar.update(1)
+            bar.set_postfix(epoch=epoch + 1, loss=f"{parts['loss']:.3f}", kl=f"{parts['kl']:.3f}")
+        dt = time.perf_counter() - t0
+        rec = {"epoch": epoch + 1, **{k: round(v / steps_per_epoch, 5) for k, v in sums.items()},
+               "samples_per_s": round(n / dt, 1)}
+        if val is not None:
+            rec.update(validate(planner, val, cfg))
+            if writer is not None:
+                for k in ("val_kl", "val_l2_m"):
+                    writer.add_scalar(f"val/{k[4:]}", rec[k], epoch + 1)
+        history.append(rec)
+        log.info("epoch %s", json.dumps(rec))
+        save_checkpoint(last, planner, _meta(cfg, kind, train, epoch + 1, history), opt)
+    bar.close()
+    if writer is not None:
+        writer.close()
+    if len(history) == cfg.epochs:
+        save_checkpoint(out_dir / "model.safetensors", planner, _meta(cfg, kind, train, cfg.epochs, history))
+    planner.eval()
+    return planner
+
+
+def validate(planner: Planner, fs: FeatureSet, cfg: PretrainConfig, batch: int = 256) -> dict[str, float]:
+    """Mean imitation KL and mean L2 [m] of the chosen plan to the expert (over the 8 poses)."""
+    planner.eval()
+    kls, l2s = [], []
+    with torch.no_grad():
+        for s in range(0, len(fs), batch):
+            idx = np.arange(s, min(s + batch, len(fs)))
+            out = planner(observation(fs, idx))
+            tgt = soft_target(planner.vocabulary, torch.from_numpy(fs.expert[idx]), cfg.sigma)
+            kls.append(kl_divergence(tgt, torch.log_softmax(out.aux["imi_logits"], 1)))
+            mode = planner.mode(None, out=out)
+            l2s.append((mode[..., :2] - torch.from_numpy(fs.expert[idx])[..., :2]).norm(dim=-1).mean(1))
+    planner.train()
+    return {"val_kl": round(float(torch.cat(kls).mean()), 5), "val_l2_m": round(float(torch.cat(l2s).mean()), 4)}
+
+
+def load_planner(path: str | Path) -> tuple[Planner, dict]:
+    """A planner and its metadata from a ``r2se pretrain`` checkpoint (safetensors: runs no code)."""
+    model_sd, _, meta = read_checkpoint(path)
+    cfg = from_dict(PretrainConfig, meta["config"], f"{path}: metadata config")
+    planner = build_planner(meta["kind"], model_sd["vocabulary"].numpy(), cfg.model, cfg.seed)
+    planner.load_state_dict(model_sd)
+    planner.eval()
+    return planner, meta
+
+
+def plan_all(planner: Planner, fs: FeatureSet, batch: int = 256) -> np.ndarray:
+    """The chosen plan [N, 8, 3] of every scene of ``fs`` (eval mode, no grad)."""
+    planner.eval()
+    plans = []
+    with torch.no_grad():
+        for s in range(0, len(fs), batch):
+            idx = np.arange(s, min(s + batch, len(fs)))
+            plans.append(planner.mode(observation(fs, idx, privileged=planner.privileged)).double().numpy())
+    return np.concatenate(plans)

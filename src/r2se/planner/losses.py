@@ -1,0 +1,77 @@
+"""The pretraining losses as pure functions (each with a hand-computed test).
+
+L_pretrain = w_det L_det + w_seg L_seg + alpha KL(pi_exp || pi_theta) + sum_k w_k BCE(sub-score k)
+
+* soft target (GTRS ``hydra_kd_imi_agent_loss``): pi_exp,i = softmax_i(-sum_t sum_{x,y,h} (V_i,t - tau_t)^2 / sigma)
+* KL(p || q) = sum_i p_i (log p_i - log q_i), with 0 log 0 = 0
+* detection: DETR-style Hungarian matching (scipy) on L1 box cost + objectness, then BCE on
+  objectness and L1 on the matched, scaled boxes
+* segmentation: per-pixel BCE over the semantic channels
+* sub-scores: BCE with soft labels (the score cache's NC, DAC, TTC, C, EP of every vocabulary entry)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor
+
+# columns of the score cache (NC, DAC, DDC, TTC, EP, C, PDMS) feeding the heads NC, DAC, TTC, C, EP
+CACHE_TO_HEADS = (0, 1, 3, 5, 4)
+
+
+def soft_target(vocabulary: Tensor, expert: Tensor, sigma: float) -> Tensor:
+    """pi_exp [B, M] from the vocabulary [M, 8, 3] and expert plans [B, 8, 3]; sigma in [m^2 + rad^2]."""
+    d2 = ((vocabulary[None] - expert[:, None]) ** 2).sum(dim=(2, 3))  # [B, M]
+    return torch.softmax(-d2 / sigma, dim=1)
+
+
+def kl_divergence(p: Tensor, log_q: Tensor) -> Tensor:
+    """KL(p || q) per row [B] for a target distribution p [B, M] and log-probabilities log_q [B, M]."""
+    log_p = torch.where(p > 0, p.clamp_min(1e-30).log(), torch.zeros_like(p))
+    return (p * (log_p - log_q)).sum(dim=1)
+
+
+def match_detections(pred_boxes: np.ndarray, pred_logits: np.ndarray, gt_boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian matching of Q predictions to G ground-truth boxes (all scaled): (pred_idx, gt_idx).
+
+    Cost = L1 distance of the boxes - sigmoid(objectness) (DETR's class term)."""
+    if len(gt_boxes) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    cost = np.abs(pred_boxes[:, None] - gt_boxes[None]).sum(-1) - 1.0 / (1.0 + np.exp(-pred_logits))[:, None]
+    rows, cols = linear_sum_assignment(cost)
+    return rows.astype(np.int64), cols.astype(np.int64)
+
+
+def detection_loss(pred_boxes: Tensor, pred_logits: Tensor, gt_boxes: Tensor, gt_mask: Tensor,
+                   box_scale: Tensor) -> tuple[Tensor, Tensor]:
+    """(objectness BCE, matched L1) for predictions [B, Q, 6] / [B, Q] and targets [B, A, 6] / [B, A]."""
+    pb = pred_boxes / box_scale
+    gb = gt_boxes / box_scale
+    target = torch.zeros_like(pred_logits)
+    l1 = pred_logits.new_zeros(())
+    n_gt = 0
+    pb_np, pl_np = pb.detach().cpu().numpy(), pred_logits.detach().cpu().numpy()
+    for b in range(pb.shape[0]):
+        gt_idx_all = torch.nonzero(gt_mask[b]).squeeze(1)
+        r, c = match_detections(pb_np[b], pl_np[b], gb[b, gt_idx_all].cpu().numpy())
+        if len(r):
+            r_t, c_t = torch.from_numpy(r), gt_idx_all[torch.from_numpy(c)]
+            target[b, r_t] = 1.0
+            l1 = l1 + (pb[b, r_t] - gb[b, c_t]).abs().sum()
+            n_gt += len(r)
+    cls = F.binary_cross_entropy_with_logits(pred_logits, target)
+    return cls, l1 / max(n_gt, 1)
+
+
+def segmentation_loss(logits: Tensor, target: Tensor) -> Tensor:
+    """Per-pixel BCE of semantic logits [B, S, H, W] against a binary map [B, S, H, W]."""
+    return F.binary_cross_entropy_with_logits(logits, target.float())
+
+
+def subscore_loss(logits: Tensor, targets: Tensor, weights: Tensor) -> Tensor:
+    """sum_k w_k mean BCE(logits[..., k], targets[..., k]) for logits / soft targets [B, M, 5]."""
+    bce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none").mean(dim=(0, 1))  # [5]
+    return (bce * weights).sum()

@@ -1,0 +1,80 @@
+"""Pretraining: resume equals an uninterrupted run, same seed same weights, checkpoints carry provenance."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors import safe_open
+
+from r2se import pipeline
+from r2se.config import ModelConfig, PretrainConfig
+from r2se.planner.base import check_planner
+from r2se.planner.imitation import load_planner, observation, plan_all, pretrain
+
+CFG = PretrainConfig(model=ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=2, n_detection_queries=8),
+                     vocab_size=32, epochs=2, batch_size=32, warmup_steps=2, threads=1)
+
+
+@pytest.fixture(scope="module")
+def smoke_train(smoke_data):
+    voc = pipeline.vocabulary(smoke_data, CFG.vocab_size, 0)
+    fs = pipeline.features(smoke_data, "train", 0, progress=False)
+    scores = pipeline.score_cache(smoke_data, voc, "train", fs.tokens, progress=False)
+    return voc, fs, scores
+
+
+def _weights(planner):
+    return {k: v.clone() for k, v in planner.state_dict().items()}
+
+
+def test_resume_equals_uninterrupted(smoke_train, tmp_path):
+    voc, fs, scores = smoke_train
+    full = pretrain(CFG, fs, voc.poses, tmp_path / "full", scores=scores, progress=False, tensorboard=False)
+    part = pretrain(CFG, fs, voc.poses, tmp_path / "cut", scores=scores, progress=False, stop_after_epochs=1,
+                    tensorboard=False)
+    assert not (tmp_path / "cut" / "model.safetensors").exists()  # interrupted: only last.safetensors
+    w_part = _weights(part)
+    resumed = pretrain(CFG, fs, voc.poses, tmp_path / "cut", scores=scores, progress=False, tensorboard=False)
+    a, b = _weights(full), _weights(resumed)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from the uninterrupted run"
+    assert any(not torch.equal(a[k], w_part[k]) for k in a)  # the second epoch did train
+
+
+def test_same_seed_same_weights_other_seed_differs(smoke_train, tmp_path):
+    voc, fs, _ = smoke_train
+    cfg = PretrainConfig(**{**CFG.__dict__, "epochs": 1})
+    a = _weights(pretrain(cfg, fs, voc.poses, tmp_path / "a", kind="ego_mlp", progress=False, tensorboard=False))
+    b = _weights(pretrain(cfg, fs, voc.poses, tmp_path / "b", kind="ego_mlp", progress=False, tensorboard=False))
+    c = _weights(pretrain(PretrainConfig(**{**cfg.__dict__, "seed": 1}), fs, voc.poses, tmp_path / "c",
+                          kind="ego_mlp", progress=False, tensorboard=False))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+def test_checkpoint_provenance_and_reload(smoke_train, tmp_path):
+    voc, fs, scores = smoke_train
+    cfg = PretrainConfig(**{**CFG.__dict__, "epochs": 1})
+    planner = pretrain(cfg, fs, voc.poses, tmp_path, scores=scores, progress=False, tensorboard=True)
+    path = tmp_path / "model.safetensors"
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads(f.metadata()["r2se"])
+    assert meta["format"] == "r2se.checkpoint/1" and meta["kind"] == "generalist"
+    assert meta["data_fingerprint"] == fs.fingerprint and meta["git_commit"]
+    assert meta["config"]["model"]["d_model"] == 32 and meta["history"][0]["epoch"] == 1
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    loaded, _ = load_planner(path)
+    idx = np.arange(8)
+    with torch.no_grad():
+        assert torch.equal(planner.eval()(observation(fs, idx)).log_probs, loaded(observation(fs, idx)).log_probs)
+    assert check_planner(loaded, observation(fs, idx)).ok
+    plans = plan_all(loaded, fs)
+    assert plans.shape == (len(fs), 8, 3) and np.isfinite(plans).all()
+
+
+def test_bad_checkpoint_is_named(tmp_path):
+    bad = tmp_path / "x.safetensors"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="x.safetensors"):
+        load_planner(bad)
