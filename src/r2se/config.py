@@ -58,7 +58,7 @@ class PretrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     vocab_size: int = 256  # M; 8192 is supported (slow on CPU)
     vocab_seed: int = 0
-    epochs: int = 16
+    epochs: int = 10
     batch_size: int = 64
     lr: float = 2e-3  # AdamW peak learning rate (linear warm-up, then cosine to lr_min)
     lr_min: float = 2e-5
@@ -170,3 +170,91 @@ def _merge(a: dict, b: dict) -> dict:
     for k, v in b.items():
         out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
+
+
+@dataclass(frozen=True)
+class MineConfig:
+    """Hard-case allocation: F_X = (1 - PDMS) + beta_per F_per + beta_ent F_ent; D_hard = top eps percent."""
+
+    beta_per: float = 0.1
+    beta_ent: float = 0.01
+    eps_percent: float = 1.0  # D_hard = scenes with F_X at or above the (100 - eps) percentile
+    clip_halfwidth: int = 2  # a hard case's clip: its window +- this many windows of the same episode
+    n_normal_clips: int = 2  # L retrieved normal clips per hard case
+    retrieval: str = "same_log"  # "same_log" (AlgEngine) or "random" (anywhere in the training split)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.eps_percent <= 100:
+            raise ConfigError(f"mine.eps_percent = {self.eps_percent}: a percentage in (0, 100]")
+        if self.beta_per < 0 or self.beta_ent < 0 or self.clip_halfwidth < 0 or self.n_normal_clips < 0:
+            raise ConfigError("mine: beta_per, beta_ent, clip_halfwidth and n_normal_clips must be >= 0")
+        if self.retrieval not in ("same_log", "random"):
+            raise ConfigError(f"mine.retrieval = {self.retrieval!r}: use 'same_log' or 'random'")
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """K ensembles of rank-r LoRA adapters on the frozen generalist's planning head."""
+
+    k: int = 6
+    rank: int = 16
+    # glob patterns over module names (plain nn.Linear only); default: the planning head
+    targets: tuple[str, ...] = ("status_to_query", "layers.*.ffn.*", "imi_head.*", "score_head.*")
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "targets", tuple(self.targets))
+        if self.k < 1 or self.rank < 1:
+            raise ConfigError(f"adapters: k = {self.k} and rank = {self.rank} must be >= 1")
+        if not self.targets:
+            raise ConfigError("adapters.targets: name at least one module pattern, e.g. 'imi_head.*'")
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Reinforced fine-tuning (Eq. 11, Algorithm 1): GRPO over G sampled candidates per RL scene."""
+
+    adapters: AdapterConfig = field(default_factory=AdapterConfig)
+    epochs: int = 12
+    batch_size: int = 32  # scenes per step
+    group_size: int = 16  # G candidates sampled per scene and member
+    inner_steps: int = 2  # gradient steps per sampled group (importance weights != 1 after the first)
+    lr: float = 1e-3
+    w_reward: float = 1.0  # GRPO-RL: reward (PDMS) advantage
+    lam: float = 0.5  # GRPO-Cost: lambda of the cost C = sum over NC, DAC, EP, TTC, C of (1 - sub-score)
+    alpha_pretrain: float = 0.5  # imitation (KL + sub-score BCE) kept on the RL set
+    is_clip: float = 5.0  # importance weights are clipped to [0, is_clip] (a safety bound; logged)
+    bootstrap: bool = True  # each member trains on its own bootstrap resample of the RL set
+    seed: int = 0
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if isinstance(self.adapters, dict):
+            object.__setattr__(self, "adapters", from_dict(AdapterConfig, self.adapters))
+        if self.group_size < 2:
+            raise ConfigError(f"refine.group_size = {self.group_size}: group-relative advantages need G >= 2")
+        if self.epochs < 1 or self.batch_size < 1 or self.inner_steps < 1:
+            raise ConfigError("refine: epochs, batch_size and inner_steps must be >= 1")
+        if min(self.w_reward, self.lam, self.alpha_pretrain) < 0:
+            raise ConfigError("refine: w_reward, lam and alpha_pretrain must be >= 0")
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """Self-aware expansion (Eq. 16 / Algorithm 2): specialist iff P_tail(U) > sigma (as the paper writes)."""
+
+    sigma: float = 0.75
+    tail: str = "gpd"  # gpd | power_law | lognormal | percentile | kde
+    specialist_when: str = "cdf_above"  # "cdf_above": specialist iff P(U) > sigma (Eq. 16); "cdf_below": reversed
+    u0: str = "zero"  # GPD location: "zero" (U >= 0) or "min" (just below the smallest hard-case U)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.sigma <= 1:
+            raise ConfigError(f"gate.sigma = {self.sigma}: a probability in [0, 1]")
+        if self.tail not in ("gpd", "power_law", "lognormal", "percentile", "kde"):
+            raise ConfigError(f"gate.tail = {self.tail!r}: gpd, power_law, lognormal, percentile or kde")
+        if self.specialist_when not in ("cdf_above", "cdf_below"):
+            raise ConfigError(f"gate.specialist_when = {self.specialist_when!r}: 'cdf_above' or 'cdf_below'")
+        if self.u0 not in ("zero", "min"):
+            raise ConfigError(f"gate.u0 = {self.u0!r}: 'zero' or 'min'")

@@ -107,31 +107,42 @@ class Generalist(Planner):
     def m(self) -> int:
         return int(self.vocabulary.shape[0])
 
-    def forward(self, obs: Observation) -> PlannerOutput:
+    def encode(self, obs: Observation) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """BEV tokens [B, T, d], ego embedding [B, d] and the perception predictions."""
         b = obs.batch_size
         tokens, f4, ego = self.encoder(obs.bev, obs.ego_status)  # [B, T, d], [B, 64, H/4, W/4], [B, d]
-        # perception
         semantic = F.interpolate(self.seg_head(f4), scale_factor=4, mode="bilinear", align_corners=False)
-        det = self.det_layer(self.det_queries.expand(b, -1, -1), tokens)  # [B, Q, d]
-        det = self.det_out(det)  # [B, Q, 7]
-        # planning: vocabulary queries (input-independent, computed once) + ego status
+        det = self.det_out(self.det_layer(self.det_queries.expand(b, -1, -1), tokens))  # [B, Q, 7]
+        aux = {"semantic_logits": semantic, "det_boxes": det[..., :6] * self.box_scale, "det_logits": det[..., 6]}
+        return tokens, ego, aux
+
+    def plan(self, tokens: Tensor, ego: Tensor, members: int = 1) -> tuple[Tensor, dict[str, Tensor]]:
+        """Planning head: log_probs [members * B, M] (member-major rows) and its head outputs.
+
+        ``members`` > 1 evaluates the head once on a stacked batch (the generalist plus the K
+        adapter members of :mod:`r2se.adapters`); with members = 1 it is the generalist alone."""
+        if members > 1:
+            tokens, ego = tokens.repeat(members, 1, 1), ego.repeat(members, 1)  # [members * B, ...]
         voc = (self.vocabulary / self.vocab_scale).flatten(1)  # [M, 24]
-        q = self.vocab_embed(voc)[None] + self.status_to_query(ego)[:, None]  # [B, M, d]
+        q = self.vocab_embed(voc)[None] + self.status_to_query(ego)[:, None]  # [members * B, M, d]
         for layer in self.layers:
             q = layer(q, tokens)
         q = self.norm_out(q)
-        imi = self.imi_head(q).squeeze(-1)  # [B, M]
-        aux = {"imi_logits": imi, "semantic_logits": semantic, "det_boxes": det[..., :6] * self.box_scale,
-               "det_logits": det[..., 6]}
+        imi = self.imi_head(q).squeeze(-1)  # [members * B, M]
+        heads = {"imi_logits": imi}
         logits = F.log_softmax(imi, dim=1)
         if self.score_head is not None:
-            s = self.score_head(q)  # [B, M, 5] logits of NC, DAC, TTC, C, EP
-            aux["subscore_logits"] = s
+            s = self.score_head(q)  # [members * B, M, 5] logits of NC, DAC, TTC, C, EP
+            heads["subscore_logits"] = s
             if self.cfg.selection == "hydra":
                 logits = hydra_policy_logits(logits, s, self.cfg)
-        log_probs = F.log_softmax(logits, dim=1)  # [B, M]
-        cand = self.vocabulary.expand(b, -1, -1, -1)  # [B, M, 8, 3] (a view, no copy)
-        return PlannerOutput(candidates=cand, log_probs=log_probs, aux=aux)
+        return F.log_softmax(logits, dim=1), heads
+
+    def forward(self, obs: Observation) -> PlannerOutput:
+        tokens, ego, aux = self.encode(obs)
+        log_probs, heads = self.plan(tokens, ego)  # [B, M]
+        cand = self.vocabulary.expand(obs.batch_size, -1, -1, -1)  # [B, M, 8, 3] (a view, no copy)
+        return PlannerOutput(candidates=cand, log_probs=log_probs, aux={**heads, **aux})
 
 
 def hydra_policy_logits(imi_log_probs: Tensor, subscore_logits: Tensor, cfg: ModelConfig) -> Tensor:

@@ -1,0 +1,83 @@
+"""The specialist: K LoRA adapter members over one frozen generalist, evaluated in one batched pass.
+
+``AdapterEnsemble.members(obs)`` runs the (frozen) encoder once and the planning head once on a
+member-stacked batch: log_probs [K + 1, B, M], row 0 the generalist, rows 1..K the members.
+Planners under the contract:
+
+* :class:`Specialist`: the ensemble mean policy pi_spec = (1/K) sum_k pi_{theta + dtheta_k} (Eq. 17);
+* :class:`r2se.expansion.gate.R2SEPlanner`: the gated choice between specialist and generalist.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from r2se.adapters.lora import inject, lora_layers, stacked
+from r2se.config import AdapterConfig
+from r2se.planner.base import Observation, Planner, PlannerOutput
+from r2se.planner.model import Generalist
+
+
+class AdapterEnsemble(nn.Module):
+    def __init__(self, generalist: Generalist, cfg: AdapterConfig = AdapterConfig()):
+        super().__init__()
+        for p in generalist.parameters():
+            p.requires_grad_(False)
+        self.generalist = generalist.eval()
+        self.cfg = cfg
+        self.targets = inject(generalist, cfg.targets, cfg.k, cfg.rank, cfg.seed)
+
+    @property
+    def k(self) -> int:
+        return self.cfg.k
+
+    def adapter_parameters(self) -> list[nn.Parameter]:
+        return [p for m in lora_layers(self.generalist) for p in (m.A, m.B)]
+
+    def adapter_state(self) -> dict[str, Tensor]:
+        return {n: p.detach().clone() for n, p in self.generalist.named_parameters() if n.endswith((".A", ".B"))}
+
+    def load_adapter_state(self, state: dict[str, Tensor]) -> None:
+        own = dict(self.generalist.named_parameters())
+        missing = [n for n in own if n.endswith((".A", ".B")) and n not in state]
+        if missing:
+            raise ValueError(f"adapter state lacks {missing[:3]} (other targets or K?)")
+        with torch.no_grad():
+            for n, v in state.items():
+                own[n].copy_(v)
+
+    def members(self, obs: Observation) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        """(log_probs [K + 1, B, M], head outputs [K + 1, B, ...], perception aux of the generalist)."""
+        b = obs.batch_size
+        with torch.no_grad():  # the encoder is frozen and carries no adapters
+            tokens, ego, aux = self.generalist.encode(obs)
+        with stacked(self.generalist):
+            log_probs, heads = self.generalist.plan(tokens, ego, members=self.k + 1)
+        k1 = self.k + 1
+        return (log_probs.reshape(k1, b, -1), {n: v.reshape(k1, b, *v.shape[1:]) for n, v in heads.items()}, aux)
+
+
+def ensemble_mean(member_log_probs: Tensor) -> Tensor:
+    """log of the mean policy, log (1/K) sum_k pi_k, from member log_probs [K, B, M] -> [B, M]."""
+    return torch.logsumexp(member_log_probs, dim=0) - math.log(member_log_probs.shape[0])
+
+
+class Specialist(Planner):
+    """The ensemble mean policy (no gate): R2SE's ID 4 row."""
+
+    name = "specialist"
+
+    def __init__(self, ensemble: AdapterEnsemble):
+        super().__init__()
+        self.ensemble = ensemble
+
+    def forward(self, obs: Observation) -> PlannerOutput:
+        from r2se.expansion.uncertainty import ensemble_uncertainty
+
+        lp, _, aux = self.ensemble.members(obs)
+        mean = ensemble_mean(lp[1:])  # [B, M]
+        cand = self.ensemble.generalist.vocabulary.expand(obs.batch_size, -1, -1, -1)
+        return PlannerOutput(cand, mean, {"uncertainty": ensemble_uncertainty(lp[1:].exp())})

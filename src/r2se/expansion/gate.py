@@ -1,0 +1,50 @@
+"""Self-aware expansion (Eq. 16, Algorithm 2): per scene, the specialist or the generalist.
+
+    use_specialist = P_tail(U) > sigma    (specialist_when = "cdf_above", the paper's Eq. 16)
+                   = P_tail(U) <= sigma   (specialist_when = "cdf_below", the reverse, for the ablation)
+
+with U the ensemble disagreement (Eq. 17) and P_tail the CDF of the tail model fitted on the
+hard cases' U. ``decide`` is pure; :class:`R2SEPlanner` applies it inside one batched forward.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from r2se.adapters.ensemble import AdapterEnsemble, ensemble_mean
+from r2se.config import GateConfig
+from r2se.expansion.gpd import TailModel
+from r2se.expansion.uncertainty import ensemble_uncertainty
+from r2se.planner.base import Observation, Planner, PlannerOutput
+
+
+def decide(p_tail: np.ndarray, sigma: float, specialist_when: str = "cdf_above") -> np.ndarray:
+    """Boolean [B]: True where the specialist plans."""
+    p_tail = np.asarray(p_tail)
+    if specialist_when == "cdf_above":
+        return p_tail > sigma
+    if specialist_when == "cdf_below":
+        return p_tail <= sigma
+    raise ValueError(f"specialist_when = {specialist_when!r}: 'cdf_above' or 'cdf_below'")
+
+
+class R2SEPlanner(Planner):
+    """Generalist + K-member specialist + tail-calibrated gate (ID 0)."""
+
+    name = "r2se"
+
+    def __init__(self, ensemble: AdapterEnsemble, tail: TailModel, cfg: GateConfig = GateConfig()):
+        super().__init__()
+        self.ensemble, self.tail, self.cfg = ensemble, tail, cfg
+
+    def forward(self, obs: Observation) -> PlannerOutput:
+        lp, _, _ = self.ensemble.members(obs)  # [K + 1, B, M]
+        spec = ensemble_mean(lp[1:])
+        u = ensemble_uncertainty(lp[1:].exp())  # [B]
+        p = self.tail.cdf(u.detach().double().numpy())
+        use = torch.from_numpy(decide(p, self.cfg.sigma, self.cfg.specialist_when))
+        log_probs = torch.where(use[:, None], spec, lp[0])
+        cand = self.ensemble.generalist.vocabulary.expand(obs.batch_size, -1, -1, -1)
+        return PlannerOutput(cand, log_probs, {"uncertainty": u, "p_tail": torch.from_numpy(p).float(),
+                                               "use_specialist": use.float()})

@@ -1,0 +1,169 @@
+"""Stage 3: reinforced refinement of the K adapter members on the RL set (Algorithm 1, step 4).
+
+Every step, each member k takes its own batch of S RL scenes (its own bootstrap resample and
+order), samples G candidates per scene from its current policy (``torch.Generator`` seeded by
+(seed, epoch, step)), reads rewards and costs of the candidates from the score cache, and takes
+``inner_steps`` gradient steps of
+
+    L = L_RL (GRPO, :mod:`r2se.refine.grpo`) + alpha_pretrain * (KL(pi_exp || pi_k) + sub-score BCE)
+
+on its adapters only. The generalist (encoder, heads, base weights) is frozen; the perception
+loss has no gradient with respect to planning-head adapters and is therefore not recomputed.
+One batched head pass evaluates all members. Checkpoint after every epoch (resumable).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from r2se.adapters.ensemble import AdapterEnsemble
+from r2se.adapters.lora import stacked
+from r2se.config import PretrainConfig, RefineConfig, from_dict, to_dict
+from r2se.planner.checkpoint import optimizer_state, read_checkpoint, save_checkpoint
+from r2se.planner.features import FeatureSet
+from r2se.planner.imitation import load_planner, observation
+from r2se.planner.losses import CACHE_TO_HEADS, kl_divergence, soft_target, subscore_loss
+from r2se.planner.model import Generalist
+from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, grpo_loss
+
+log = logging.getLogger("r2se.refine")
+
+
+def member_orders(rl_index: np.ndarray, k: int, epoch: int, cfg: RefineConfig) -> np.ndarray:
+    """Scene order [K, len(rl)] of every member in ``epoch``: a fixed bootstrap resample per member
+    (if ``bootstrap``), shuffled per epoch; deterministic in (seed, member, epoch)."""
+    out = []
+    for m in range(k):
+        base = rl_index
+        if cfg.bootstrap:
+            base = np.random.default_rng([cfg.seed, m, 7]).choice(rl_index, size=len(rl_index), replace=True)
+        out.append(np.random.default_rng([cfg.seed, m, epoch]).permutation(base))
+    return np.stack(out)
+
+
+def _adapter_module(ens: AdapterEnsemble) -> torch.nn.Module:
+    class _Adapters(torch.nn.Module):  # a view of just the adapter tensors, for checkpoints
+        def __init__(self, params):
+            super().__init__()
+            self.p = torch.nn.ParameterDict({n.replace(".", "__"): p for n, p in params.items()})
+
+    return _Adapters({n: p for n, p in ens.generalist.named_parameters() if n.endswith((".A", ".B"))})
+
+
+def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_index: np.ndarray, scores: np.ndarray,
+           out_dir: str | Path, progress: bool = True, stop_after_epochs: int | None = None,
+           tensorboard: bool = True) -> AdapterEnsemble:
+    """Train the adapters; ``scores`` [N, M, 7] aligned with ``fs``; writes ``adapters.safetensors``."""
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    generalist, gmeta = load_planner(generalist_path)
+    if not isinstance(generalist, Generalist):
+        raise ValueError(f"{generalist_path}: refinement needs a generalist checkpoint, got {gmeta['kind']}")
+    pcfg = from_dict(PretrainConfig, gmeta["config"])
+    ens = AdapterEnsemble(generalist, cfg.adapters)
+    params = ens.adapter_parameters()
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
+    view = _adapter_module(ens)
+    k, s_b, g_n = cfg.adapters.k, cfg.batch_size, cfg.group_size
+    steps = math.ceil(len(rl_index) / s_b)
+    key = {"refine": to_dict(cfg), "generalist": str(gmeta.get("data_fingerprint")) + str(gmeta.get("epoch")),
+           "rl": int(np.asarray(rl_index).sum()) * 1000003 % 2 ** 31 + len(rl_index), "data": fs.fingerprint}
+    last = out_dir / "last.safetensors"
+    start, history = 0, []
+    if last.exists():
+        sd, optim_t, meta = read_checkpoint(last)
+        if meta.get("key") == key:
+            view.load_state_dict(sd)
+            opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
+            start, history = int(meta["epoch"]), list(meta["history"])
+            log.info("resuming refinement at epoch %d/%d", start, cfg.epochs)
+    writer = None
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start * steps)
+    vocab = generalist.vocabulary
+    w_sc = torch.tensor(pcfg.w_subscores)
+    bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=f"refine K={k}", unit="step", disable=not progress)
+    for epoch in range(start, cfg.epochs):
+        if stop_after_epochs is not None and epoch >= stop_after_epochs:
+            break
+        orders = member_orders(np.asarray(rl_index), k, epoch, cfg)  # [K, n_rl]
+        sums: dict[str, float] = {}
+        for step in range(steps):
+            idx = orders[:, step * s_b:(step + 1) * s_b]  # [K, S]
+            s = idx.shape[1]
+            flat = idx.reshape(-1)
+            obs = observation(fs, flat)
+            with torch.no_grad():
+                tokens, ego, _ = generalist.encode(obs)  # [K S, T, d], [K S, d]
+            tokens = torch.cat([tokens[:s], tokens])  # row block 0: the generalist (layout only)
+            ego = torch.cat([ego[:s], ego])
+            gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, epoch, step]).integers(2 ** 62)))
+            expert = torch.from_numpy(fs.expert[flat])
+            target = soft_target(vocab, expert, pcfg.sigma)  # [K S, M]
+            sc_t = torch.from_numpy(scores[flat][..., list(CACHE_TO_HEADS)]).float()  # [K S, M, 5]
+            cand = logp_old = None
+            for inner in range(cfg.inner_steps):
+                with stacked(generalist):
+                    lp, heads = generalist.plan(tokens, ego, members=1)  # [(K+1) S, M]
+                lp_m = lp[s:]  # [K S, M] member rows
+                if cand is None:
+                    cand = torch.multinomial(lp_m.detach().exp(), g_n, replacement=True, generator=gen)  # [K S, G]
+                    logp_old = torch.gather(lp_m, 1, cand).detach()
+                    sub = torch.from_numpy(np.take_along_axis(scores[flat], cand.numpy()[..., None], 1)).float()
+                    rewards = sub[..., PDMS_COL]  # [K S, G]
+                    costs = cost(sub[..., list(COST_COLS)])
+                logp_new = torch.gather(lp_m, 1, cand)
+                l_rl, st = grpo_loss(logp_new, logp_old, rewards, costs, cfg.w_reward, cfg.lam, cfg.is_clip)
+                l_rl = l_rl * k  # mean over members' scenes -> sum over members (disjoint parameters)
+                imi = torch.log_softmax(heads["imi_logits"][s:], dim=1)
+                l_kl = kl_divergence(target, imi).mean()
+                l_sc = subscore_loss(heads["subscore_logits"][s:], sc_t, w_sc) if "subscore_logits" in heads \
+                    else torch.zeros(())
+                loss = l_rl + cfg.alpha_pretrain * k * (l_kl + l_sc)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+            parts = {"loss": float(loss.detach()), "rl": float(l_rl.detach()) / k, "kl": float(l_kl.detach()),
+                     "subscore_bce": float(l_sc.detach()), "reward_mean": float(rewards.mean()),
+                     **st, **{f"sample_{n}": float(sub[..., c].mean()) for n, c in
+                              zip(("NC", "DAC", "DDC", "TTC", "EP", "C"), range(6))}}
+            for n, v in parts.items():
+                sums[n] = sums.get(n, 0.0) + v
+            if writer is not None:
+                for n, v in parts.items():
+                    writer.add_scalar(f"refine/{n}", v, epoch * steps + step)
+            bar.update(1)
+            bar.set_postfix(epoch=epoch + 1, reward=f"{parts['reward_mean']:.3f}", IS=f"{parts['is_mean']:.2f}")
+        rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()}}
+        history.append(rec)
+        log.info("refine epoch %s", json.dumps(rec))
+        save_checkpoint(last, view, {"key": key, "epoch": epoch + 1, "history": history}, opt)
+    bar.close()
+    if writer is not None:
+        writer.close()
+    if len(history) == cfg.epochs:
+        save_checkpoint(out_dir / "adapters.safetensors", view,
+                        {"key": key, "epoch": cfg.epochs, "history": history, "refine": to_dict(cfg),
+                         "generalist": str(generalist_path)})
+    return ens
+
+
+def load_ensemble(generalist_path: str | Path, adapters_path: str | Path) -> tuple[AdapterEnsemble, dict]:
+    """The refined ensemble from a generalist checkpoint and an ``adapters.safetensors``."""
+    sd, _, meta = read_checkpoint(adapters_path)
+    cfg = from_dict(RefineConfig, meta["refine"], f"{adapters_path}: metadata refine")
+    generalist, _ = load_planner(generalist_path)
+    ens = AdapterEnsemble(generalist, cfg.adapters)
+    _adapter_module(ens).load_state_dict(sd)
+    return ens.eval(), meta
