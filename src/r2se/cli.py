@@ -294,6 +294,38 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK if ok else EXIT_ERROR
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from r2se.config import ConfigError
+    from r2se.run import STAGES, Run, load_run_config
+
+    try:
+        cfg = load_run_config(args.config, args.set or [], args.preset, args.seed)
+    except ConfigError as exc:
+        raise BadInput(str(exc)) from None
+    bad = [f for f in args.force or [] if f not in STAGES]
+    if bad:
+        raise BadInput(f"--force {bad[0]}: unknown stage; stages: {', '.join(STAGES)}")
+    out = Path(args.out or Path("runs") / f"{cfg.preset}-s{cfg.seed}")
+    summary = Run(cfg, out, progress=not args.no_progress).run(force=tuple(args.force or ()))
+    print((out / "report" / "report.md").read_text())
+    print(f"ID0 (R2SE) test PDMS {100 * summary['ID0']['test']['PDMS']:.1f} vs ID1 (generalist) "
+          f"{100 * summary['ID1']['test']['PDMS']:.1f}; specialist share {100 * summary['specialist_share']:.1f}%")
+    print(f"wrote {out / 'report'}")
+    return EXIT_OK
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from r2se.report import aggregate
+
+    runs = [Path(r) for r in args.runs]
+    missing = [str(r) for r in runs if not (r / "report" / "summary.json").exists()]
+    if missing:
+        raise BadInput(f"--runs: no report/summary.json in {missing}; finish them with r2se run first")
+    aggregate(runs, Path(args.out))
+    print((Path(args.out) / "report.md").read_text())
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="r2se",
@@ -380,6 +412,25 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--stop-after-epochs", type=int, help=argparse.SUPPRESS)
     pp.add_argument("--no-progress", action="store_true")
     pp.set_defaults(func=cmd_pretrain)
+
+    pr = sub.add_parser("run", help="the whole pipeline: data, pretrain, mine, refine, calibrate, evaluate, report",
+                        description="Runs every stage on an embedded benchmark preset; each stage writes <out>/<stage>/ "
+                                    "with its artifact and config. A rerun skips finished stages; --force STAGE "
+                                    "redoes that stage and the ones after it. Killed runs resume.")
+    pr.add_argument("--preset", choices=["smoke", "default", "large"], help="benchmark preset (default: default)")
+    pr.add_argument("--out", help="run folder (default runs/<preset>-s<seed>)")
+    pr.add_argument("--seed", type=int, help="seed of every stage (default 0)")
+    pr.add_argument("--config", help="YAML file of RunConfig fields, e.g. configs/smoke.yaml")
+    pr.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a field, e.g. refine.epochs=4 or gate.sigma=0.5")
+    pr.add_argument("--force", action="append", metavar="STAGE", help="redo STAGE and every later stage (repeatable)")
+    pr.add_argument("--no-progress", action="store_true")
+    pr.set_defaults(func=cmd_run)
+
+    prep = sub.add_parser("report", help="aggregate finished runs (seeds) into mean and std tables")
+    prep.add_argument("runs", nargs="+", help="run folders of r2se run")
+    prep.add_argument("--out", default="runs/report", help="output folder (default runs/report)")
+    prep.set_defaults(func=cmd_report)
 
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
     pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")

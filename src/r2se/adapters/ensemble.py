@@ -81,3 +81,23 @@ class Specialist(Planner):
         mean = ensemble_mean(lp[1:])  # [B, M]
         cand = self.ensemble.generalist.vocabulary.expand(obs.batch_size, -1, -1, -1)
         return PlannerOutput(cand, mean, {"uncertainty": ensemble_uncertainty(lp[1:].exp())})
+
+
+def merged_member(ensemble: AdapterEnsemble, k: int) -> Generalist:
+    """A standalone copy of the generalist with member k's adapters merged into its weights
+    (W' = W + (1/r) (A_k B_k)^T), or the plain generalist for k = 0. For export and for checking
+    the batched forward against a loop over members."""
+    import copy
+
+    from r2se.adapters.lora import LoRAEnsembleLinear
+
+    model = copy.deepcopy(ensemble.generalist)
+    for name, mod in list(model.named_modules()):
+        if isinstance(mod, LoRAEnsembleLinear):
+            lin = copy.deepcopy(mod.base)
+            if k > 0:
+                with torch.no_grad():
+                    lin.weight += (mod.A[k - 1] @ mod.B[k - 1]).T / mod.r
+            parent_name, _, child = name.rpartition(".")
+            setattr(model.get_submodule(parent_name) if parent_name else model, child, lin)
+    return model.eval()

@@ -1,0 +1,17 @@
+# The defaults of r2se run on the embedded default preset, written out (every field is optional).
+preset: default
+pretrain:
+  vocab_size: 256
+  epochs: 10
+  batch_size: 64
+  lr: 0.002
+  sigma: 0.5
+  model: {d_model: 64, n_heads: 4, d_ffn: 128, n_decoder_layers: 3, selection: hydra}
+mine: {beta_per: 0.1, beta_ent: 0.01, eps_percent: 1.0, clip_halfwidth: 2, n_normal_clips: 2, retrieval: same_log}
+refine:
+  epochs: 12
+  group_size: 16
+  lam: 0.5
+  alpha_pretrain: 0.5
+  adapters: {k: 6, rank: 16}
+gate: {sigma: 0.75, tail: gpd, specialist_when: cdf_above}

@@ -1,0 +1,250 @@
+"""The run report: ``report/summary.json``, ``report/report.md`` and its PNGs; and the seed aggregate.
+
+Definitions (test split, against the generalist ID1, per scene PDMS):
+* forget rate FR = share of scenes whose PDMS drops (the paper's Eq. for FR);
+* HIR / HFR (hard improve / forget rate) = share of scenes whose PDMS rises / drops by >= 0.5
+  (an "extreme shift": typically a failure turned into a pass, or the reverse);
+* remaining hard cases = share of the generalist's failures (PDMS < 0.5) that still fail.
+Gate variants (tails, sigma sweep) mix the per-scene results of ID1 and ID4 by the gate's decision,
+so they need no new simulation.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from r2se.data.io import atomic_write_bytes
+
+KEYS = ("NC", "DAC", "TTC", "C", "EP", "PDMS")
+IDS = ("ID0", "ID1", "ID2", "ID3", "ID4")
+BASELINE_ROWS = ("constant_velocity", "ego_mlp", "expert", "pdm_closed")
+
+
+def _mpl():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_gpd(u: np.ndarray, tail_path: Path, sigma: float, out: Path) -> None:
+    """Hard-case uncertainties (histogram), the fitted GPD density and the gate threshold."""
+    from r2se.expansion.gpd import TailModel
+
+    plt = _mpl()
+    t = TailModel.load(tail_path)
+    grid = np.linspace(0, max(u.max() * 1.5, 1e-9), 400)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    ax.hist(u, bins=max(5, len(u) // 3), density=True, alpha=0.5, label=f"hard-case U (n = {len(u)})")
+    ax.plot(grid, t.pdf(grid), "r-", label=f"GPD xi = {t.params['xi']:.3f}, beta = {t.params['beta']:.3g}")
+    cdf = t.cdf(grid)
+    thr = grid[np.searchsorted(cdf, sigma)] if cdf[-1] >= sigma else grid[-1]
+    ax.axvline(thr, color="k", ls="--", label=f"P_GPD(U) = sigma = {sigma} at U = {thr:.3g}")
+    ax.set_xlabel("ensemble uncertainty U (Eq. 17)")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=8)
+    ax.set_title("GPD fit on the hard cases; specialist where P_GPD(U) > sigma")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def read_rows(path: Path) -> dict[str, dict[str, dict]]:
+    """per_scene.csv -> {planner: {token: row}} with floats for the sub-scores."""
+    out: dict[str, dict[str, dict]] = {}
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            for k in ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS"):
+                r[k] = float(r[k])
+            r["hard"] = r["hard"] == "True"
+            out.setdefault(r["planner"], {})[r["token"]] = r
+    return out
+
+
+def _mean(rows: list[dict]) -> dict[str, float]:
+    return {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in KEYS}
+
+
+def shift_stats(new: np.ndarray, old: np.ndarray) -> dict[str, float]:
+    fail = old < 0.5
+    return {"forget_rate": float(np.mean(new < old - 1e-9)), "improve_rate": float(np.mean(new > old + 1e-9)),
+            "HIR": float(np.mean(new >= old + 0.5)), "HFR": float(np.mean(new <= old - 0.5)),
+            "remaining_hard": float(np.mean(new[fail] < 0.5)) if fail.any() else 0.0,
+            "generalist_failures": int(fail.sum())}
+
+
+def write_report(run) -> dict:
+    from r2se.expansion.gate import decide
+    from r2se.expansion.gpd import TAILS, TailModel
+
+    out = run.out / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    rows = read_rows(run.out / "evaluate" / "per_scene.csv")
+    tokens = sorted(rows["ID1"])
+    hard = np.array([rows["ID1"][t]["hard"] for t in tokens])
+    summary: dict = {}
+    for name in IDS:
+        if name in rows:
+            rs = [rows[name][t] for t in tokens]
+            summary[name] = {"test": _mean(rs), "hard": _mean([r for r, h in zip(rs, hard) if h])}
+    summary["baselines"] = {n: {"test": _mean([rows[n][t] for t in tokens]),
+                                "hard": _mean([rows[n][t] for t, h in zip(tokens, hard) if h])}
+                            for n in BASELINE_ROWS if n in rows}
+    g = np.array([rows["ID1"][t]["PDMS"] for t in tokens])
+    shifts = {n: shift_stats(np.array([rows[n][t]["PDMS"] for t in tokens]), g) for n in IDS if n in rows and n != "ID1"}
+    summary["forget_rate"] = shifts["ID0"]["forget_rate"]
+    summary["shifts"] = shifts
+    gate_rows = {r["token"]: r for r in csv.DictReader(open(run.out / "evaluate" / "gate.csv", newline=""))}
+    u = np.array([float(gate_rows[t]["uncertainty"]) for t in tokens])
+    use = np.array([gate_rows[t]["use_specialist"] == "1" for t in tokens])
+    summary["specialist_share"] = float(use.mean())
+    summary["fallback_share"] = float(1 - use.mean())
+    s4 = {k: np.array([rows["ID4"][t][k] for t in tokens]) for k in KEYS}
+    s1 = {k: np.array([rows["ID1"][t][k] for t in tokens]) for k in KEYS}
+
+    def mixed(mask: np.ndarray) -> dict:
+        d = {k: float(np.where(mask, s4[k], s1[k]).mean()) for k in KEYS}
+        d["hard_PDMS"] = float(np.where(mask, s4["PDMS"], s1["PDMS"])[hard].mean()) if hard.any() else float("nan")
+        d["specialist_share"] = float(mask.mean())
+        return d
+
+    gc = run.cfg.gate
+    summary["tails"] = {}
+    for kind in TAILS:
+        t = TailModel.load(run.out / "calibrate" / f"tail_{kind}.json")
+        summary["tails"][kind] = mixed(decide(t.cdf(u), gc.sigma, gc.specialist_when))
+    gpd = TailModel.load(run.out / "calibrate" / f"tail_{gc.tail}.json")
+    p = gpd.cdf(u)
+    summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when)) for s in run.cfg.sigma_sweep}
+    summary["oracle_gate"] = mixed(s4["PDMS"] > s1["PDMS"])  # upper bound: the better of the two per scene
+    summary["stage_seconds"] = {k: round(v, 1) for k, v in run.seconds.items()}
+    summary["mine"] = json.loads((run.out / "mine" / "done.json").read_text())
+    summary["gate"] = {"sigma": gc.sigma, "tail": gc.tail, "specialist_when": gc.specialist_when}
+    summary["seed"] = run.cfg.seed
+    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+    _plots(run, out, summary, tokens, rows, s1, s4)
+    pics = "\n".join(f"![{p.stem}]({p.name})" for p in sorted(out.glob("scene_*.png")))
+    atomic_write_bytes(out / "report.md", (markdown(summary) + "\nMost improved / degraded test scenes (ID0 vs ID1; "
+                       "plans: generalist, specialist):\n\n" + pics + "\n").encode())
+    return summary
+
+
+def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
+    import shutil
+
+    from r2se.bench.stats import find_scene
+    from r2se.bench.show import draw_scene
+
+    shutil.copyfile(run.out / "calibrate" / "gpd_fit.png", out / "gpd_fit.png")
+    plt = _mpl()
+    sw = summary["sigma_sweep"]
+    xs = [float(s) for s in sw]
+    fig, ax = plt.subplots(figsize=(6.0, 3.6), dpi=110)
+    ax.plot(xs, [100 * sw[s]["PDMS"] for s in sw], "o-", label="test PDMS (ID0)")
+    ax.axhline(100 * summary["ID1"]["test"]["PDMS"], color="gray", ls="--", label="generalist (ID1)")
+    ax.set_xlabel("sigma")
+    ax.set_ylabel("PDMS x100")
+    ax2 = ax.twinx()
+    ax2.plot(xs, [100 * sw[s]["specialist_share"] for s in sw], "s:", color="tab:orange", label="specialist share %")
+    ax2.set_ylabel("specialist share [%]")
+    fig.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(out / "sigma_sweep.png")
+    plt.close(fig)
+    d0 = np.array([rows["ID0"][t]["PDMS"] for t in tokens]) - s1["PDMS"]
+    order = np.argsort(d0, kind="stable")
+    picks = [("improved", i) for i in order[::-1][:3] if d0[i] > 0] + [("degraded", i) for i in order[:3] if d0[i] < 0]
+    gen_plans = {r["token"]: r for r in csv.DictReader(open(run.out / "evaluate" / "gate.csv", newline=""))}
+    voc = run.vocab().poses
+    for n, (what, i) in enumerate(picks):
+        t = tokens[i]
+        scene = find_scene(run.cfg.data_dir, t)
+        gr = gen_plans[t]
+        plans = np.stack([voc[int(gr["generalist_choice"])], voc[int(gr["specialist_choice"])]])
+        pd = np.array([s1["PDMS"][i], s4["PDMS"][i]])
+        title = (f"{what}: {t}\ngeneralist PDMS {pd[0]:.2f} vs specialist {pd[1]:.2f}; "
+                 f"gate {'specialist' if gr['use_specialist'] == '1' else 'generalist'} (U = {float(gr['uncertainty']):.3g})")
+        draw_scene(scene, out / f"scene_{what}_{n}.png", candidates=plans, pdms=pd, title=title)
+
+
+def _table(rows: dict[str, dict], keys=KEYS) -> list[str]:
+    lines = ["| | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for name, d in rows.items():
+        lines.append(f"| {name} | " + " | ".join(_fmt(d[k]) for k in keys) + " |")
+    return lines
+
+
+def _fmt(v) -> str:
+    if isinstance(v, dict):
+        return f"{100 * v['mean']:.1f} ± {100 * v['std']:.1f}"
+    return f"{100 * v:.1f}"
+
+
+def markdown(s: dict) -> str:
+    lines = [f"# R2SE run report (seed {s.get('seed')})", "",
+             "Roadmap (x100): ID1 IL | ID2 IL + GRPO-cost | ID3 GRPO-cost + RL, no IL | ID4 IL + cost + RL | "
+             "ID0 ID4 + expansion", "", "**test**", ""]
+    lines += _table({k: s[k]["test"] for k in IDS if k in s})
+    lines += ["", "**hard subset of test**", ""]
+    lines += _table({k: s[k]["hard"] for k in IDS if k in s})
+    lines += ["", "**baselines (test)**", ""]
+    lines += _table({k: v["test"] for k, v in s["baselines"].items()})
+    lines += ["", "**against the generalist (test)**", "",
+              "| | forget rate | improve rate | HIR | HFR | remaining hard |", "|---|---|---|---|---|---|"]
+    for k, v in s["shifts"].items():
+        lines.append(f"| {k} | {100 * v['forget_rate']:.1f}% | {100 * v['improve_rate']:.1f}% | {100 * v['HIR']:.1f}% | "
+                     f"{100 * v['HFR']:.1f}% | {100 * v['remaining_hard']:.1f}% of {v['generalist_failures']} |")
+    lines += ["", f"Gate: {s['gate']}; specialist share {100 * s['specialist_share']:.1f}%, "
+              f"fallback share {100 * s['fallback_share']:.1f}%.", "", "**tail distributions (same sigma)**", "",
+              "| tail | PDMS | hard PDMS | specialist share |", "|---|---|---|---|"]
+    for k, v in s["tails"].items():
+        lines.append(f"| {k} | {100 * v['PDMS']:.1f} | {100 * v['hard_PDMS']:.1f} | {100 * v['specialist_share']:.1f}% |")
+    lines.append(f"| oracle (better of the two per scene) | {100 * s['oracle_gate']['PDMS']:.1f} | "
+                 f"{100 * s['oracle_gate']['hard_PDMS']:.1f} | {100 * s['oracle_gate']['specialist_share']:.1f}% |")
+    lines += ["", "**sigma sweep (GPD)**", "", "| sigma | PDMS | hard PDMS | specialist share |", "|---|---|---|---|"]
+    for k, v in s["sigma_sweep"].items():
+        lines.append(f"| {k} | {100 * v['PDMS']:.1f} | {100 * v['hard_PDMS']:.1f} | {100 * v['specialist_share']:.1f}% |")
+    lines += ["", f"Stage seconds: {s['stage_seconds']}", "", "![GPD fit](gpd_fit.png)", "",
+              "![sigma sweep](sigma_sweep.png)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def aggregate(run_dirs: list[Path], out: Path) -> dict:
+    """Mean and std over seeds of every roadmap row and baseline; ``out/summary.json`` + ``out/report.md``."""
+    runs = [json.loads((Path(d) / "report" / "summary.json").read_text()) for d in run_dirs]
+    agg: dict = {"seeds": [r["seed"] for r in runs], "runs": [str(d) for d in run_dirs]}
+
+    def ms(vals):
+        return {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "values": [float(v) for v in vals]}
+
+    for name in IDS:
+        if all(name in r for r in runs):
+            agg[name] = {sub: {k: ms([r[name][sub][k] for r in runs]) for k in KEYS} for sub in ("test", "hard")}
+    agg["baselines"] = {n: {"test": {k: ms([r["baselines"][n]["test"][k] for r in runs]) for k in KEYS}}
+                        for n in runs[0]["baselines"]}
+    diff = [r["ID0"]["test"]["PDMS"] - r["ID1"]["test"]["PDMS"] for r in runs]
+    dhard = [r["ID0"]["hard"]["PDMS"] - r["ID1"]["hard"]["PDMS"] for r in runs]
+    agg["ID0_minus_ID1"] = {"test_PDMS": ms(diff), "hard_PDMS": ms(dhard)}
+    for k in ("forget_rate", "specialist_share", "fallback_share"):
+        agg[k] = ms([r[k] for r in runs])
+    agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "summary.json", json.dumps(agg, indent=2).encode())
+    lines = [f"# R2SE over seeds {agg['seeds']} (mean ± std, x100)", "", "**test**", ""]
+    lines += _table({k: agg[k]["test"] for k in IDS if k in agg})
+    lines += ["", "**hard subset**", ""] + _table({k: agg[k]["hard"] for k in IDS if k in agg})
+    lines += ["", "**baselines (test)**", ""] + _table({k: v["test"] for k, v in agg["baselines"].items()})
+    d = agg["ID0_minus_ID1"]
+    lines += ["", f"ID0 - ID1: test PDMS {100 * d['test_PDMS']['mean']:+.2f} ± {100 * d['test_PDMS']['std']:.2f}, "
+              f"hard PDMS {100 * d['hard_PDMS']['mean']:+.2f} ± {100 * d['hard_PDMS']['std']:.2f}; forget rate "
+              f"{100 * agg['forget_rate']['mean']:.1f} ± {100 * agg['forget_rate']['std']:.1f}%; specialist share "
+              f"{100 * agg['specialist_share']['mean']:.1f}%", ""]
+    atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
+    return agg

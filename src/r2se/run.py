@@ -1,0 +1,312 @@
+"""``r2se run``: the whole R2SE pipeline on an embedded benchmark preset, stage by stage.
+
+    data -> pretrain -> mine -> refine -> calibrate -> evaluate -> report
+
+Each stage writes ``<out>/<stage>/`` with its artifact, its ``config.json`` and a ``done.json``
+marker carrying a key of its config and inputs. A rerun skips stages whose marker matches;
+``force`` redoes a stage and every stage after it. Pretraining and refinement checkpoint every
+epoch and resume, the other stages are deterministic recomputations, so a run killed anywhere and
+rerun reaches the same final numbers.
+
+Roadmap variants (the paper's Table "Roadmap from Hydra-MDP to R2SE-MDP"):
+  ID1 IL (the generalist) | ID2 IL + GRPO-cost (no reward term) | ID3 GRPO-cost + GRPO-RL (no IL)
+  ID4 IL + cost + RL (specialist always on) | ID0 = ID4 + self-aware expansion (the gate)
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from r2se import pipeline
+from r2se.config import (ConfigError, GateConfig, MineConfig, PretrainConfig, RefineConfig, from_dict, load_config,
+                         to_dict)
+from r2se.data.io import atomic_write_bytes
+
+log = logging.getLogger("r2se.run")
+STAGES = ("data", "pretrain", "mine", "refine", "calibrate", "evaluate", "report")
+VARIANTS = {"ID4": {}, "ID2": {"w_reward": 0.0}, "ID3": {"alpha_pretrain": 0.0}}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    preset: str = "default"
+    seed: int = 0
+    data: str = ""  # benchmark folder; default data/<preset>
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    mine: MineConfig = field(default_factory=MineConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
+    ablations: bool = True  # also refine ID2 and ID3
+    sigma_sweep: tuple[float, ...] = (0.05, 0.25, 0.5, 0.75, 0.9, 0.95)
+    workers: int = 0  # 0: one per core
+
+    def __post_init__(self) -> None:
+        for name, cls in (("pretrain", PretrainConfig), ("mine", MineConfig), ("refine", RefineConfig),
+                          ("gate", GateConfig)):
+            if isinstance(getattr(self, name), dict):
+                object.__setattr__(self, name, from_dict(cls, getattr(self, name), name))
+        object.__setattr__(self, "sigma_sweep", tuple(float(s) for s in self.sigma_sweep))
+        if self.preset not in ("smoke", "default", "large"):
+            raise ConfigError(f"preset = {self.preset!r}: smoke, default or large")
+
+    @property
+    def data_dir(self) -> Path:
+        return Path(self.data or Path("data") / self.preset)
+
+    def seeded(self) -> "RunConfig":
+        """Every stage's seed follows the run seed (the data and the vocabulary stay fixed)."""
+        s = self.seed
+        ad = replace(self.refine.adapters, seed=s)
+        return replace(self, pretrain=replace(self.pretrain, seed=s), mine=replace(self.mine, seed=s),
+                       refine=replace(self.refine, seed=s, adapters=ad))
+
+
+def _key(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _write_json(path: Path, obj) -> None:
+    atomic_write_bytes(path, json.dumps(obj, indent=2, default=float).encode())
+
+
+class Run:
+    def __init__(self, cfg: RunConfig, out: str | Path, progress: bool = True):
+        self.cfg = cfg.seeded()
+        self.out = Path(out)
+        self.progress = progress
+        self.workers = cfg.workers or None
+        self.seconds: dict[str, float] = {}
+        self._cache: dict = {}
+
+    # ------------------------------------------------------------------ bookkeeping
+    def stage_key(self, stage: str) -> str:
+        c = self.cfg
+        parts = {"data": [c.preset, c.data_dir.as_posix()], "pretrain": [to_dict(c.pretrain)],
+                 "mine": [to_dict(c.mine)], "refine": [to_dict(c.refine), c.ablations],
+                 "calibrate": [to_dict(c.gate)], "evaluate": [to_dict(c.gate), c.sigma_sweep], "report": [1]}
+        upto = STAGES[: STAGES.index(stage) + 1]
+        return _key([parts[s] for s in upto])
+
+    def done(self, stage: str) -> bool:
+        marker = self.out / stage / "done.json"
+        try:
+            return json.loads(marker.read_text())["key"] == self.stage_key(stage)
+        except (OSError, ValueError, KeyError):
+            return False
+
+    def finish(self, stage: str, seconds: float, extra: dict | None = None) -> None:
+        _write_json(self.out / stage / "config.json", to_dict(self.cfg))
+        _write_json(self.out / stage / "done.json", {"key": self.stage_key(stage), "seconds": round(seconds, 2),
+                                                     **(extra or {})})
+
+    def run(self, force: tuple[str, ...] = ()) -> dict:
+        first_forced = min((STAGES.index(f) for f in force), default=len(STAGES))
+        for i, stage in enumerate(STAGES):
+            if i < first_forced and self.done(stage):
+                self.seconds[stage] = json.loads((self.out / stage / "done.json").read_text())["seconds"]
+                log.info("stage %s: done (skipped)", stage)
+                continue
+            log.info("stage %s: running", stage)
+            t0 = time.perf_counter()
+            extra = getattr(self, f"stage_{stage}")() or {}
+            self.seconds[stage] = time.perf_counter() - t0
+            self.finish(stage, self.seconds[stage], extra)
+            log.info("stage %s: finished in %.1f s", stage, self.seconds[stage])
+        return json.loads((self.out / "report" / "summary.json").read_text())
+
+    # ------------------------------------------------------------------ shared inputs
+    def features(self, split: str):
+        if split not in self._cache:
+            self._cache[split] = pipeline.features(self.cfg.data_dir, split, self.cfg.pretrain.sensor_seed,
+                                                   workers=self.workers, progress=self.progress)
+        return self._cache[split]
+
+    def vocab(self):
+        return pipeline.vocabulary(self.cfg.data_dir, self.cfg.pretrain.vocab_size, self.cfg.pretrain.vocab_seed)
+
+    def train_scores(self) -> np.ndarray:
+        if "scores" not in self._cache:
+            self._cache["scores"] = pipeline.score_cache(self.cfg.data_dir, self.vocab(), "train",
+                                                         self.features("train").tokens, workers=self.workers,
+                                                         progress=self.progress)
+        return self._cache["scores"]
+
+    @property
+    def generalist_path(self) -> Path:
+        return self.out / "pretrain" / "generalist" / "model.safetensors"
+
+    # ------------------------------------------------------------------ stages
+    def stage_data(self) -> dict:
+        from r2se.bench.build import build
+
+        man = build(self.cfg.preset, self.cfg.data_dir, seed=0, workers=self.workers, progress=self.progress)
+        self.features("train"), self.features("val"), self.features("test")
+        self.train_scores()
+        return {"scenes": man["scenes"]}
+
+    def stage_pretrain(self) -> dict:
+        from r2se.planner.imitation import pretrain
+
+        voc = self.vocab()
+        train, val = self.features("train"), self.features("val")
+        for kind in ("generalist", "ego_mlp"):
+            scores = self.train_scores() if kind == "generalist" and self.cfg.pretrain.model.subscore_heads else None
+            pretrain(self.cfg.pretrain, train, voc.poses, self.out / "pretrain" / kind, kind=kind, scores=scores,
+                     val=val, progress=self.progress)
+        return {}
+
+    def stage_mine(self) -> dict:
+        from r2se.mining.hard_cases import case_difficulty, normalized_entropy, rl_set, select_hard
+        from r2se.planner.imitation import load_planner, observation, perception_error
+
+        fs, scores = self.features("train"), self.train_scores()
+        planner, _ = load_planner(self.generalist_path)
+        lps, per = [], []
+        with torch.no_grad():
+            for s in range(0, len(fs), 256):
+                idx = np.arange(s, min(s + 256, len(fs)))
+                lps.append(planner(observation(fs, idx)).log_probs.double().numpy())
+                per.append(perception_error(planner, fs, idx))
+        lp, per = np.concatenate(lps), np.concatenate(per)
+        choice = lp.argmax(1)
+        pdms = scores[np.arange(len(fs)), choice, 6]
+        mc = self.cfg.mine
+        d = case_difficulty(pdms, per, normalized_entropy(lp), mc.beta_per, mc.beta_ent)
+        hard = select_hard(d["F"], mc.eps_percent)
+        rl = rl_set(hard, fs.episode, fs.frame, fs.family, mc.clip_halfwidth, mc.n_normal_clips, mc.retrieval, mc.seed)
+        role = dict(zip(rl["index"].tolist(), rl["role"].tolist()))
+        rank = np.empty(len(fs), dtype=np.int64)
+        rank[np.lexsort((np.arange(len(fs)), -d["F"]))] = np.arange(len(fs))
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(["token", "family", "episode", "frame", "PDMS", "F_per", "F_ent", "F", "rank", "hard", "rl_role"])
+        for i in range(len(fs)):
+            w.writerow([fs.tokens[i], fs.family[i], int(fs.episode[i]), int(fs.frame[i]), f"{pdms[i]:.6f}",
+                        f"{d['F_per'][i]:.6f}", f"{d['F_ent'][i]:.6f}", f"{d['F'][i]:.6f}", int(rank[i]),
+                        int(i in set(hard.tolist())), role.get(i, "")])
+        atomic_write_bytes(self.out / "mine" / "hard_cases.csv", buf.getvalue().encode())
+        man = {"format": "r2se.hard_cases/1", "split": "train", "n_scenes": len(fs),
+               "hard_index": hard.tolist(), "hard_tokens": [str(fs.tokens[i]) for i in hard],
+               "rl_index": rl["index"].tolist(), "rl_role": rl["role"].tolist(),
+               "counts": {"hard": int(len(hard)), "rl": int(len(rl["index"])),
+                          **{r: int((rl["role"] == r).sum()) for r in ("hard", "clip", "normal")}},
+               "generalist_train_pdms": float(pdms.mean()), "hard_pdms": float(pdms[hard].mean()),
+               "sign_convention": "F_ent = H(pi) / log M (more entropy = harder); F_per = L_per / max L_per"}
+        _write_json(self.out / "mine" / "manifest.json", man)
+        return man["counts"]
+
+    def manifest(self) -> dict:
+        return json.loads((self.out / "mine" / "manifest.json").read_text())
+
+    def stage_refine(self) -> dict:
+        from r2se.refine.trainer import refine
+
+        man = self.manifest()
+        fs, scores = self.features("train"), self.train_scores()
+        variants = VARIANTS if self.cfg.ablations else {"ID4": {}}
+        for name, over in variants.items():
+            cfg = replace(self.cfg.refine, **over)
+            refine(cfg, self.generalist_path, fs, np.asarray(man["rl_index"]), scores, self.out / "refine" / name,
+                   progress=self.progress)
+        return {}
+
+    def ensemble(self, variant: str):
+        from r2se.refine.trainer import load_ensemble
+
+        return load_ensemble(self.generalist_path, self.out / "refine" / variant / "adapters.safetensors")[0]
+
+    def members_outputs(self, ens, fs) -> dict[str, np.ndarray]:
+        from r2se.adapters.ensemble import ensemble_mean
+        from r2se.expansion.uncertainty import ensemble_uncertainty
+        from r2se.planner.imitation import observation
+
+        gen, spec, u = [], [], []
+        with torch.no_grad():
+            for s in range(0, len(fs), 128):
+                idx = np.arange(s, min(s + 128, len(fs)))
+                lp, _, _ = ens.members(observation(fs, idx))
+                gen.append(lp[0].argmax(1).numpy())
+                spec.append(ensemble_mean(lp[1:]).argmax(1).numpy())
+                u.append(ensemble_uncertainty(lp[1:].exp()).double().numpy())
+        return {"generalist_choice": np.concatenate(gen), "specialist_choice": np.concatenate(spec),
+                "uncertainty": np.concatenate(u)}
+
+    def stage_calibrate(self) -> dict:
+        from r2se.expansion.gpd import TAILS, fit_tail
+        from r2se.report import plot_gpd
+
+        man = self.manifest()
+        fs = self.features("train").subset(np.asarray(man["hard_index"]))
+        u = self.members_outputs(self.ensemble("ID4"), fs)["uncertainty"]
+        out = self.out / "calibrate"
+        out.mkdir(parents=True, exist_ok=True)
+        np.save(out / "u_hard.npy", u)
+        fits = {}
+        for kind in TAILS:
+            t = fit_tail(u, kind, self.cfg.gate.u0)
+            t.save(out / f"tail_{kind}.json")
+            fits[kind] = t.params if kind not in ("percentile", "kde") else {"n": t.n}
+        plot_gpd(u, out / "tail_gpd.json", self.cfg.gate.sigma, out / "gpd_fit.png")
+        return {"n_hard": int(len(u)), "u_hard_mean": float(u.mean()), "gpd": fits["gpd"]}
+
+    def stage_evaluate(self) -> dict:
+        from r2se.eval.benchmark import evaluate_baselines, summarize, write_results
+        from r2se.expansion.gate import decide
+        from r2se.expansion.gpd import TailModel
+        from r2se.planner.imitation import load_planner, plan_all
+
+        fs = self.features("test")
+        voc = self.vocab().poses
+        tokens = [str(t) for t in fs.tokens]
+        learned, per_scene = {}, {}
+        ego, _ = load_planner(self.out / "pretrain" / "ego_mlp" / "model.safetensors")
+        learned["ego_mlp"] = dict(zip(tokens, plan_all(ego, fs)))
+        variants = list(VARIANTS) if self.cfg.ablations else ["ID4"]
+        for v in variants:
+            o = self.members_outputs(self.ensemble(v), fs)
+            per_scene[v] = o
+            learned[v] = dict(zip(tokens, voc[o["specialist_choice"]]))
+        o4 = per_scene["ID4"]
+        learned["ID1"] = dict(zip(tokens, voc[o4["generalist_choice"]]))
+        tail = TailModel.load(self.out / "calibrate" / f"tail_{self.cfg.gate.tail}.json")
+        p = tail.cdf(o4["uncertainty"])
+        use = decide(p, self.cfg.gate.sigma, self.cfg.gate.specialist_when)
+        learned["ID0"] = {t: (learned["ID4"][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
+        rows = evaluate_baselines(self.cfg.data_dir, ["constant_velocity", "expert", "pdm_closed"], "test",
+                                  self.workers, learned=learned)
+        summary = summarize(rows)
+        out = self.out / "evaluate"
+        write_results(rows, summary, out)
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(["token", "uncertainty", "p_tail", "use_specialist", "generalist_choice", "specialist_choice"])
+        for i, t in enumerate(tokens):
+            w.writerow([t, f"{o4['uncertainty'][i]:.8g}", f"{p[i]:.6f}", int(use[i]), int(o4["generalist_choice"][i]),
+                        int(o4["specialist_choice"][i])])
+        atomic_write_bytes(out / "gate.csv", buf.getvalue().encode())
+        return {"specialist_share": float(use.mean())}
+
+    def stage_report(self) -> dict:
+        from r2se.report import write_report
+
+        summary = write_report(self)
+        return {"PDMS_ID0": summary["ID0"]["test"]["PDMS"], "PDMS_ID1": summary["ID1"]["test"]["PDMS"]}
+
+
+def load_run_config(path: str | None, overrides: list[str], preset: str | None, seed: int | None) -> RunConfig:
+    over = list(overrides)
+    if preset is not None:
+        over.append(f"preset={preset}")
+    if seed is not None:
+        over.append(f"seed={seed}")
+    return load_config(RunConfig, path, over)

@@ -1,0 +1,44 @@
+"""Tail fits recover known parameters; the gate's direction is the paper's Eq. 16."""
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from r2se.expansion.gate import decide
+from r2se.expansion.gpd import TAILS, TailModel, fit_tail
+from r2se.expansion.uncertainty import ensemble_uncertainty
+
+
+def test_gpd_recovers_known_parameters():
+    x = stats.genpareto.rvs(0.2, loc=0.0, scale=1.0, size=4000, random_state=np.random.default_rng(0))
+    t = fit_tail(x, "gpd", u0="zero")
+    assert abs(t.params["xi"] - 0.2) < 0.06 and abs(t.params["beta"] - 1.0) < 0.06
+    y = stats.genpareto.rvs(-0.3, loc=0.0, scale=0.5, size=4000, random_state=np.random.default_rng(1))
+    t = fit_tail(y, "gpd")
+    assert abs(t.params["xi"] + 0.3) < 0.05 and abs(t.params["beta"] - 0.5) < 0.05
+
+
+@pytest.mark.parametrize("kind", TAILS)
+def test_every_tail_is_a_monotone_cdf(kind, tmp_path):
+    u = stats.lognorm.rvs(0.8, scale=0.02, size=200, random_state=np.random.default_rng(2))
+    t = fit_tail(u, kind)
+    grid = np.linspace(0, u.max() * 2, 50)
+    c = t.cdf(grid)
+    assert np.all(np.diff(c) >= -1e-12) and c[0] >= 0 and c[-1] <= 1 + 1e-12 and c[-1] > 0.9
+    t.save(tmp_path / "t.json")
+    assert np.allclose(TailModel.load(tmp_path / "t.json").cdf(grid), c)
+
+
+def test_gate_direction():
+    p = np.array([0.1, 0.75, 0.9])
+    assert decide(p, 0.75, "cdf_above").tolist() == [False, False, True]  # Eq. 16: specialist iff P > sigma
+    assert decide(p, 0.75, "cdf_below").tolist() == [True, True, False]
+    assert decide(p, 0.0).sum() == 3 and decide(p, 1.0).sum() == 0  # sigma sweeps the share
+
+
+def test_uncertainty_statistic_hand_values():
+    same = torch.tensor([[[0.5, 0.5]], [[0.5, 0.5]]])  # K = 2 identical members
+    assert float(ensemble_uncertainty(same)[0]) == 0.0
+    apart = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]]])  # mean (0.5, 0.5); variance 0.25 per entry
+    assert abs(float(ensemble_uncertainty(apart)[0]) - 0.5) < 1e-7  # = 1 - 1/K

@@ -1,0 +1,48 @@
+"""The GRPO objective against hand-computed values."""
+
+import math
+
+import torch
+
+from r2se.refine.grpo import cost, group_advantages, grpo_loss
+
+
+def test_group_advantages_hand_values():
+    adv = group_advantages(torch.tensor([[1.0, 0.0], [0.5, 0.5]]))
+    s = 1 / math.sqrt(2)  # unbiased std of (1, 0)
+    assert torch.allclose(adv[0], torch.tensor([0.5 / (s + 1e-4), -0.5 / (s + 1e-4)]))
+    assert torch.equal(adv[1], torch.zeros(2))  # zero-variance group: no reward signal
+
+
+def test_advantages_zero_mean_and_shift_invariant():
+    r = torch.rand(5, 8, generator=torch.Generator().manual_seed(0))
+    adv = group_advantages(r)
+    assert torch.allclose(adv.mean(1), torch.zeros(5), atol=1e-6)
+    assert torch.allclose(group_advantages(r + 3.0), adv, atol=1e-5)
+
+
+def test_cost_is_sum_of_shortfalls():
+    assert torch.allclose(cost(torch.tensor([[1.0, 1.0, 0.5, 1.0, 0.0]])), torch.tensor([1.5]))
+
+
+def test_grpo_loss_value_and_gradient():
+    logits = torch.zeros(1, 2, requires_grad=True)
+    logp = torch.log_softmax(logits, 1)  # both candidates at log 0.5
+    rewards = torch.tensor([[1.0, 0.0]])
+    costs = torch.tensor([[0.0, 2.0]])
+    loss, st = grpo_loss(logp, logp.detach(), rewards, costs, w_reward=1.0, lam=0.5)
+    a = 0.5 / (1 / math.sqrt(2) + 1e-4)
+    adv = torch.tensor([a + 0.5, -a - 0.5])  # reward advantage - lam * centred cost (-1, +1)
+    assert abs(float(loss.detach()) - float(-adv.mean())) < 1e-6  # IS = 1 at the first step
+    assert st["is_mean"] == 1.0 and st["zero_var_frac"] == 0.0
+    loss.backward()
+    # d/dz of -(1/2) sum_g adv_g log softmax(z)_g, with softmax = (0.5, 0.5)
+    expected = -0.5 * (adv - adv.sum() * 0.5)
+    assert torch.allclose(logits.grad[0], expected, atol=1e-6)
+
+
+def test_importance_weight_and_clip():
+    new = torch.log(torch.tensor([[0.8, 0.2]]))
+    old = torch.log(torch.tensor([[0.4, 0.4]]))
+    _, st = grpo_loss(new, old, torch.tensor([[1.0, 0.0]]), torch.zeros(1, 2), is_clip=1.5)
+    assert abs(st["is_max"] - 1.5) < 1e-6 and abs(st["is_min"] - 0.5) < 1e-6  # 2.0 clipped to 1.5
