@@ -66,6 +66,7 @@ class PretrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0  # max global grad norm; 0 disables
     alpha: float = 1.0  # weight of the imitation KL
+    vocab_dropout: float = 0.0  # share of vocabulary entries left out per step (GTRS "vocab dropout"), in [0, 1)
     sigma: float = 0.5  # soft-target temperature [m^2 + rad^2]: pi_exp = softmax(-sum sq. dist / sigma) (GTRS)
     w_det: float = 1.0
     w_seg: float = 1.0
@@ -85,6 +86,8 @@ class PretrainConfig:
             raise ConfigError("epochs and batch_size must be >= 1")
         if not 0 < self.lr_min <= self.lr:
             raise ConfigError(f"need 0 < lr_min <= lr (got lr = {self.lr}, lr_min = {self.lr_min})")
+        if not 0 <= self.vocab_dropout < 1:
+            raise ConfigError(f"vocab_dropout = {self.vocab_dropout}: a share in [0, 1)")
         if self.sigma <= 0:
             raise ConfigError(f"sigma = {self.sigma}: the soft-target temperature must be > 0")
         if len(self.w_subscores) != 5 or min(self.w_subscores) < 0:
@@ -199,8 +202,11 @@ class AdapterConfig:
 
     k: int = 6
     rank: int = 16
-    # glob patterns over module names (plain nn.Linear only); default: the planning head
-    targets: tuple[str, ...] = ("status_to_query", "layers.*.ffn.*", "imi_head.*", "score_head.*")
+    # glob patterns over module names (plain nn.Linear only; "layers.-1." = the last decoder layer).
+    # Default: the planning head's per-candidate output heads (imitation and sub-score MLPs). Everything
+    # before the first adapted module is shared by all members and computed once, so earlier targets
+    # (e.g. "layers.-1.ffn.*", "status_to_query") cost more: refinement time grows ~5x with the last layer.
+    targets: tuple[str, ...] = ("imi_head.*", "score_head.*")
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -35,8 +35,10 @@ def test_zero_b_equals_generalist_exactly():
         assert torch.allclose(ens.generalist(obs).log_probs, ref, atol=1e-5, rtol=0)  # outside the stacked pass
 
 
-def test_batched_forward_equals_loop_over_members():
-    ens = AdapterEnsemble(_generalist(), AdapterConfig(k=3, rank=4))
+@pytest.mark.parametrize("targets", [("imi_head.*", "score_head.*"), ("layers.-1.ffn.*", "imi_head.*"),
+                                     ("status_to_query", "layers.*.ffn.*")], ids=["heads", "last-layer", "whole-head"])
+def test_batched_forward_equals_loop_over_members(targets):
+    ens = AdapterEnsemble(_generalist(), AdapterConfig(k=3, rank=4, targets=targets))
     with torch.no_grad():
         for m in lora_layers(ens.generalist):
             m.B.normal_(0, 0.5)

@@ -29,6 +29,7 @@ class AdapterEnsemble(nn.Module):
         self.generalist = generalist.eval()
         self.cfg = cfg
         self.targets = inject(generalist, cfg.targets, cfg.k, cfg.rank, cfg.seed)
+        generalist.stack_from = stack_start(self.targets, len(generalist.layers))
 
     @property
     def k(self) -> int:
@@ -58,6 +59,20 @@ class AdapterEnsemble(nn.Module):
             log_probs, heads = self.generalist.plan(tokens, ego, members=self.k + 1)
         k1 = self.k + 1
         return (log_probs.reshape(k1, b, -1), {n: v.reshape(k1, b, *v.shape[1:]) for n, v in heads.items()}, aux)
+
+
+def stack_start(targets: list[str], n_layers: int) -> int:
+    """The first planning-head position an adapter touches (see ``Generalist.stack_from``)."""
+    def pos(name: str) -> int:
+        if name.startswith("layers."):
+            return int(name.split(".")[1])
+        if name.startswith(("imi_head", "score_head", "norm_out")):
+            return n_layers
+        if name.startswith("status_to_query"):
+            return -1
+        raise ValueError(f"adapter target {name!r} is not in the planning head (status_to_query, layers.*, "
+                         f"imi_head, score_head)")
+    return min(pos(n) for n in targets)
 
 
 def ensemble_mean(member_log_probs: Tensor) -> Tensor:

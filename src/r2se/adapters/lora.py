@@ -51,6 +51,8 @@ def inject(model: nn.Module, patterns: tuple[str, ...], k: int, r: int, seed: in
     Returns the replaced names; raises ValueError when nothing matches (naming the patterns and
     the candidates)."""
     g = torch.Generator().manual_seed(seed)
+    n_layers = len(getattr(model, "layers", []))
+    patterns = tuple(p.replace("layers.-1.", f"layers.{n_layers - 1}.") for p in patterns)  # -1: the last layer
     names = [n for n, m in model.named_modules() if type(m) is nn.Linear and any(fnmatch.fnmatch(n, p) for p in patterns)]
     if not names:
         linear = [n for n, m in model.named_modules() if type(m) is nn.Linear]

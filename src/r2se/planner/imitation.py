@@ -56,11 +56,17 @@ def lr_at(step: int, total_steps: int, cfg: PretrainConfig) -> float:
 
 
 def pretrain_loss(planner: Planner, fs: FeatureSet, idx: np.ndarray, cfg: PretrainConfig,
-                  scores: np.ndarray | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """L_pretrain on the batch ``idx`` of ``fs``; ``scores`` [N, M, 7] is the score cache (or None)."""
+                  scores: np.ndarray | None = None, vocab_idx: np.ndarray | None = None
+                  ) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_pretrain on the batch ``idx`` of ``fs``; ``scores`` [N, M, 7] is the score cache (or None).
+
+    ``vocab_idx`` (vocabulary dropout, GTRS): the step sees only these entries; the soft target
+    and the sub-score targets are taken on the same subset (the target renormalises over it)."""
     obs = observation(fs, idx)
-    out = planner(obs)
-    target = soft_target(planner.vocabulary, torch.from_numpy(fs.expert[idx]), cfg.sigma)  # [B, M]
+    vi = None if vocab_idx is None else torch.from_numpy(vocab_idx)
+    out = planner(obs, vocab_idx=vi) if vi is not None else planner(obs)
+    voc = planner.vocabulary if vi is None else planner.vocabulary[vi]
+    target = soft_target(voc, torch.from_numpy(fs.expert[idx]), cfg.sigma)  # [B, M]
     imi_log_q = torch.log_softmax(out.aux["imi_logits"], dim=1)
     kl = kl_divergence(target, imi_log_q).mean()
     total = cfg.alpha * kl
@@ -72,7 +78,8 @@ def pretrain_loss(planner: Planner, fs: FeatureSet, idx: np.ndarray, cfg: Pretra
         total = total + cfg.w_det * (cls + box) + cfg.w_seg * seg
         parts.update(det_cls=float(cls.detach()), det_l1=float(box.detach()), seg=float(seg.detach()))
     if scores is not None and "subscore_logits" in out.aux:
-        tgt = torch.from_numpy(scores[idx][..., list(CACHE_TO_HEADS)]).float()  # [B, M, 5]
+        sc = scores[idx] if vocab_idx is None else scores[idx][:, vocab_idx]
+        tgt = torch.from_numpy(sc[..., list(CACHE_TO_HEADS)]).float()  # [B, M, 5]
         sc = subscore_loss(out.aux["subscore_logits"], tgt, torch.tensor(cfg.w_subscores))
         total = total + sc
         parts["subscores"] = float(sc.detach())
@@ -88,14 +95,11 @@ def perception_error(planner: Planner, fs: FeatureSet, idx: np.ndarray) -> np.nd
         out = planner(observation(fs, idx))
         if "det_boxes" not in out.aux:
             return np.zeros(len(idx))
-        res = []
-        for j in range(len(idx)):
-            sl = slice(j, j + 1)
-            cls, box = detection_loss(out.aux["det_boxes"][sl], out.aux["det_logits"][sl],
-                                      torch.from_numpy(fs.boxes[idx[sl]]), torch.from_numpy(fs.box_mask[idx[sl]]),
-                                      planner.box_scale)
-            seg = segmentation_loss(out.aux["semantic_logits"][sl], torch.from_numpy(fs.semantic[idx[sl]]))
-            res.append(float(cls + box + seg))
+        fs_boxes, fs_mask = torch.from_numpy(fs.boxes[idx]), torch.from_numpy(fs.box_mask[idx])
+        cls, box = detection_loss(out.aux["det_boxes"], out.aux["det_logits"], fs_boxes, fs_mask, planner.box_scale,
+                                  per_sample=True)
+        seg = segmentation_loss(out.aux["semantic_logits"], torch.from_numpy(fs.semantic[idx]), per_sample=True)
+        res = (cls + box + seg).double().numpy()
     return np.asarray(res)
 
 
@@ -155,7 +159,12 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
             idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, total, cfg)
-            loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc)
+            vocab_idx = None
+            if cfg.vocab_dropout > 0 and kind == "generalist":
+                m = planner.m
+                keep = max(2, int(round(m * (1 - cfg.vocab_dropout))))
+                vocab_idx = np.sort(np.random.default_rng([cfg.seed, epoch, s, 1]).choice(m, keep, replace=False))
+            loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc, vocab_idx)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:

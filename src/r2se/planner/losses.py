@@ -46,13 +46,15 @@ def match_detections(pred_boxes: np.ndarray, pred_logits: np.ndarray, gt_boxes: 
 
 
 def detection_loss(pred_boxes: Tensor, pred_logits: Tensor, gt_boxes: Tensor, gt_mask: Tensor,
-                   box_scale: Tensor) -> tuple[Tensor, Tensor]:
-    """(objectness BCE, matched L1) for predictions [B, Q, 6] / [B, Q] and targets [B, A, 6] / [B, A]."""
+                   box_scale: Tensor, per_sample: bool = False) -> tuple[Tensor, Tensor]:
+    """(objectness BCE, matched L1) for predictions [B, Q, 6] / [B, Q] and targets [B, A, 6] / [B, A].
+
+    Batch means (L1 over all matched boxes of the batch), or per-sample values [B] with ``per_sample``."""
     pb = pred_boxes / box_scale
     gb = gt_boxes / box_scale
     target = torch.zeros_like(pred_logits)
-    l1 = pred_logits.new_zeros(())
-    n_gt = 0
+    l1 = pred_logits.new_zeros(pb.shape[0])
+    n_gt = pred_logits.new_zeros(pb.shape[0])
     pb_np, pl_np = pb.detach().cpu().numpy(), pred_logits.detach().cpu().numpy()
     for b in range(pb.shape[0]):
         gt_idx_all = torch.nonzero(gt_mask[b]).squeeze(1)
@@ -60,15 +62,18 @@ def detection_loss(pred_boxes: Tensor, pred_logits: Tensor, gt_boxes: Tensor, gt
         if len(r):
             r_t, c_t = torch.from_numpy(r), gt_idx_all[torch.from_numpy(c)]
             target[b, r_t] = 1.0
-            l1 = l1 + (pb[b, r_t] - gb[b, c_t]).abs().sum()
-            n_gt += len(r)
-    cls = F.binary_cross_entropy_with_logits(pred_logits, target)
-    return cls, l1 / max(n_gt, 1)
+            l1[b] = (pb[b, r_t] - gb[b, c_t]).abs().sum()
+            n_gt[b] = len(r)
+    cls = F.binary_cross_entropy_with_logits(pred_logits, target, reduction="none").mean(dim=1)  # [B]
+    if per_sample:
+        return cls, l1 / n_gt.clamp_min(1)
+    return cls.mean(), l1.sum() / n_gt.sum().clamp_min(1)
 
 
-def segmentation_loss(logits: Tensor, target: Tensor) -> Tensor:
-    """Per-pixel BCE of semantic logits [B, S, H, W] against a binary map [B, S, H, W]."""
-    return F.binary_cross_entropy_with_logits(logits, target.float())
+def segmentation_loss(logits: Tensor, target: Tensor, per_sample: bool = False) -> Tensor:
+    """Per-pixel BCE of semantic logits [B, S, H, W] against a binary map [B, S, H, W] (mean, or [B])."""
+    bce = F.binary_cross_entropy_with_logits(logits, target.float(), reduction="none")
+    return bce.flatten(1).mean(1) if per_sample else bce.mean()
 
 
 def subscore_loss(logits: Tensor, targets: Tensor, weights: Tensor) -> Tensor:

@@ -116,16 +116,39 @@ class Generalist(Planner):
         aux = {"semantic_logits": semantic, "det_boxes": det[..., :6] * self.box_scale, "det_logits": det[..., 6]}
         return tokens, ego, aux
 
-    def plan(self, tokens: Tensor, ego: Tensor, members: int = 1) -> tuple[Tensor, dict[str, Tensor]]:
-        """Planning head: log_probs [members * B, M] (member-major rows) and its head outputs.
+    # where member stacking starts in the planning head: -1 before the status projection, i in
+    # [0, N] before decoder layer i (N: before the output heads). Set by r2se.adapters to the first
+    # adapted module; everything before it is shared by all members and computed once.
+    stack_from: int = 0
 
-        ``members`` > 1 evaluates the head once on a stacked batch (the generalist plus the K
-        adapter members of :mod:`r2se.adapters`); with members = 1 it is the generalist alone."""
+    def _vocab(self, vocab_idx: Tensor | None) -> Tensor:
+        v = self.vocabulary if vocab_idx is None else self.vocabulary[vocab_idx]
+        return (v / self.vocab_scale).flatten(1)  # [M, 24]
+
+    def plan_prefix(self, tokens: Tensor, ego: Tensor, vocab_idx: Tensor | None = None) -> Tensor | None:
+        """The member-independent part of the head: queries [B, M, d] before layer ``stack_from``."""
+        if self.stack_from < 0:
+            return None
+        voc = self._vocab(vocab_idx)
+        q = self.vocab_embed(voc)[None] + self.status_to_query(ego)[:, None]  # [B, M, d]
+        for layer in self.layers[: self.stack_from]:
+            q = layer(q, tokens)
+        return q
+
+    def plan_suffix(self, q: Tensor | None, tokens: Tensor, ego: Tensor, members: int = 1,
+                    vocab_idx: Tensor | None = None) -> tuple[Tensor, dict]:
+        """The rest of the head on a member-stacked batch ([members * B] rows, member-major)."""
         if members > 1:
-            tokens, ego = tokens.repeat(members, 1, 1), ego.repeat(members, 1)  # [members * B, ...]
-        voc = (self.vocabulary / self.vocab_scale).flatten(1)  # [M, 24]
-        q = self.vocab_embed(voc)[None] + self.status_to_query(ego)[:, None]  # [members * B, M, d]
-        for layer in self.layers:
+            tokens = tokens.repeat(members, 1, 1)
+            if q is None:
+                ego = ego.repeat(members, 1)
+            else:
+                q = q.repeat(members, 1, 1)
+        start = max(self.stack_from, 0)
+        if q is None:
+            voc = self._vocab(vocab_idx)
+            q = self.vocab_embed(voc)[None] + self.status_to_query(ego)[:, None]  # [members * B, M, d]
+        for layer in self.layers[start:]:
             q = layer(q, tokens)
         q = self.norm_out(q)
         imi = self.imi_head(q).squeeze(-1)  # [members * B, M]
@@ -138,10 +161,20 @@ class Generalist(Planner):
                 logits = hydra_policy_logits(logits, s, self.cfg)
         return F.log_softmax(logits, dim=1), heads
 
-    def forward(self, obs: Observation) -> PlannerOutput:
+    def plan(self, tokens: Tensor, ego: Tensor, members: int = 1,
+             vocab_idx: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """Planning head: log_probs [members * B, M] (member-major rows) and its head outputs.
+
+        ``members`` > 1 evaluates the head on a stacked batch (the generalist plus the K adapter
+        members of :mod:`r2se.adapters`), from ``stack_from`` on; members = 1 is the generalist alone."""
+        return self.plan_suffix(self.plan_prefix(tokens, ego, vocab_idx), tokens, ego, members, vocab_idx)
+
+    def forward(self, obs: Observation, vocab_idx: Tensor | None = None) -> PlannerOutput:
+        """``vocab_idx`` restricts the candidates to a subset of the vocabulary (vocabulary dropout)."""
         tokens, ego, aux = self.encode(obs)
-        log_probs, heads = self.plan(tokens, ego)  # [B, M]
-        cand = self.vocabulary.expand(obs.batch_size, -1, -1, -1)  # [B, M, 8, 3] (a view, no copy)
+        log_probs, heads = self.plan(tokens, ego, vocab_idx=vocab_idx)  # [B, M]
+        voc = self.vocabulary if vocab_idx is None else self.vocabulary[vocab_idx]
+        cand = voc.expand(obs.batch_size, -1, -1, -1)  # [B, M, 8, 3] (a view, no copy)
         return PlannerOutput(candidates=cand, log_probs=log_probs, aux={**heads, **aux})
 
 

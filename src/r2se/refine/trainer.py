@@ -47,6 +47,17 @@ def member_orders(rl_index: np.ndarray, k: int, epoch: int, cfg: RefineConfig) -
     return np.stack(out)
 
 
+def precompute(generalist: Generalist, fs: FeatureSet, idx: np.ndarray, batch: int = 128):
+    """(tokens [n, T, d], ego [n, d], head prefix [n, M, d] or None) of the scenes ``idx``, no grad."""
+    toks, egos, qs = [], [], []
+    with torch.no_grad():
+        for s in range(0, len(idx), batch):
+            t, e, _ = generalist.encode(observation(fs, idx[s:s + batch]))
+            q = generalist.plan_prefix(t, e)
+            toks.append(t), egos.append(e), qs.append(q)
+    return torch.cat(toks), torch.cat(egos), (None if qs[0] is None else torch.cat(qs))
+
+
 def _adapter_module(ens: AdapterEnsemble) -> torch.nn.Module:
     class _Adapters(torch.nn.Module):  # a view of just the adapter tensors, for checkpoints
         def __init__(self, params):
@@ -92,6 +103,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
 
         writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start * steps)
     vocab = generalist.vocabulary
+    # the frozen part (encoder and the head up to the first adapter) never changes: compute it once
+    uniq = np.unique(np.asarray(rl_index))
+    row_of = np.full(len(fs), -1, dtype=np.int64)
+    row_of[uniq] = np.arange(len(uniq))
+    pre_tokens, pre_ego, pre_q = precompute(generalist, fs, uniq)
     w_sc = torch.tensor(pcfg.w_subscores)
     bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=f"refine K={k}", unit="step", disable=not progress)
     for epoch in range(start, cfg.epochs):
@@ -103,11 +119,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
             idx = orders[:, step * s_b:(step + 1) * s_b]  # [K, S]
             s = idx.shape[1]
             flat = idx.reshape(-1)
-            obs = observation(fs, flat)
-            with torch.no_grad():
-                tokens, ego, _ = generalist.encode(obs)  # [K S, T, d], [K S, d]
-            tokens = torch.cat([tokens[:s], tokens])  # row block 0: the generalist (layout only)
-            ego = torch.cat([ego[:s], ego])
+            rows = torch.from_numpy(row_of[flat])
+            tokens, ego = pre_tokens[rows], pre_ego[rows]  # [K S, T, d], [K S, d]
+            q = None if pre_q is None else pre_q[rows]  # [K S, M, d]
+            tokens, ego = torch.cat([tokens[:s], tokens]), torch.cat([ego[:s], ego])  # block 0: layout only
+            q = None if q is None else torch.cat([q[:s], q])
             gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, epoch, step]).integers(2 ** 62)))
             expert = torch.from_numpy(fs.expert[flat])
             target = soft_target(vocab, expert, pcfg.sigma)  # [K S, M]
@@ -115,7 +131,7 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
             cand = logp_old = None
             for inner in range(cfg.inner_steps):
                 with stacked(generalist):
-                    lp, heads = generalist.plan(tokens, ego, members=1)  # [(K+1) S, M]
+                    lp, heads = generalist.plan_suffix(q, tokens, ego, members=1)  # [(K+1) S, M]
                 lp_m = lp[s:]  # [K S, M] member rows
                 if cand is None:
                     cand = torch.multinomial(lp_m.detach().exp(), g_n, replacement=True, generator=gen)  # [K S, G]

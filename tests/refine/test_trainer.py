@@ -1,0 +1,50 @@
+"""Refinement: the generalist stays bit-identical, every adapter moves, resume equals uninterrupted."""
+
+import numpy as np
+import pytest
+import torch
+
+from r2se import pipeline
+from r2se.config import AdapterConfig, ModelConfig, PretrainConfig, RefineConfig
+from r2se.planner.imitation import load_planner, pretrain
+from r2se.refine.trainer import load_ensemble, refine
+
+PCFG = PretrainConfig(model=ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=2, n_detection_queries=4),
+                      vocab_size=32, epochs=1, batch_size=32, warmup_steps=2, threads=1)
+RCFG = RefineConfig(adapters=AdapterConfig(k=2, rank=4), epochs=2, batch_size=8, group_size=4, threads=1)
+
+
+@pytest.fixture(scope="module")
+def setup(smoke_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("refine")
+    voc = pipeline.vocabulary(smoke_data, PCFG.vocab_size, 0)
+    fs = pipeline.features(smoke_data, "train", 0, progress=False)
+    scores = pipeline.score_cache(smoke_data, voc, "train", fs.tokens, progress=False)
+    pretrain(PCFG, fs, voc.poses, out / "gen", scores=scores, progress=False, tensorboard=False)
+    return out, fs, scores, np.arange(0, len(fs), 3)
+
+
+def test_generalist_frozen_and_adapters_move(setup):
+    out, fs, scores, rl = setup
+    path = out / "gen" / "model.safetensors"
+    before = {k: v.clone() for k, v in load_planner(path)[0].state_dict().items()}
+    ens = refine(RCFG, path, fs, rl, scores, out / "r1", progress=False, tensorboard=False)
+    after = {k.replace(".base.", "."): v for k, v in ens.generalist.state_dict().items()
+             if not k.endswith((".A", ".B"))}
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k], after[k]) for k in before), "generalist parameters changed"
+    init = refine.__globals__["AdapterEnsemble"](load_planner(path)[0], RCFG.adapters).adapter_state()
+    moved = {k: not torch.equal(v, init[k]) for k, v in ens.adapter_state().items()}
+    assert moved and all(moved.values()), [k for k, m in moved.items() if not m]
+    loaded, meta = load_ensemble(path, out / "r1" / "adapters.safetensors")
+    assert all(torch.equal(a, loaded.adapter_state()[k]) for k, a in ens.adapter_state().items())
+    assert meta["history"][-1]["epoch"] == 2 and "reward_mean" in meta["history"][-1]
+
+
+def test_refine_resume_equals_uninterrupted(setup):
+    out, fs, scores, rl = setup
+    path = out / "gen" / "model.safetensors"
+    full = refine(RCFG, path, fs, rl, scores, out / "full", progress=False, tensorboard=False).adapter_state()
+    refine(RCFG, path, fs, rl, scores, out / "cut", progress=False, stop_after_epochs=1, tensorboard=False)
+    resumed = refine(RCFG, path, fs, rl, scores, out / "cut", progress=False, tensorboard=False).adapter_state()
+    assert all(torch.equal(full[k], resumed[k]) for k in full)

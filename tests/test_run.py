@@ -1,0 +1,68 @@
+"""r2se run end to end on the smoke preset: every artifact, the report keys, skip and --force."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from r2se.cli import main
+from r2se.run import STAGES
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
+
+
+@pytest.fixture(scope="module")
+def smoke_run(smoke_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "smoke-s0"
+    assert main(["run", "--config", str(CONFIG), "--set", f"data={smoke_data}", "--out", str(out),
+                 "--no-progress"]) == 0
+    return out
+
+
+def test_run_writes_every_stage_and_the_report(smoke_run):
+    for stage in STAGES:
+        assert (smoke_run / stage / "done.json").exists(), stage
+        assert json.loads((smoke_run / stage / "config.json").read_text())["preset"] == "smoke"
+    s = json.loads((smoke_run / "report" / "summary.json").read_text())
+    for k in ("ID0", "ID1", "ID2", "ID3", "ID4"):
+        assert set(s[k]) == {"test", "hard"}
+        assert set(s[k]["test"]) >= {"NC", "DAC", "TTC", "C", "EP", "PDMS"}
+    assert set(s["baselines"]) >= {"constant_velocity", "ego_mlp", "expert"}
+    assert 0 <= s["specialist_share"] <= 1 and abs(s["specialist_share"] + s["fallback_share"] - 1) < 1e-9
+    assert 0 <= s["forget_rate"] <= 1 and set(s["stage_seconds"]) == set(STAGES) - {"report"}
+    man = json.loads((smoke_run / "mine" / "manifest.json").read_text())
+    assert man["counts"]["hard"] >= 1 and man["counts"]["rl"] >= man["counts"]["hard"]
+    assert (smoke_run / "mine" / "hard_cases.csv").read_text().startswith("token,family,episode,frame,PDMS")
+    for png in ("gpd_fit.png", "sigma_sweep.png"):
+        assert (smoke_run / "report" / png).stat().st_size > 1000
+    assert list((smoke_run / "report").glob("scene_*.png"))
+
+
+def test_rerun_skips_finished_stages(smoke_run, smoke_data):
+    before = json.loads((smoke_run / "report" / "summary.json").read_text())
+    stamps = {st: (smoke_run / st / "done.json").stat().st_mtime_ns for st in STAGES if st != "report"}
+    assert main(["run", "--config", str(CONFIG), "--set", f"data={smoke_data}", "--out", str(smoke_run),
+                 "--no-progress"]) == 0
+    assert {st: (smoke_run / st / "done.json").stat().st_mtime_ns for st in stamps} == stamps
+    after = json.loads((smoke_run / "report" / "summary.json").read_text())
+    assert after["ID0"] == before["ID0"] and after["baselines"] == before["baselines"]
+
+
+def test_force_calibrate_gives_same_numbers(smoke_run, smoke_data):
+    before = json.loads((smoke_run / "report" / "summary.json").read_text())
+    refine_stamp = (smoke_run / "refine" / "done.json").stat().st_mtime_ns
+    assert main(["run", "--config", str(CONFIG), "--set", f"data={smoke_data}", "--out", str(smoke_run),
+                 "--force", "calibrate", "--no-progress"]) == 0
+    after = json.loads((smoke_run / "report" / "summary.json").read_text())
+    assert (smoke_run / "refine" / "done.json").stat().st_mtime_ns == refine_stamp  # skipped
+    assert after["ID0"] == before["ID0"] and after["tails"] == before["tails"]
+
+
+def test_bad_config_is_named(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("refine:\n  group_size: 1\n")
+    assert main(["run", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.yaml" in err and "group_size" in err
+    assert main(["run", "--set", "nonsense=1", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown field 'nonsense'" in capsys.readouterr().err
