@@ -13,10 +13,9 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The main job on the embedded default (until the pipeline exists: build the benchmark, show its stats).
+# The main job: the whole R2SE pipeline on the embedded default preset (report in runs/default-s0/report).
 run: $(STAMP)
-	$(BIN)/r2se data build --preset default
-	$(BIN)/r2se data stats
+	$(BIN)/r2se run --preset default
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
@@ -27,6 +26,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_datagen.py
 	$(BIN)/r2se data build --preset default --no-progress
 	$(BIN)/python benchmarks/bench_score_cache.py
+	$(BIN)/python benchmarks/bench_planner.py
+	$(BIN)/python benchmarks/bench_ensemble.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -2,7 +2,7 @@
 preset: default
 pretrain:
   vocab_size: 256
-  epochs: 10
+  epochs: 16
   batch_size: 64
   lr: 0.002
   sigma: 0.5

@@ -58,7 +58,7 @@ class PretrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     vocab_size: int = 256  # M; 8192 is supported (slow on CPU)
     vocab_seed: int = 0
-    epochs: int = 10
+    epochs: int = 16
     batch_size: int = 64
     lr: float = 2e-3  # AdamW peak learning rate (linear warm-up, then cosine to lr_min)
     lr_min: float = 2e-5
