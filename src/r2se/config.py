@@ -1,7 +1,7 @@
 """Typed, frozen configs: the only source of defaults. YAML files and ``key=value`` overrides only
 override fields; every config validates itself on construction with a message that says the fix.
 
-    cfg = load_config(PretrainConfig, "configs/pretrain.yaml", ["epochs=4", "model.d_model=128"])
+    cfg = load_config(RunConfig, "configs/default.yaml", ["pretrain.epochs=4", "gate.sigma=0.5"])
 """
 
 from __future__ import annotations

@@ -150,7 +150,8 @@ class Run:
         from r2se.bench.build import build
 
         man = build(self.cfg.preset, self.cfg.data_dir, seed=0, workers=self.workers, progress=self.progress)
-        self.features("train"), self.features("val"), self.features("test")
+        for split in ("train", "val", "test"):
+            self.features(split)
         self.train_scores()
         return {"scenes": man["scenes"]}
 

@@ -90,12 +90,10 @@ class Specialist(Planner):
         self.ensemble = ensemble
 
     def forward(self, obs: Observation) -> PlannerOutput:
-        from r2se.expansion.uncertainty import ensemble_uncertainty
-
-        lp, _, aux = self.ensemble.members(obs)
+        lp, _, _ = self.ensemble.members(obs)
         mean = ensemble_mean(lp[1:])  # [B, M]
         cand = self.ensemble.generalist.vocabulary.expand(obs.batch_size, -1, -1, -1)
-        return PlannerOutput(cand, mean, {"uncertainty": ensemble_uncertainty(lp[1:].exp())})
+        return PlannerOutput(cand, mean, {"member_log_probs": lp[1:].transpose(0, 1)})  # [B, K, M]
 
 
 def merged_member(ensemble: AdapterEnsemble, k: int) -> Generalist:

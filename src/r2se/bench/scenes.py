@@ -19,7 +19,6 @@ import shapely
 from shapely.ops import split
 
 from r2se.bench.episode import DT, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, EpisodeLog
-from r2se.data.geometry import absolute_to_relative
 from r2se.data.plans import expert_plan
 from r2se.data.scene import AgentTrack, EgoTrack, Lane, MapData, Route, Scene, VehicleParams
 

@@ -7,7 +7,6 @@ all members agree and at most 1 - 1/K (one-hot members that all disagree).
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 

@@ -54,7 +54,9 @@ def precompute(generalist: Generalist, fs: FeatureSet, idx: np.ndarray, batch: i
         for s in range(0, len(idx), batch):
             t, e, _ = generalist.encode(observation(fs, idx[s:s + batch]))
             q = generalist.plan_prefix(t, e)
-            toks.append(t), egos.append(e), qs.append(q)
+            toks.append(t)
+            egos.append(e)
+            qs.append(q)
     return torch.cat(toks), torch.cat(egos), (None if qs[0] is None else torch.cat(qs))
 
 
