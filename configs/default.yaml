@@ -11,7 +11,8 @@ mine: {beta_per: 0.1, beta_ent: 0.01, eps_percent: 1.0, clip_halfwidth: 2, n_nor
 refine:
   epochs: 12
   group_size: 16
+  lr: 0.005
   lam: 0.5
-  alpha_pretrain: 0.5
+  alpha_pretrain: 2.0
   adapters: {k: 6, rank: 16}
 gate: {sigma: 0.75, tail: gpd, specialist_when: cdf_above}

@@ -226,10 +226,10 @@ class RefineConfig:
     batch_size: int = 32  # scenes per step
     group_size: int = 16  # G candidates sampled per scene and member
     inner_steps: int = 2  # gradient steps per sampled group (importance weights != 1 after the first)
-    lr: float = 1e-3
+    lr: float = 5e-3  # chosen on the val split of seed 0 among 1e-3, 5e-3, 2e-2 (benchmarks/refine_sweep.py)
     w_reward: float = 1.0  # GRPO-RL: reward (PDMS) advantage
     lam: float = 0.5  # GRPO-Cost: lambda of the cost C = sum over NC, DAC, EP, TTC, C of (1 - sub-score)
-    alpha_pretrain: float = 0.5  # imitation (KL + sub-score BCE) kept on the RL set
+    alpha_pretrain: float = 2.0  # imitation (KL + sub-score BCE) kept on the RL set (val: 0.5, 1, 2 tried)
     is_clip: float = 5.0  # importance weights are clipped to [0, is_clip] (a safety bound; logged)
     bootstrap: bool = True  # each member trains on its own bootstrap resample of the RL set
     seed: int = 0
