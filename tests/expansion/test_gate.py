@@ -42,3 +42,31 @@ def test_uncertainty_statistic_hand_values():
     assert float(ensemble_uncertainty(same)[0]) == 0.0
     apart = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]]])  # mean (0.5, 0.5); variance 0.25 per entry
     assert abs(float(ensemble_uncertainty(apart)[0]) - 0.5) < 1e-7  # = 1 - 1/K
+
+
+def test_r2se_planner_passes_contract_and_gates_per_scene():
+    from r2se.adapters.ensemble import AdapterEnsemble
+    from r2se.adapters.lora import lora_layers
+    from r2se.config import AdapterConfig, GateConfig, ModelConfig
+    from r2se.expansion.gate import R2SEPlanner
+    from r2se.planner.base import check_planner
+    from r2se.planner.model import Generalist
+    from tests.planner.conftest import make_obs, make_vocab
+
+    torch.manual_seed(0)
+    ens = AdapterEnsemble(Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64)),
+                          AdapterConfig(k=3, rank=4))
+    with torch.no_grad():
+        for m in lora_layers(ens.generalist):
+            m.B.normal_(0, 0.5)
+    obs = make_obs(4)
+    tail = fit_tail(np.array([0.001, 0.002, 0.003, 0.01, 0.02]), "gpd")
+    for sigma, expect in ((0.0, 1.0), (1.0, 0.0)):  # sigma 0: always the specialist; sigma 1: never
+        planner = R2SEPlanner(ens, tail, GateConfig(sigma=sigma))
+        assert check_planner(planner, obs, raise_on_failure=True).ok
+        with torch.no_grad():
+            out = planner(obs)
+            lp, _, _ = ens.members(obs)
+        assert float(out.aux["use_specialist"].mean()) == expect
+        if expect == 0.0:
+            assert torch.equal(out.log_probs, lp[0])  # the generalist's policy, untouched
