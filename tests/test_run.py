@@ -66,3 +66,23 @@ def test_bad_config_is_named(tmp_path, capsys):
     assert "bad.yaml" in err and "group_size" in err
     assert main(["run", "--set", "nonsense=1", "--out", str(tmp_path / "x")]) == 2
     assert "unknown field 'nonsense'" in capsys.readouterr().err
+
+
+def test_report_aggregates_seeds(smoke_run, tmp_path, capsys):
+    import shutil
+
+    other = tmp_path / "smoke-s1"
+    shutil.copytree(smoke_run, other)
+    s = json.loads((other / "report" / "summary.json").read_text())
+    s["seed"] = 1
+    s["ID0"]["test"]["PDMS"] += 0.1  # a second "seed" whose R2SE row differs
+    (other / "report" / "summary.json").write_text(json.dumps(s))
+    assert main(["report", str(smoke_run), str(other), "--out", str(tmp_path / "agg")]) == 0
+    agg = json.loads((tmp_path / "agg" / "summary.json").read_text())
+    first = json.loads((smoke_run / "report" / "summary.json").read_text())
+    assert agg["seeds"] == [0, 1]
+    assert abs(agg["ID0"]["test"]["PDMS"]["mean"] - (first["ID0"]["test"]["PDMS"] + 0.05)) < 1e-12
+    assert abs(agg["ID0"]["test"]["PDMS"]["std"] - 0.05) < 1e-12
+    assert agg["ID1"]["test"]["PDMS"]["std"] == 0.0
+    assert "mean ± std" in (tmp_path / "agg" / "report.md").read_text()
+    assert main(["report", str(tmp_path / "nope"), "--out", str(tmp_path / "agg2")]) == 2

@@ -295,7 +295,10 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from r2se.config import ConfigError
+    from r2se.report import aggregate
     from r2se.run import STAGES, Run, load_run_config
 
     try:
@@ -305,12 +308,25 @@ def cmd_run(args: argparse.Namespace) -> int:
     bad = [f for f in args.force or [] if f not in STAGES]
     if bad:
         raise BadInput(f"--force {bad[0]}: unknown stage; stages: {', '.join(STAGES)}")
-    out = Path(args.out or Path("runs") / f"{cfg.preset}-s{cfg.seed}")
-    summary = Run(cfg, out, progress=not args.no_progress).run(force=tuple(args.force or ()))
-    print((out / "report" / "report.md").read_text())
-    print(f"ID0 (R2SE) test PDMS {100 * summary['ID0']['test']['PDMS']:.1f} vs ID1 (generalist) "
-          f"{100 * summary['ID1']['test']['PDMS']:.1f}; specialist share {100 * summary['specialist_share']:.1f}%")
-    print(f"wrote {out / 'report'}")
+    if args.seeds and args.seed is not None:
+        raise BadInput("give either --seed S or --seeds S1 S2 ..., not both")
+    seeds = args.seeds or [cfg.seed]
+    base = Path(args.out) if args.out else Path("runs")
+    outs = []
+    for seed in seeds:
+        out = (base / f"{cfg.preset}-s{seed}") if (args.seeds or not args.out) else base
+        summary = Run(replace(cfg, seed=seed), out, progress=not args.no_progress).run(force=tuple(args.force or ()))
+        outs.append(out)
+        if len(seeds) == 1:
+            print((out / "report" / "report.md").read_text())
+        print(f"seed {seed}: ID0 (R2SE) test PDMS {100 * summary['ID0']['test']['PDMS']:.1f} vs ID1 (generalist) "
+              f"{100 * summary['ID1']['test']['PDMS']:.1f}; specialist share {100 * summary['specialist_share']:.1f}%; "
+              f"report in {out / 'report'}")
+    if len(seeds) > 1:
+        agg_out = base / f"{cfg.preset}-report"
+        aggregate(outs, agg_out)
+        print((agg_out / "report.md").read_text())
+        print(f"wrote {agg_out}")
     return EXIT_OK
 
 
@@ -418,8 +434,10 @@ def build_parser() -> argparse.ArgumentParser:
                                     "with its artifact and config. A rerun skips finished stages; --force STAGE "
                                     "redoes that stage and the ones after it. Killed runs resume.")
     pr.add_argument("--preset", choices=["smoke", "default", "large"], help="benchmark preset (default: default)")
-    pr.add_argument("--out", help="run folder (default runs/<preset>-s<seed>)")
+    pr.add_argument("--out", help="run folder (default runs/<preset>-s<seed>; with --seeds: the parent folder, default runs)")
     pr.add_argument("--seed", type=int, help="seed of every stage (default 0)")
+    pr.add_argument("--seeds", type=int, nargs="+", metavar="S",
+                    help="run several seeds into <out>/<preset>-s<S> and aggregate mean and std into <out>/<preset>-report")
     pr.add_argument("--config", help="YAML file of RunConfig fields, e.g. configs/smoke.yaml")
     pr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a field, e.g. refine.epochs=4 or gate.sigma=0.5")
