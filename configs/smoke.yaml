@@ -1,4 +1,5 @@
-# Every stage on the smoke preset in about a minute on 2 CPU cores (CI's end-to-end test).
+# Every stage on the smoke preset in under a minute on 2 CPU cores (CI's end-to-end test). The numbers
+# are not meaningful: a 3-epoch model on 110 scenes (seed 1 even collapses to an off-road vocabulary entry).
 preset: smoke
 pretrain:
   vocab_size: 64
