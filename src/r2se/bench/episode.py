@@ -69,6 +69,30 @@ class EpisodeLog:
     road: object  # highway_env Road (network for the map)
 
 
+def _take_over(road, u, ego):
+    """Replace the IDM expert by a plain kinematic vehicle in the same state (closed loop)."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    new = Vehicle(road, ego.position.copy(), ego.heading, ego.speed)
+    new.LENGTH, new.WIDTH = ego.LENGTH, ego.WIDTH
+    new.action = {"acceleration": 0.0, "steering": 0.0}
+    road.vehicles[road.vehicles.index(ego)] = new
+    u.controlled_vehicles[0] = new
+    return new
+
+
+def _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road) -> EpisodeLog:
+    n = len(ego_rows)
+    agents = {}
+    for name, rows in agent_rows.items():
+        arr = np.full((n, 6), np.nan)
+        for f, row in rows.items():
+            arr[f] = row
+        agents[name] = arr
+    return EpisodeLog(family=family, seed=seed, t=np.arange(n) * DT, ego=np.asarray(ego_rows, dtype=np.float64),
+                      ego_lane=list(lanes), ego_crashed=np.asarray(crashed), agents=agents, road=road)
+
+
 def _seeded_idm(vehicle, rng: np.random.Generator, aggressive: float) -> None:
     """Per-vehicle driver parameters (instance attributes shadow the class constants)."""
     vehicle.TIME_WANTED = float(np.clip(1.5 - 0.9 * aggressive + rng.normal(0, 0.1), 0.4, 2.5))
@@ -79,8 +103,14 @@ def _seeded_idm(vehicle, rng: np.random.Generator, aggressive: float) -> None:
     vehicle.LANE_CHANGE_MIN_ACC_GAIN = float(np.clip(0.3 - 0.25 * aggressive, 0.02, 1.0))
 
 
-def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0) -> EpisodeLog:
-    """Simulate one episode of ``duration_s`` seconds (after ``warmup_s``) and log it at 10 Hz."""
+def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0, controller=None,
+                takeover_frame: int = 20, setup=None, stop_when_off_road: bool = True) -> EpisodeLog:
+    """Simulate one episode of ``duration_s`` seconds (after ``warmup_s``) and log it at 10 Hz.
+
+    Closed loop: with ``controller`` (called as ``controller(frame, get_log, ego)`` every step from
+    ``takeover_frame`` on, returning {"acceleration": m/s^2, "steering": rad}), the IDM expert hands
+    the ego over to a plain kinematic vehicle driven by the controller; traffic keeps reacting to it.
+    ``setup(road, ego, rng)`` may change the traffic once, at the takeover (a stopped car ahead, ...)."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the envs)
     from highway_env.vehicle.behavior import IDMVehicle
@@ -147,6 +177,13 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
                              if v is ego or np.hypot(*(v.position - ego.position)) < spec.crop_m]
         if step >= n_warm:
             f = step - n_warm
+            if controller is not None and f == takeover_frame:
+                ego = _take_over(road, u, ego)
+                keep_alive.append(ego)
+                styled.add(id(ego))
+                if setup is not None:
+                    setup(road, ego, rng)
+                    style_new_vehicles()
             act = getattr(ego, "action", {}) or {}
             ego_rows.append((ego.position[0], ego.position[1], ego.heading, ego.speed,
                              float(act.get("acceleration", 0.0)), float(act.get("steering", 0.0))))
@@ -162,8 +199,11 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
             # the road ended (merge, junction and roundabout exits): once the expert has been off
             # its lanes for 1 s no further window can keep it on the map, so stop simulating
             off_road = 0 if ego.on_road else off_road + 1
-            if off_road >= OFF_ROAD_STOP_STEPS:
+            if stop_when_off_road and off_road >= OFF_ROAD_STOP_STEPS:
                 break
+            if controller is not None and f >= takeover_frame:
+                ego.action = controller(f, lambda: _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road),
+                                        ego)
         road.act()
         road.step(DT)
         style_new_vehicles()

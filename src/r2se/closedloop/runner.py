@@ -1,0 +1,146 @@
+"""Closed-loop driving in the embedded simulator (groundwork of the closed-loop issue).
+
+The planner replans at 2 Hz from a scene built from the live simulation's logs (history only: the
+sensor model never reads t > 0; the window's future is padded with the last frame), a pure-pursuit
++ proportional-speed controller follows its plan at 10 Hz, and the highway-env traffic (IDM/MOBIL)
+reacts to the ego. Deterministic in (family, seed). Infractions per step: collision (highway-env's
+``crashed``) and off-road (the ego's centre off every lane).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from r2se.bench.episode import DT, EGO_REAR_AXLE_TO_CENTER, EpisodeLog, run_episode
+from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
+from r2se.data.geometry import relative_to_absolute
+from r2se.data.scene import Scene
+
+PLAN_T_S = np.arange(0, 9) * 0.5  # [s] the current pose and the 8 plan poses
+ROADS_MARGIN_M = 250.0  # [m] map sampled around the path driven so far ...
+ROADS_REBUILD_M = 100.0  # [m] ... and re-sampled after this much driving (a window needs 120 m around the ego)
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    duration_s: float = 20.0  # [s] of closed-loop driving after the 2 s handover history
+    replan_s: float = 0.5  # [s] 2 Hz
+    lookahead_s: float = 1.0  # [s] pure-pursuit lookahead time (distance = max(4 m, v * t))
+    speed_gain: float = 1.5  # [1/s] acceleration = gain * (plan speed - speed)
+    max_accel: float = 4.0  # [m/s^2]
+    max_brake: float = 8.0  # [m/s^2]
+    max_steer_rad: float = 0.6
+
+    def __post_init__(self) -> None:
+        if self.duration_s <= 0 or self.replan_s < DT:
+            raise ValueError("ClosedLoopConfig: duration_s > 0 and replan_s >= 0.1 s required")
+
+
+def padded(log: EpisodeLog, frames: int) -> EpisodeLog:
+    """``log`` with ``frames`` copies of its last frame appended (for a window's unused future)."""
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], frames, axis=0)])  # noqa: E731
+    return EpisodeLog(family=log.family, seed=log.seed, t=np.arange(len(log.t) + frames) * DT, ego=pad(log.ego),
+                      ego_lane=list(log.ego_lane) + [log.ego_lane[-1]] * frames, ego_crashed=pad(log.ego_crashed),
+                      agents={k: pad(v) for k, v in log.agents.items()}, road=log.road)
+
+
+def pure_pursuit(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, speed: float, t_since_plan: float,
+                 cfg: ClosedLoopConfig, wheelbase_m: float) -> dict[str, float]:
+    """Acceleration and steering that follow a plan [9, 3] (world frame, t = 0 ... 4 s)."""
+    seg = np.hypot(*np.diff(plan_world[:, :2], axis=0).T)  # [8] m per 0.5 s
+    v_plan = np.interp(t_since_plan + 0.25, PLAN_T_S[1:] - 0.25, seg / 0.5)
+    accel = float(np.clip(cfg.speed_gain * (v_plan - speed), -cfg.max_brake, cfg.max_accel))
+    ld = max(4.0, speed * cfg.lookahead_s)
+    d = np.hypot(*(plan_world[:, :2] - rear_xy).T)
+    ahead = np.flatnonzero(d >= ld)
+    target = plan_world[ahead[0], :2] if len(ahead) else plan_world[-1, :2]
+    alpha = np.arctan2(target[1] - rear_xy[1], target[0] - rear_xy[0]) - heading
+    alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
+    steer = float(np.arctan2(2.0 * wheelbase_m * np.sin(alpha), max(ld, 1e-3)))
+    if len(ahead) == 0 and v_plan < 0.5:  # the plan stops: hold the wheel straight, brake
+        steer = 0.0
+    return {"acceleration": accel, "steering": float(np.clip(steer, -cfg.max_steer_rad, cfg.max_steer_rad))}
+
+
+@dataclass
+class ClosedLoopResult:
+    family: str
+    seed: int
+    frames: int  # closed-loop steps driven
+    collision_frame: int | None  # first frame with a collision (None: none)
+    off_road_frames: int  # steps with the ego off every lane
+    distance_m: float  # path length driven under the planner
+    replans: int
+    off_map_frame: int | None  # frame at which the ego left the map (then it is stopped), else None
+    log: EpisodeLog
+
+
+def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarray],
+                    cfg: ClosedLoopConfig = ClosedLoopConfig(), setup: Callable | None = None) -> ClosedLoopResult:
+    """Drive one route of ``family`` from the start state of episode ``seed`` with ``planner``
+    (scene -> plan [8, 3] in the ego rear-axle frame)."""
+    state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0}
+    every = int(round(cfg.replan_s / DT))
+
+    def controller(f: int, get_log, ego) -> dict[str, float]:
+        heading = float(ego.heading)
+        rear = np.asarray(ego.position) - EGO_REAR_AXLE_TO_CENTER * np.array([np.cos(heading), np.sin(heading)])
+        if state.get("off_map"):
+            return {"acceleration": -cfg.max_brake, "steering": 0.0}
+        if state["plan"] is None or (f - HISTORY_FRAMES) % every == 0:
+            log = get_log()
+            pos = np.asarray(ego.position)
+            if state["roads"] is None or np.hypot(*(pos - state["roads_at"])) > ROADS_REBUILD_M:
+                state["roads"], state["roads_at"] = RoadGeometry(log, margin_m=ROADS_MARGIN_M), pos.copy()
+            try:
+                scene = window_scene(padded(log, FUTURE_FRAMES + 1), state["roads"], f,
+                                     f"{family}_{seed}_cl{f:04d}", "closedloop", with_reference=False)
+            except ValueError:  # no lane within the map radius: the ego has left the map; stop it
+                state["off_map"] = f
+                return {"acceleration": -cfg.max_brake, "steering": 0.0}
+            plan = np.asarray(planner(scene), dtype=np.float64)
+            world = relative_to_absolute(np.array([rear[0], rear[1], heading]), plan)
+            state["plan"] = np.vstack([[rear[0], rear[1], heading], world])
+            state["t_plan"] = f * DT
+            state["replans"] += 1
+        return pure_pursuit(state["plan"], rear, heading, float(ego.speed), f * DT - state["t_plan"], cfg,
+                            wheelbase_m=float(ego.LENGTH) / 2)
+
+    log = run_episode(family, seed, duration_s=HISTORY_FRAMES * DT + cfg.duration_s, controller=controller,
+                      takeover_frame=HISTORY_FRAMES, setup=setup, stop_when_off_road=False)
+    closed = slice(HISTORY_FRAMES, len(log.t))
+    crashed = np.flatnonzero(log.ego_crashed[closed])
+    xy = log.ego[closed, :2]
+    return ClosedLoopResult(family=family, seed=seed, frames=len(xy),
+                            collision_frame=int(crashed[0]) if len(crashed) else None,
+                            off_road_frames=_off_road(log, closed),
+                            distance_m=float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0,
+                            replans=state["replans"], off_map_frame=state.get("off_map"), log=log)
+
+
+def _off_road(log: EpisodeLog, closed: slice) -> int:
+    """Steps whose ego centre lies outside the drivable area (lane polygons + shoulder) of the map."""
+    roads = RoadGeometry(log)
+    return int((~roads.on_map(log.ego[closed, :2])).sum())
+
+
+def contract_planner(planner, sensor_seed: int = 0) -> Callable[[Scene], np.ndarray]:
+    """A planner of the contract (``r2se.planner.base.Planner``) as scene -> plan [8, 3]: the live
+    scene goes through the sensor model (what the planner may see), then ``planner.mode``."""
+    import torch
+
+    from r2se.data.sensors import sense
+    from r2se.planner.base import Observation
+
+    planner.eval()
+
+    def plan(scene: Scene) -> np.ndarray:
+        frame = sense(scene, seed=sensor_seed)
+        obs = Observation(torch.from_numpy(frame.bev)[None], torch.from_numpy(frame.ego_status)[None])
+        with torch.no_grad():
+            return planner.mode(obs)[0].double().numpy()
+
+    return plan
