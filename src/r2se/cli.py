@@ -342,6 +342,54 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_closedloop(args: argparse.Namespace) -> int:
+    from r2se.closedloop.evaluate import evaluate_closed_loop, format_table, summarize, write
+    from r2se.closedloop.runner import contract_planner
+    from r2se.eval.baselines import constant_velocity
+
+    planners: dict = {}
+    for name in args.planners:
+        if name not in ("constant_velocity", "expert"):
+            raise BadInput(f"--planners: unknown {name!r}; baselines: constant_velocity, expert "
+                           f"(learned planners: --checkpoint NAME=PATH or --run DIR)")
+        planners[name] = constant_velocity if name == "constant_velocity" else None
+    for spec in args.checkpoint or []:
+        from r2se.planner.imitation import load_planner
+
+        name, _, path = spec.rpartition("=")
+        try:
+            planner, _ = load_planner(path)
+        except ValueError as exc:
+            raise BadInput(f"--checkpoint {spec}: {exc}") from None
+        planners[name or planner.name] = contract_planner(planner)
+    if args.run:
+        from r2se.config import GateConfig, from_dict
+        from r2se.expansion.gate import R2SEPlanner
+        from r2se.expansion.gpd import TailModel
+        from r2se.planner.imitation import load_planner
+        from r2se.refine.trainer import load_ensemble
+
+        run = Path(args.run)
+        if not (run / "report" / "done.json").exists():
+            raise BadInput(f"--run {run}: not a finished r2se run (no report/done.json)")
+        cfg = json.loads((run / "evaluate" / "config.json").read_text())
+        gate = from_dict(GateConfig, cfg["gate"])
+        gen = run / "pretrain" / "generalist" / "model.safetensors"
+        planners["ego_mlp"] = contract_planner(load_planner(run / "pretrain" / "ego_mlp" / "model.safetensors")[0])
+        planners["generalist"] = contract_planner(load_planner(gen)[0])
+        ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")
+        planners["r2se"] = contract_planner(R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate))
+    if not planners:
+        raise BadInput("no planners: name --planners, --checkpoint or --run")
+    rows = evaluate_closed_loop(planners, args.routes_per_ability, args.seed, args.workers, not args.no_progress)
+    summary = summarize(rows)
+    out = Path(args.out or Path("runs") / "closedloop")
+    write(rows, summary, out)
+    print(format_table(summary))
+    print(f"wrote {out / 'per_route.csv'} and {out / 'summary.json'}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="r2se",
@@ -449,6 +497,21 @@ def build_parser() -> argparse.ArgumentParser:
     prep.add_argument("runs", nargs="+", help="run folders of r2se run")
     prep.add_argument("--out", default="runs/report", help="output folder (default runs/report)")
     prep.set_defaults(func=cmd_report)
+
+    pcl = sub.add_parser("closedloop", help="closed-loop routes by ability: DS, SR, RC, IS, per-ability success",
+                         description="Drives 5 abilities x N routes (test-split episodes of the benchmark seed) with "
+                                     "each planner replanning at 2 Hz in reactive traffic; writes per_route.csv and "
+                                     "summary.json. See r2se.closedloop.routes for the metrics and constants.")
+    pcl.add_argument("--planners", nargs="*", default=["constant_velocity", "expert"])
+    pcl.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH", help="a learned planner (repeatable)")
+    pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners")
+    pcl.add_argument("--routes-per-ability", type=int, default=20)
+    pcl.add_argument("--seed", type=int, default=0, help="benchmark seed whose test episodes give the routes")
+    pcl.add_argument("--preset", default="default", help=argparse.SUPPRESS)
+    pcl.add_argument("--out", help="results folder (default runs/closedloop)")
+    pcl.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pcl.add_argument("--no-progress", action="store_true")
+    pcl.set_defaults(func=cmd_closedloop)
 
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
     pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")

@@ -64,3 +64,39 @@ def test_a_contract_planner_drives_in_closed_loop():
     g = Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=1))
     r = run_closed_loop("highway", 5, contract_planner(g), ClosedLoopConfig(duration_s=3.0))
     assert r.replans == 7 and r.frames == 31  # frames 20, 25, ..., 50 and r.distance_m > 0
+
+
+def test_cli_closedloop_writes_routes_and_summary(tmp_path):
+    import json
+
+    from r2se.cli import main
+    from r2se.closedloop.routes import ABILITIES
+
+    out = tmp_path / "cl"
+    assert main(["closedloop", "--routes-per-ability", "1", "--out", str(out), "--workers", "2", "--no-progress"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s) == {"constant_velocity", "expert"}
+    for d in s.values():
+        assert set(d) >= {"DS", "SR", "RC", "IS", "ability_success"} and set(d["ability_success"]) == set(ABILITIES)
+        assert 0 <= d["DS"] <= d["RC"] <= 1
+    assert s["expert"]["RC"] > s["constant_velocity"]["RC"]
+    assert (out / "per_route.csv").read_text().count("\n") == 1 + 2 * len(ABILITIES)
+    assert main(["closedloop", "--planners", "nonsense", "--out", str(out)]) == 2
+
+
+def test_route_metrics_hand_values():
+    from r2se.bench.episode import EpisodeLog
+    from r2se.closedloop.routes import route_metrics
+
+    t = np.arange(11) * 0.1
+    def log(xs):
+        ego = np.zeros((11, 6))
+        ego[:, 0] = xs
+        ego[:, 3] = 10.0
+        return EpisodeLog("highway", 0, t, ego, [None] * 11, np.zeros(11, bool), {}, None)
+    expert = log(np.linspace(0, 10, 11))
+    half = log(np.minimum(np.linspace(0, 10, 11), 5.0))
+    m = route_metrics(half, expert, 0, np.ones(11, bool), collided_with=1)
+    assert abs(m["RC"] - 0.5) < 1e-9 and abs(m["IS"] - 0.6) < 1e-12 and abs(m["DS"] - 0.3) < 1e-9
+    assert not m["success"]
+    assert route_metrics(expert, expert, 0, np.ones(11, bool), 0)["success"]

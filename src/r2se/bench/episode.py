@@ -110,7 +110,8 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     Closed loop: with ``controller`` (called as ``controller(frame, get_log, ego)`` every step from
     ``takeover_frame`` on, returning {"acceleration": m/s^2, "steering": rad}), the IDM expert hands
     the ego over to a plain kinematic vehicle driven by the controller; traffic keeps reacting to it.
-    ``setup(road, ego, rng)`` may change the traffic once, at the takeover (a stopped car ahead, ...)."""
+    ``setup(road, ego, rng)`` may change the traffic once, at ``takeover_frame`` (a stopped car ahead, ...),
+    with or without a controller (so the expert can drive the same situation)."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the envs)
     from highway_env.vehicle.behavior import IDMVehicle
@@ -181,9 +182,9 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
                 ego = _take_over(road, u, ego)
                 keep_alive.append(ego)
                 styled.add(id(ego))
-                if setup is not None:
-                    setup(road, ego, rng)
-                    style_new_vehicles()
+            if setup is not None and f == takeover_frame:
+                setup(road, ego, rng)
+                style_new_vehicles()
             act = getattr(ego, "action", {}) or {}
             ego_rows.append((ego.position[0], ego.position[1], ego.heading, ego.speed,
                              float(act.get("acceleration", 0.0)), float(act.get("steering", 0.0))))

@@ -1,0 +1,99 @@
+"""Closed-loop evaluation over ability routes: per-route rows, per-planner summary (DS, SR, RC, IS).
+
+Every (route, planner) pair is one task; tasks run in forked worker processes. The expert row is
+the IDM/MOBIL expert driving the same situation (its own log is the reference path of RC).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from r2se.bench.episode import run_episode
+from r2se.bench.scenes import HISTORY_FRAMES, RoadGeometry
+from r2se.closedloop.routes import ABILITIES, Route, route_metrics, routes, setup_for
+from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
+from r2se.data.io import atomic_write_bytes
+
+_PLANNERS: dict[str, Callable] = {}  # set in the parent before forking
+
+
+def _expert_log(route: Route):
+    return run_episode(route.family, route.seed, duration_s=HISTORY_FRAMES * 0.1 + route.duration_s,
+                       setup=setup_for(route), takeover_frame=HISTORY_FRAMES, stop_when_off_road=False)
+
+
+def run_route(task: tuple[Route, str]) -> dict:
+    route, name = task
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    expert = _expert_log(route)
+    if name == "expert":
+        log, collided = expert, bool(expert.ego_crashed[HISTORY_FRAMES:].any())
+        replans = 0
+    else:
+        res = run_closed_loop(route.family, route.seed, _PLANNERS[name], ClosedLoopConfig(duration_s=route.duration_s),
+                              setup=setup_for(route))
+        log, collided, replans = res.log, res.collision_frame is not None, res.replans
+    on_map = RoadGeometry(log).on_map(log.ego[HISTORY_FRAMES:, :2])
+    expert_on_map = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
+    m = route_metrics(log, expert, HISTORY_FRAMES, on_map, int(collided), expert_on_map)
+    return {"route": route.name, "ability": route.ability, "family": route.family, "seed": route.seed,
+            "planner": name, "replans": replans, **m}
+
+
+def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, seed: int = 0,
+                         workers: int | None = None, progress: bool = True) -> list[dict]:
+    """Rows for every route and planner (``expert`` is built in: name it in ``planners`` with None)."""
+    global _PLANNERS
+    from r2se.parallel import run_tasks
+
+    _PLANNERS = {k: v for k, v in planners.items() if v is not None}
+    tasks = [(r, n) for r in routes(per_ability, seed) for n in planners]
+    rows = run_tasks(run_route, tasks, workers, desc="closed loop", progress=progress)
+    order = {n: i for i, n in enumerate(planners)}
+    return sorted(rows, key=lambda r: (r["route"], order[r["planner"]]))
+
+
+def summarize(rows: list[dict]) -> dict:
+    out: dict = {}
+    for name in dict.fromkeys(r["planner"] for r in rows):
+        rs = [r for r in rows if r["planner"] == name]
+        d = {"DS": float(np.mean([r["DS"] for r in rs])), "SR": float(np.mean([r["success"] for r in rs])),
+             "RC": float(np.mean([r["RC"] for r in rs])), "IS": float(np.mean([r["IS"] for r in rs])),
+             "collision_rate": float(np.mean([r["collisions"] > 0 for r in rs])),
+             "off_road_rate": float(np.mean([r["off_road_frames"] > 0 for r in rs])),
+             "efficiency": float(np.mean([r["efficiency"] for r in rs])),
+             "comfort": float(np.mean([r["comfort"] for r in rs])), "routes": len(rs)}
+        d["ability_success"] = {a: float(np.mean([r["success"] for r in rs if r["ability"] == a]))
+                                for a in ABILITIES if any(r["ability"] == a for r in rs)}
+        out[name] = d
+    return out
+
+
+def write(rows: list[dict], summary: dict, out: str | Path) -> None:
+    out = Path(out)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_bytes(out / "per_route.csv", buf.getvalue().encode())
+    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+
+
+def format_table(summary: dict) -> str:
+    head = f"{'planner':<20}{'DS':>7}{'SR':>7}{'RC':>7}{'IS':>7}" + "".join(f"{a[:9]:>10}" for a in ABILITIES)
+    lines = [head, "-" * len(head)]
+    for n, d in summary.items():
+        lines.append(f"{n:<20}{100 * d['DS']:7.1f}{100 * d['SR']:7.1f}{100 * d['RC']:7.1f}{100 * d['IS']:7.1f}"
+                     + "".join(f"{100 * d['ability_success'].get(a, float('nan')):10.1f}" for a in ABILITIES))
+    return "\n".join(lines)

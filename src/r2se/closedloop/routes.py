@@ -1,0 +1,155 @@
+"""Closed-loop routes by ability (modelled on Bench2Drive's abilities) and their metrics.
+
+Abilities (each route: a highway-env family, a test-split episode seed, a situation set up at the
+takeover, 20 s of driving):
+* ``merging``: the merge map (join the main road from the ramp);
+* ``overtaking``: a stopped car 60 m ahead in the ego's lane (odd routes: a slow car at 5 m/s);
+* ``emergency_brake``: the lead car 25 m ahead at the ego's speed brakes at 6 m/s^2 to a stop;
+* ``give_way``: the intersection and roundabout maps (alternating), yielding to crossing traffic;
+* ``lane_keeping``: the racetrack (tight curves at speed).
+
+Metrics (Bench2Drive / CARLA leaderboard 2.0, adopted constants):
+* route completion RC: the share of the expert's path over the same 20 s (the IDM/MOBIL expert
+  driving the same situation) that the ego covers on the road; progress made off the map does not
+  count (CARLA reduces completion by the off-road distance);
+* infraction penalty IS = 0.60 ^ (collisions with vehicles) x 0.7 ^ (route timeouts), the
+  leaderboard's coefficients for vehicle collisions and for an agent that stops progressing
+  (here: less than 10 % of the expert's path); a collision counts once per other vehicle;
+* driving score DS = RC x IS per route; success = RC >= 0.95 and no infraction;
+* efficiency = the ego's mean speed / the expert's; comfort = share of steps with
+  |longitudinal acceleration| <= 4 m/s^2 and |jerk| <= 4 m/s^3 (nuPlan-like comfort bounds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from r2se.bench.build import episode_seed
+from r2se.bench.episode import DT, EpisodeLog
+
+ABILITIES = ("merging", "overtaking", "emergency_brake", "give_way", "lane_keeping")
+P_COLLISION_VEHICLE = 0.60  # CARLA leaderboard 2.0 / Bench2Drive penalty per vehicle collision
+P_TIMEOUT = 0.70  # scenario / route timeout penalty
+
+
+@dataclass(frozen=True)
+class Route:
+    ability: str
+    family: str
+    seed: int
+    index: int
+    duration_s: float = 20.0
+
+    @property
+    def name(self) -> str:
+        return f"{self.ability}_{self.index:03d}"
+
+
+def routes(per_ability: int = 20, seed: int = 0, duration_s: float = 20.0) -> list[Route]:
+    """``per_ability`` routes of every ability, on test-split episode seeds of benchmark seed ``seed``."""
+    out = []
+    for ability in ABILITIES:
+        for i in range(per_ability):
+            fam = {"merging": "merge", "overtaking": "highway", "emergency_brake": "highway",
+                   "give_way": ("intersection", "roundabout")[i % 2], "lane_keeping": "racetrack"}[ability]
+            out.append(Route(ability, fam, episode_seed(seed, "test", fam, 500 + i), i, duration_s))
+    return out
+
+
+def _car_ahead(road, ego, distance_m: float, speed: float, decel: float = 0.0):
+    from highway_env.vehicle.kinematics import Vehicle
+
+    lane = road.network.get_lane(ego.lane_index)
+    s, _ = lane.local_coordinates(ego.position)
+    car = Vehicle(road, lane.position(s + distance_m, 0.0), lane.heading_at(s + distance_m), speed)
+    car.LENGTH, car.WIDTH = 4.8, 2.0
+    car.action = {"acceleration": -decel, "steering": 0.0}
+    road.vehicles.append(car)
+    return car
+
+
+class _Braker:
+    """A lead car that brakes to a stop and stays there (a plain vehicle's speed may go negative)."""
+
+    def __init__(self, car, decel):
+        self.car, self.decel = car, decel
+        inner = car.act
+
+        def act(action=None):
+            inner(action)
+            if car.speed <= 0.0:
+                car.speed = 0.0
+                car.action = {"acceleration": 0.0, "steering": 0.0}
+        car.act = act
+
+
+def setup_for(route: Route):
+    """The situation of ``route``, applied at the takeover (None: the map itself is the test)."""
+    if route.ability == "overtaking":
+        slow = route.index % 2 == 1
+
+        def setup(road, ego, rng):
+            car = _car_ahead(road, ego, 60.0, 5.0 if slow else 0.0)
+            if slow:
+                from highway_env.vehicle.behavior import IDMVehicle
+
+                idm = IDMVehicle(road, car.position, car.heading, 5.0, target_speed=5.0)
+                idm.LENGTH, idm.WIDTH = car.LENGTH, car.WIDTH
+                road.vehicles[road.vehicles.index(car)] = idm
+        return setup
+    if route.ability == "emergency_brake":
+        def setup(road, ego, rng):
+            _Braker(_car_ahead(road, ego, 25.0, float(ego.speed), decel=6.0), 6.0)
+        return setup
+    return None
+
+
+def path_progress(path: np.ndarray, xy: np.ndarray, max_offset_m: float = 6.0) -> np.ndarray:
+    """Arc length [m] along ``path`` [P, 2] reached by each point of ``xy`` [F, 2] (NaN when farther
+    than ``max_offset_m`` from the path)."""
+    seg = np.diff(path, axis=0)
+    s0 = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+    out = np.full(len(xy), np.nan)
+    for i, p in enumerate(xy):
+        d = p - path[:-1]
+        L2 = np.maximum((seg ** 2).sum(1), 1e-12)
+        u = np.clip((d * seg).sum(1) / L2, 0, 1)
+        proj = path[:-1] + u[:, None] * seg
+        dist = np.hypot(*(p - proj).T)
+        j = int(np.argmin(dist))
+        if dist[j] <= max_offset_m:
+            out[i] = s0[j] + u[j] * np.sqrt(L2[j])
+    return out
+
+
+def route_metrics(ego_log: EpisodeLog, expert_log: EpisodeLog, start: int, on_map: np.ndarray,
+                  collided_with: int, expert_on_map: np.ndarray | None = None) -> dict:
+    """Bench2Drive-style metrics of one closed-loop route against the expert on the same route.
+
+    Where the map itself ends (merge ramps, junction exits: the expert is off the map too at that
+    frame) the route ends: the expert's path is cut at its first off-map frame and the ego's
+    off-map frames after that do not count as off-road."""
+    ex = expert_log.ego[start:, :2]
+    if expert_on_map is not None and not expert_on_map.all():
+        end = int(np.argmin(expert_on_map))
+        ex = ex[: max(end, 2)]
+        on_map = on_map.copy()
+        on_map[end:] = True
+    eg = ego_log.ego[start:, :2]
+    path_len = float(np.hypot(*np.diff(ex, axis=0).T).sum())
+    prog = path_progress(ex, eg)
+    prog = np.where(on_map[: len(prog)], prog, np.nan)
+    reached = float(np.nanmax(prog)) if np.isfinite(prog).any() else 0.0
+    rc = float(np.clip(reached / max(path_len, 1e-6), 0.0, 1.0))
+    timeout = rc < 0.10
+    penalty = P_COLLISION_VEHICLE ** collided_with * (P_TIMEOUT if timeout else 1.0)
+    v = ego_log.ego[start:, 3]
+    acc = np.gradient(v, DT)
+    jerk = np.gradient(acc, DT)
+    return {"RC": rc, "IS": float(penalty), "DS": rc * penalty, "collisions": int(collided_with),
+            "timeout": bool(timeout), "off_road_frames": int((~on_map).sum()),
+            "success": bool(rc >= 0.95 and collided_with == 0 and not timeout and on_map.all()),
+            "efficiency": float(np.mean(v) / max(np.mean(expert_log.ego[start:, 3]), 1e-6)),
+            "comfort": float(np.mean((np.abs(acc) <= 4.0) & (np.abs(jerk) <= 4.0)))}
