@@ -386,6 +386,11 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("runs") / "closedloop")
     write(rows, summary, out)
     print(format_table(summary))
+    if args.pictures:
+        from r2se.closedloop.evaluate import draw_examples
+
+        pics = draw_examples(planners, out / "pictures", args.seed)
+        print(f"wrote {len(pics)} image strips to {out / 'pictures'}")
     print(f"wrote {out / 'per_route.csv'} and {out / 'summary.json'}")
     return EXIT_OK
 
@@ -510,6 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--preset", default="default", help=argparse.SUPPRESS)
     pcl.add_argument("--out", help="results folder (default runs/closedloop)")
     pcl.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pcl.add_argument("--pictures", action="store_true", help="an image strip per ability and planner (first route)")
     pcl.add_argument("--no-progress", action="store_true")
     pcl.set_defaults(func=cmd_closedloop)
 

@@ -97,3 +97,20 @@ def format_table(summary: dict) -> str:
         lines.append(f"{n:<20}{100 * d['DS']:7.1f}{100 * d['SR']:7.1f}{100 * d['RC']:7.1f}{100 * d['IS']:7.1f}"
                      + "".join(f"{100 * d['ability_success'].get(a, float('nan')):10.1f}" for a in ABILITIES))
     return "\n".join(lines)
+
+
+def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0) -> list[Path]:
+    """One image strip per ability (its first route) and planner, in ``out``."""
+    from r2se.closedloop.show import strip
+
+    paths = []
+    first = {r.ability: r for r in reversed(routes(1, seed))}
+    for ability, route in first.items():
+        for name, fn in planners.items():
+            if fn is None:
+                log = _expert_log(route)
+            else:
+                log = run_closed_loop(route.family, route.seed, fn, ClosedLoopConfig(duration_s=route.duration_s),
+                                      setup=setup_for(route)).log
+            paths.append(strip(log, Path(out) / f"{name}_{route.name}.png", title=f"{name}: {route.name} ({route.family})"))
+    return paths

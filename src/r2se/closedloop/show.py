@@ -1,0 +1,49 @@
+"""Image strips of closed-loop episodes: the road, the traffic and the ego at several times."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from r2se.bench.episode import DT, EGO_LENGTH, EGO_WIDTH, EpisodeLog
+from r2se.bench.scenes import HISTORY_FRAMES, RoadGeometry
+from r2se.data.geometry import box_corners
+
+
+def strip(log: EpisodeLog, out: str | Path, title: str = "", panels: int = 4, radius_m: float = 45.0) -> Path:
+    """PNG with ``panels`` BEV snapshots (ego-centred) from the takeover to the end of ``log``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon as Patch
+
+    roads = RoadGeometry(log)
+    frames = np.linspace(HISTORY_FRAMES, len(log.t) - 1, panels).astype(int)
+    fig, axes = plt.subplots(1, panels, figsize=(3.2 * panels, 3.4), dpi=100)
+    for ax, f in zip(np.atleast_1d(axes), frames):
+        cx, cy = log.ego[f, :2]
+        for geom in roads.drivable + roads.junctions:  # shapely polygons
+            for g in getattr(geom, "geoms", [geom]):
+                if not g.is_empty and hasattr(g, "exterior"):
+                    ax.add_patch(Patch(np.asarray(g.exterior.coords), closed=True, fc="0.85", ec="0.6", lw=0.5))
+        ax.plot(*log.ego[HISTORY_FRAMES:f + 1, :2].T, "-", color="tab:blue", lw=1.5)
+        for arr in log.agents.values():
+            if np.isfinite(arr[f, 0]) and np.hypot(arr[f, 0] - cx, arr[f, 1] - cy) < radius_m * 1.5:
+                c = box_corners(arr[f, 0], arr[f, 1], arr[f, 2], arr[f, 4] / 2, arr[f, 5] / 2)
+                ax.add_patch(Patch(c, closed=True, fc="tab:orange", ec="k", lw=0.5))
+        c = box_corners(cx, cy, log.ego[f, 2], EGO_LENGTH / 2, EGO_WIDTH / 2)
+        ax.add_patch(Patch(c, closed=True, fc="tab:red" if log.ego_crashed[f] else "tab:blue", ec="k", lw=0.8))
+        ax.set_xlim(cx - radius_m, cx + radius_m)
+        ax.set_ylim(cy - radius_m, cy + radius_m)
+        ax.set_aspect("equal")
+        ax.set_title(f"t = {(f - HISTORY_FRAMES) * DT:.1f} s, v = {log.ego[f, 3]:.1f} m/s", fontsize=8)
+        ax.tick_params(labelsize=6)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
