@@ -86,3 +86,13 @@ def test_report_aggregates_seeds(smoke_run, tmp_path, capsys):
     assert agg["ID1"]["test"]["PDMS"]["std"] == 0.0
     assert "mean ± std" in (tmp_path / "agg" / "report.md").read_text()
     assert main(["report", str(tmp_path / "nope"), "--out", str(tmp_path / "agg2")]) == 2
+
+
+def test_refine_online_buffers_closed_loop_failures(smoke_run):
+    assert main(["refine", "--online", "--run", str(smoke_run), "--routes-per-ability", "1", "--no-progress"]) == 0
+    s = json.loads((smoke_run / "refine_online" / "online_cases.json").read_text())
+    assert s["routes"] == 5 and len(s["records"]) == 5
+    failed = [r for r in s["records"] if r["failure_frame"] is not None]
+    assert s["failed_routes"] == len(failed) and s["online_scenes"] == sum(r["scenes"] for r in s["records"])
+    if s["online_scenes"]:  # the smoke generalist fails often: its cases went into a refinement
+        assert (smoke_run / "refine_online" / "ID4" / "adapters.safetensors").exists()

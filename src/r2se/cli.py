@@ -395,6 +395,20 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_refine(args: argparse.Namespace) -> int:
+    if not args.online:
+        raise BadInput("r2se refine: only --online is a separate command (offline refinement is a stage of r2se run)")
+    from r2se.closedloop.online import refine_online
+
+    run = Path(args.run)
+    if not (run / "refine" / "done.json").exists():
+        raise BadInput(f"--run {run}: no finished refine stage; run r2se run first")
+    s = refine_online(run, args.routes_per_ability, progress=not args.no_progress)
+    print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed; "
+          f"{s['online_scenes']} scenes added to the RL set; wrote {run / 'refine_online'}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="r2se",
@@ -518,6 +532,16 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--pictures", action="store_true", help="an image strip per ability and planner (first route)")
     pcl.add_argument("--no-progress", action="store_true")
     pcl.set_defaults(func=cmd_closedloop)
+
+    pon = sub.add_parser("refine", help="online hard cases: closed-loop failures on training routes -> refinement",
+                         description="Drives the run's generalist in closed loop on training routes, buffers the "
+                                     "windows before each failure (imitation target: the PDM-Closed fallback) and "
+                                     "refines the ID4 specialist on the RL set plus these cases.")
+    pon.add_argument("--online", action="store_true", required=True)
+    pon.add_argument("--run", required=True, help="a finished r2se run folder")
+    pon.add_argument("--routes-per-ability", type=int, default=4)
+    pon.add_argument("--no-progress", action="store_true")
+    pon.set_defaults(func=cmd_refine)
 
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
     pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")

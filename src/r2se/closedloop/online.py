@@ -1,0 +1,114 @@
+"""Online hard cases: failures of closed-loop runs on *training* routes, buffered for refinement.
+
+For each training route the planner drives in closed loop; a route fails on a collision, on
+leaving the map, or with RC < 0.5. Its hard case is the clip of windows just before the failure
+(1.0, 1.5 and 2.0 s before it), cut from the closed-loop log itself, so the agents' futures are
+what the reactive traffic really did. The imitation target of these scenes is the rule-based
+fallback's plan (PDM-Closed, computed on the scene), not the failing ego's own future: the
+paper's CARLA variant buffers hard cases with a rule-based fallback in the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Callable
+
+import numpy as np
+
+from r2se.bench.build import episode_seed
+from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
+from r2se.closedloop.routes import ABILITIES, Route, setup_for
+from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop
+from r2se.data.scene import Scene
+
+CLIP_BEFORE_FAILURE_FRAMES = (10, 15, 20)  # windows 1.0, 1.5, 2.0 s before the failure
+
+
+def training_routes(per_ability: int, seed: int = 0, duration_s: float = 20.0) -> list[Route]:
+    out = []
+    for ability in ABILITIES:
+        for i in range(per_ability):
+            fam = {"merging": "merge", "overtaking": "highway", "emergency_brake": "highway",
+                   "give_way": ("intersection", "roundabout")[i % 2], "lane_keeping": "racetrack"}[ability]
+            out.append(Route(ability, fam, episode_seed(seed, "train", fam, 900 + i), i, duration_s))
+    return out
+
+
+def failure_frame(result, roads: RoadGeometry) -> int | None:
+    """Frame of the first failure of a closed-loop result (collision, off the map), or None."""
+    cands = []
+    if result.collision_frame is not None:
+        cands.append(HISTORY_FRAMES + result.collision_frame)
+    on = roads.on_map(result.log.ego[HISTORY_FRAMES:, :2])
+    if not on.all():
+        cands.append(HISTORY_FRAMES + int(np.argmin(on)))
+    if result.off_map_frame is not None:
+        cands.append(int(result.off_map_frame))
+    return min(cands) if cands else None
+
+
+def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: int = 0) -> tuple[list[Scene], list[dict]]:
+    """(hard-case scenes with PDM-Closed references, one record per route)."""
+    scenes, records = [], []
+    for route in training_routes(per_ability, seed):
+        res = run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=route.duration_s),
+                              setup=setup_for(route))
+        roads = RoadGeometry(res.log)
+        f_fail = failure_frame(res, roads)
+        rec = {"route": route.name, "family": route.family, "seed": route.seed, "failure_frame": f_fail, "scenes": 0}
+        if f_fail is not None:
+            log = padded(res.log, FUTURE_FRAMES + 1)
+            for back in CLIP_BEFORE_FAILURE_FRAMES:
+                f0 = f_fail - back
+                if f0 < HISTORY_FRAMES:
+                    continue
+                try:
+                    s = window_scene(log, roads, f0, f"online_{route.name}_{route.seed}_{f0:04d}", "online")
+                except ValueError:  # no lane near the ego: nothing to learn from here
+                    continue
+                meta = {**(s.meta or {}), "online": True, "ability": route.ability, "hard": True}
+                scenes.append(replace(s, meta=meta))
+                rec["scenes"] += 1
+        records.append(rec)
+    return scenes, records
+
+
+def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
+    """Collect online hard cases with the run's generalist and refine ID4 on RL set + online cases.
+
+    Writes ``<run>/refine_online/ID4/adapters.safetensors`` and ``online_cases.json``."""
+    import json
+    from pathlib import Path
+
+    from r2se.closedloop.runner import contract_planner
+    from r2se.config import from_dict
+    from r2se.data.io import atomic_write_bytes
+    from r2se.planner.features import FeatureSet, features_of_scenes
+    from r2se.planner.imitation import load_planner
+    from r2se.refine.trainer import refine
+    from r2se.run import Run, RunConfig
+    from r2se.sim.pdms import SUBSCORES
+    from r2se.sim.scorer import MetricCache
+
+    run_dir = Path(run_dir)
+    cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
+    r = Run(cfg, run_dir, progress=progress)
+    gen, _ = load_planner(r.generalist_path)
+    scenes, records = collect(contract_planner(gen), per_ability, cfg.seed)
+    out = run_dir / "refine_online"
+    summary = {"routes": len(records), "failed_routes": sum(x["failure_frame"] is not None for x in records),
+               "online_scenes": len(scenes), "records": records}
+    if scenes:
+        fs_on = features_of_scenes(scenes, seed=cfg.pretrain.sensor_seed, key="online")
+        ok = np.isfinite(fs_on.reference).all(axis=(1, 2))
+        fs_on.expert[ok] = fs_on.reference[ok]  # imitate the rule-based fallback, not the failing ego
+        voc = r.vocab().poses
+        sc = np.stack([np.stack([getattr(t, k) for k in SUBSCORES], axis=1)
+                       for t in (MetricCache(s).score(voc) for s in scenes)]).astype(np.float32)
+        train = r.features("train")
+        fs_all = FeatureSet.concat([train, fs_on], key=f"{train.fingerprint}+online{len(scenes)}")
+        scores_all = np.concatenate([r.train_scores(), sc])
+        rl = np.concatenate([np.asarray(r.manifest()["rl_index"]), len(train) + np.arange(len(scenes))])
+        refine(cfg.refine, r.generalist_path, fs_all, rl, scores_all, out / "ID4", progress=progress)
+    atomic_write_bytes(out / "online_cases.json", json.dumps(summary, indent=2).encode())
+    return summary
