@@ -1,7 +1,7 @@
 """Online hard cases: failures of closed-loop runs on *training* routes, buffered for refinement.
 
 For each training route the planner drives in closed loop; a route fails on a collision, on
-leaving the map, or with RC < 0.5. Its hard case is the clip of windows just before the failure
+leaving the map. Its hard case is the clip of windows just before the failure
 (1.0, 1.5 and 2.0 s before it), cut from the closed-loop log itself, so the agents' futures are
 what the reactive traffic really did. The imitation target of these scenes is the rule-based
 fallback's plan (PDM-Closed, computed on the scene), not the failing ego's own future: the
