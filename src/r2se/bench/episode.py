@@ -82,6 +82,7 @@ def _take_over(road, u, ego):
 
 
 def _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road) -> EpisodeLog:
+    """The log of the frames simulated so far (the whole episode once it has ended)."""
     n = len(ego_rows)
     agents = {}
     for name, rows in agent_rows.items():
@@ -209,12 +210,4 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
         road.step(DT)
         style_new_vehicles()
     env.close()
-    n_log = len(ego_rows)
-    agents = {}
-    for name, rows in agent_rows.items():
-        arr = np.full((n_log, 6), np.nan)
-        for f, row in rows.items():
-            arr[f] = row
-        agents[name] = arr
-    return EpisodeLog(family=family, seed=seed, t=np.arange(n_log) * DT, ego=np.asarray(ego_rows, dtype=np.float64),
-                      ego_lane=lanes, ego_crashed=np.asarray(crashed), agents=agents, road=road)
+    return _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road)

@@ -15,9 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from r2se.bench.build import episode_seed
 from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
-from r2se.closedloop.routes import ABILITIES, Route, setup_for
+from r2se.closedloop.routes import Route, routes, setup_for
 from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop
 from r2se.data.scene import Scene
 
@@ -25,13 +24,8 @@ CLIP_BEFORE_FAILURE_FRAMES = (10, 15, 20)  # windows 1.0, 1.5, 2.0 s before the 
 
 
 def training_routes(per_ability: int, seed: int = 0, duration_s: float = 20.0) -> list[Route]:
-    out = []
-    for ability in ABILITIES:
-        for i in range(per_ability):
-            fam = {"merging": "merge", "overtaking": "highway", "emergency_brake": "highway",
-                   "give_way": ("intersection", "roundabout")[i % 2], "lane_keeping": "racetrack"}[ability]
-            out.append(Route(ability, fam, episode_seed(seed, "train", fam, 900 + i), i, duration_s))
-    return out
+    """Routes on training-split episodes (for collecting hard cases; never the test routes)."""
+    return routes(per_ability, seed, duration_s, split="train", first_episode=900)
 
 
 def failure_frame(result, roads: RoadGeometry) -> int | None:

@@ -47,14 +47,16 @@ class Route:
         return f"{self.ability}_{self.index:03d}"
 
 
-def routes(per_ability: int = 20, seed: int = 0, duration_s: float = 20.0) -> list[Route]:
-    """``per_ability`` routes of every ability, on test-split episode seeds of benchmark seed ``seed``."""
+def routes(per_ability: int = 20, seed: int = 0, duration_s: float = 20.0, split: str = "test",
+           first_episode: int = 500) -> list[Route]:
+    """``per_ability`` routes of every ability, on ``split`` episode seeds of benchmark seed ``seed``
+    (episode indices from ``first_episode``, beyond those the benchmark's windows come from)."""
     out = []
     for ability in ABILITIES:
         for i in range(per_ability):
             fam = {"merging": "merge", "overtaking": "highway", "emergency_brake": "highway",
                    "give_way": ("intersection", "roundabout")[i % 2], "lane_keeping": "racetrack"}[ability]
-            out.append(Route(ability, fam, episode_seed(seed, "test", fam, 500 + i), i, duration_s))
+            out.append(Route(ability, fam, episode_seed(seed, split, fam, first_episode + i), i, duration_s))
     return out
 
 
