@@ -45,11 +45,59 @@ def test_closed_loop_is_deterministic():
 
 def test_pure_pursuit_hand_values():
     plan = np.stack([np.arange(9) * 5.0, np.zeros(9), np.zeros(9)], axis=1)  # straight, 10 m/s
-    act = pure_pursuit(plan, np.zeros(2), 0.0, 8.0, 0.0, CFG, wheelbase_m=2.5)
-    assert abs(act["steering"]) < 1e-9 and abs(act["acceleration"] - 1.5 * (10.0 - 8.0)) < 1e-9
+    act = pure_pursuit(plan, np.zeros(2), 0.0, 9.0, 0.0, CFG, wheelbase_m=2.5)
+    assert abs(act["steering"]) < 1e-9 and abs(act["acceleration"] - (10.0 - 9.0) / 0.5) < 1e-9
     left = plan.copy()
     left[:, 1] = 2.0  # the path is 2 m to the left: steer left
     assert pure_pursuit(left, np.zeros(2), 0.0, 8.0, 0.0, CFG, wheelbase_m=2.5)["steering"] > 0
+    # lookahead max(4, 8 * 1) = 8 m: the target (8, 2) is at alpha = atan2(2, 8) (interpolated on the plan)
+    alpha = np.arctan2(2.0, 8.0)
+    d = np.hypot(8.0, 2.0)  # pure pursuit: delta = atan(2 L sin(alpha) / l_d), l_d = 8 m
+    steer = pure_pursuit(left, np.zeros(2), 0.0, 8.0, 0.0, CFG, wheelbase_m=2.5)["steering"]
+    assert d > 8.0 and abs(steer - np.arctan(2 * 2.5 * np.sin(alpha) / 8.0)) < 0.02
+
+
+def test_speed_control_follows_a_braking_plan_without_lag():
+    # the plan brakes at 3 m/s^2 from 17.6 m/s: segment speeds are 17.6 - 3 * (0.25 + 0.5 k);
+    # 0.5 s ahead the plan runs at 16.1 m/s, reached in 0.5 s: a = (16.1 - 17.6) / 0.5 = -3.0
+    t = np.arange(9) * 0.5
+    x = 17.6 * t - 1.5 * t ** 2
+    plan = np.stack([x, np.zeros(9), np.zeros(9)], axis=1)
+    act = pure_pursuit(plan, np.zeros(2), 0.0, 17.6, 0.0, CFG, wheelbase_m=5.0)
+    assert abs(act["acceleration"] + 3.0) < 1e-9
+    # a plan that stays put: from 0.2 m/s, a = (0 - 0.2) / 0.5, which cannot overshoot below 0 m/s in one 0.1 s step
+    stop = np.zeros((9, 3))
+    assert abs(pure_pursuit(stop, np.zeros(2), 0.0, 0.2, 0.0, CFG, wheelbase_m=5.0)["acceleration"] + 0.4) < 1e-12
+
+
+def test_tracker_keeps_highway_env_vehicle_on_a_curved_plan():
+    """Pure pursuit about highway-env's pivot (L / 2 behind the centre, wheelbase L) follows a
+    circle of radius 40 m at 12 m/s within 0.3 m, plans renewed every 0.5 s as in closed loop."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from r2se.closedloop.runner import kinematic_path
+
+    radius, speed = 40.0, 12.0
+    road = Road(RoadNetwork.straight_road_network(1), np_random=np.random.default_rng(0))
+    car = Vehicle(road, np.array([0.0, -radius]), 0.0, speed)  # on the circle about (0, 0), heading +x
+    car.LENGTH = 5.176
+    errors = []
+    for step in range(100):  # 10 s: three quarters of the circle
+        h = float(car.heading)
+        d = np.array([np.cos(h), np.sin(h)])
+        pivot = car.position - car.LENGTH / 2 * d
+        if step % 5 == 0:
+            rear = car.position - 1.461 * d
+            phi0 = np.arctan2(rear[1], rear[0])
+            phi = phi0 + speed * np.arange(9) * 0.5 / radius
+            plan = np.stack([radius * np.cos(phi), radius * np.sin(phi), phi + np.pi / 2], axis=1)  # rear axle
+            path, t0 = kinematic_path(plan, car.LENGTH), step * 0.1
+        car.action = pure_pursuit(path, pivot, h, float(car.speed), step * 0.1 - t0, CFG, wheelbase_m=car.LENGTH)
+        car.step(0.1)
+        rear = car.position - 1.461 * np.array([np.cos(car.heading), np.sin(car.heading)])
+        errors.append(abs(np.hypot(*rear) - radius))
+    assert max(errors) < 0.3 and abs(car.speed - speed) < 0.2
 
 
 def test_a_contract_planner_drives_in_closed_loop():

@@ -29,14 +29,14 @@ class ClosedLoopConfig:
     duration_s: float = 20.0  # [s] of closed-loop driving after the 2 s handover history
     replan_s: float = 0.5  # [s] 2 Hz
     lookahead_s: float = 1.0  # [s] pure-pursuit lookahead time (distance = max(4 m, v * t))
-    speed_gain: float = 1.5  # [1/s] acceleration = gain * (plan speed - speed)
+    speed_preview_s: float = 0.5  # [s] the plan's speed this far ahead is the speed target
     max_accel: float = 4.0  # [m/s^2]
     max_brake: float = 8.0  # [m/s^2]
     max_steer_rad: float = 0.6
 
     def __post_init__(self) -> None:
-        if self.duration_s <= 0 or self.replan_s < DT:
-            raise ValueError("ClosedLoopConfig: duration_s > 0 and replan_s >= 0.1 s required")
+        if self.duration_s <= 0 or self.replan_s < DT or self.speed_preview_s < DT:
+            raise ValueError("ClosedLoopConfig: duration_s > 0, replan_s >= 0.1 s and speed_preview_s >= 0.1 s required")
 
 
 def padded(log: EpisodeLog, frames: int) -> EpisodeLog:
@@ -47,20 +47,49 @@ def padded(log: EpisodeLog, frames: int) -> EpisodeLog:
                       agents={k: pad(v) for k, v in log.agents.items()}, road=log.road)
 
 
+def kinematic_path(plan_world: np.ndarray, length_m: float) -> np.ndarray:
+    """The plan [9, 3] (rear-axle poses, world frame) moved to the point that highway-env's bicycle
+    model steers about: its vehicles turn about the point ``length / 2`` behind the box centre
+    (heading rate = v sin(beta) / (L / 2), beta = atan(tan(delta) / 2)), ``length / 2 - 1.461 m``
+    behind NAVSIM's rear axle."""
+    back = length_m / 2 - EGO_REAR_AXLE_TO_CENTER
+    out = plan_world.copy()
+    out[:, 0] -= back * np.cos(plan_world[:, 2])
+    out[:, 1] -= back * np.sin(plan_world[:, 2])
+    return out
+
+
 def pure_pursuit(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, speed: float, t_since_plan: float,
                  cfg: ClosedLoopConfig, wheelbase_m: float) -> dict[str, float]:
-    """Acceleration and steering that follow a plan [9, 3] (world frame, t = 0 ... 4 s)."""
+    """Acceleration and steering that follow a plan [9, 3] (world frame, t = 0 ... 4 s).
+
+    Longitudinal: the speed the plan has ``speed_preview_s`` ahead is reached in that time,
+    a = (v_plan(t + tau) - v) / tau (a feed-forward of the plan's own acceleration; a plain
+    proportional law lags a braking plan by half its deceleration when the plan is renewed every
+    0.5 s). Lateral: pure pursuit of the point max(4 m, v * lookahead_s) ahead on the plan,
+    delta = atan(2 L sin(alpha) / l_d), L the wheelbase about ``rear_xy``.
+    """
     seg = np.hypot(*np.diff(plan_world[:, :2], axis=0).T)  # [8] m per 0.5 s
-    v_plan = np.interp(t_since_plan + 0.25, PLAN_T_S[1:] - 0.25, seg / 0.5)
-    accel = float(np.clip(cfg.speed_gain * (v_plan - speed), -cfg.max_brake, cfg.max_accel))
+    v_target = float(np.interp(t_since_plan + cfg.speed_preview_s, PLAN_T_S[1:] - 0.25, seg / 0.5))
+    accel = (v_target - speed) / cfg.speed_preview_s
+    accel = float(np.clip(accel, -cfg.max_brake, cfg.max_accel))  # v_plan >= 0: the speed never goes below 0
     ld = max(4.0, speed * cfg.lookahead_s)
     d = np.hypot(*(plan_world[:, :2] - rear_xy).T)
     ahead = np.flatnonzero(d >= ld)
-    target = plan_world[ahead[0], :2] if len(ahead) else plan_world[-1, :2]
+    if len(ahead):  # the point at distance ld, between the last pose inside and the first outside
+        k = ahead[0]
+        if k > 0:
+            a, b = plan_world[k - 1, :2], plan_world[k, :2]
+            u = (ld - d[k - 1]) / max(d[k] - d[k - 1], 1e-9)
+            target = a + np.clip(u, 0.0, 1.0) * (b - a)
+        else:
+            target = plan_world[k, :2]
+    else:
+        target = plan_world[-1, :2]
     alpha = np.arctan2(target[1] - rear_xy[1], target[0] - rear_xy[0]) - heading
     alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
     steer = float(np.arctan2(2.0 * wheelbase_m * np.sin(alpha), max(ld, 1e-3)))
-    if len(ahead) == 0 and v_plan < 0.5:  # the plan stops: hold the wheel straight, brake
+    if len(ahead) == 0 and v_target < 0.5:  # the plan stops: hold the wheel straight, brake
         steer = 0.0
     return {"acceleration": accel, "steering": float(np.clip(steer, -cfg.max_steer_rad, cfg.max_steer_rad))}
 
@@ -87,7 +116,9 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
 
     def controller(f: int, get_log, ego) -> dict[str, float]:
         heading = float(ego.heading)
-        rear = np.asarray(ego.position) - EGO_REAR_AXLE_TO_CENTER * np.array([np.cos(heading), np.sin(heading)])
+        direction = np.array([np.cos(heading), np.sin(heading)])
+        rear = np.asarray(ego.position) - EGO_REAR_AXLE_TO_CENTER * direction  # NAVSIM's rear axle
+        pivot = np.asarray(ego.position) - float(ego.LENGTH) / 2 * direction  # what the bicycle model turns about
         if state.get("off_map"):
             return {"acceleration": -cfg.max_brake, "steering": 0.0}
         if state["plan"] is None or (f - HISTORY_FRAMES) % every == 0:
@@ -103,11 +134,11 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
                 return {"acceleration": -cfg.max_brake, "steering": 0.0}
             plan = np.asarray(planner(scene), dtype=np.float64)
             world = relative_to_absolute(np.array([rear[0], rear[1], heading]), plan)
-            state["plan"] = np.vstack([[rear[0], rear[1], heading], world])
+            state["plan"] = kinematic_path(np.vstack([[rear[0], rear[1], heading], world]), float(ego.LENGTH))
             state["t_plan"] = f * DT
             state["replans"] += 1
-        return pure_pursuit(state["plan"], rear, heading, float(ego.speed), f * DT - state["t_plan"], cfg,
-                            wheelbase_m=float(ego.LENGTH) / 2)
+        return pure_pursuit(state["plan"], pivot, heading, float(ego.speed), f * DT - state["t_plan"], cfg,
+                            wheelbase_m=float(ego.LENGTH))  # highway-env: heading rate = v tan(delta) / L
 
     log = run_episode(family, seed, duration_s=HISTORY_FRAMES * DT + cfg.duration_s, controller=controller,
                       takeover_frame=HISTORY_FRAMES, setup=setup, stop_when_off_road=False)
