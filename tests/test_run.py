@@ -94,5 +94,12 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
     assert s["routes"] == 5 and len(s["records"]) == 5
     failed = [r for r in s["records"] if r["failure_frame"] is not None]
     assert s["failed_routes"] == len(failed) and s["online_scenes"] == sum(r["scenes"] for r in s["records"])
-    if s["online_scenes"]:  # the smoke generalist fails often: its cases went into a refinement
-        assert (smoke_run / "refine_online" / "ID4" / "adapters.safetensors").exists()
+    assert s["online_scenes"] > 0  # the smoke generalist fails often: its cases went into a refinement
+    assert (smoke_run / "refine_online" / "ID4" / "adapters.safetensors").exists()
+    assert s["tail"]["n_hard"] > s["online_scenes"] and (smoke_run / "refine_online" / f"tail_{s['tail']['kind']}.json").exists()
+    # closed loop picks the online-refined specialist up next to the offline one
+    out = smoke_run / "closedloop"
+    assert main(["closedloop", "--run", str(smoke_run), "--planners", "--routes-per-ability", "1", "--out", str(out),
+                 "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary) == ["ego_mlp", "generalist", "r2se", "r2se_online"]

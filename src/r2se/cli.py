@@ -345,14 +345,15 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_closedloop(args: argparse.Namespace) -> int:
     from r2se.closedloop.evaluate import evaluate_closed_loop, format_table, summarize, write
     from r2se.closedloop.runner import contract_planner
-    from r2se.eval.baselines import constant_velocity
+    from r2se.eval.baselines import constant_velocity, pdm_closed
 
     planners: dict = {}
+    rule_based = {"constant_velocity": constant_velocity, "expert": None, "pdm_closed": pdm_closed}
     for name in args.planners:
-        if name not in ("constant_velocity", "expert"):
-            raise BadInput(f"--planners: unknown {name!r}; baselines: constant_velocity, expert "
+        if name not in rule_based:
+            raise BadInput(f"--planners: unknown {name!r}; baselines: {', '.join(rule_based)} "
                            f"(learned planners: --checkpoint NAME=PATH or --run DIR)")
-        planners[name] = constant_velocity if name == "constant_velocity" else None
+        planners[name] = rule_based[name]
     for spec in args.checkpoint or []:
         from r2se.planner.imitation import load_planner
 
@@ -379,6 +380,10 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         planners["generalist"] = contract_planner(load_planner(gen)[0])
         ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")
         planners["r2se"] = contract_planner(R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate))
+        online = run / "refine_online"
+        if (online / "ID4" / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
+            ens_on, _ = load_ensemble(gen, online / "ID4" / "adapters.safetensors")  # r2se refine --online
+            planners["r2se_online"] = contract_planner(R2SEPlanner(ens_on, TailModel.load(online / f"tail_{gate.tail}.json"), gate))
     if not planners:
         raise BadInput("no planners: name --planners, --checkpoint or --run")
     rows = evaluate_closed_loop(planners, args.routes_per_ability, args.seed, args.workers, not args.no_progress)
@@ -521,9 +526,12 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Drives 5 abilities x N routes (test-split episodes of the benchmark seed) with "
                                      "each planner replanning at 2 Hz in reactive traffic; writes per_route.csv and "
                                      "summary.json. See r2se.closedloop.routes for the metrics and constants.")
-    pcl.add_argument("--planners", nargs="*", default=["constant_velocity", "expert"])
     pcl.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH", help="a learned planner (repeatable)")
-    pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners")
+    pcl.add_argument("--planners", nargs="*", default=["constant_velocity", "expert"],
+                     help="rule-based planners: constant_velocity, expert (IDM/MOBIL, drives itself), "
+                          "pdm_closed (through the same tracker as the learned ones)")
+    pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
+                                   "and r2se_online once r2se refine --online has run")
     pcl.add_argument("--routes-per-ability", type=int, default=20)
     pcl.add_argument("--seed", type=int, default=0, help="benchmark seed whose test episodes give the routes")
     pcl.add_argument("--preset", default="default", help=argparse.SUPPRESS)

@@ -67,10 +67,25 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
     return scenes, records
 
 
+def calibrate_online(r, fs_all, n_train: int, n_online: int, out) -> dict:
+    """The gate's tail model for the online-refined ensemble, fitted as the calibrate stage does,
+    on its hard cases: the offline hard set plus the online cases. Writes ``tail_<kind>.json``."""
+    from r2se.expansion.gpd import fit_tail
+    from r2se.refine.trainer import load_ensemble
+
+    ens = load_ensemble(r.generalist_path, out / "ID4" / "adapters.safetensors")[0]
+    hard = np.concatenate([np.asarray(r.manifest()["hard_index"]), n_train + np.arange(n_online)])
+    u = r.members_outputs(ens, fs_all.subset(hard))["uncertainty"]
+    tail = fit_tail(u, r.cfg.gate.tail, r.cfg.gate.u0)
+    tail.save(out / f"tail_{r.cfg.gate.tail}.json")
+    return {"kind": r.cfg.gate.tail, "n_hard": int(len(u)), "u_hard_mean": float(u.mean())}
+
+
 def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
     """Collect online hard cases with the run's generalist and refine ID4 on RL set + online cases.
 
-    Writes ``<run>/refine_online/ID4/adapters.safetensors`` and ``online_cases.json``."""
+    Writes ``<run>/refine_online/ID4/adapters.safetensors``, the gate's tail model fitted for it
+    (``tail_<kind>.json``) and ``online_cases.json``."""
     import json
     from pathlib import Path
 
@@ -104,5 +119,6 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
         scores_all = np.concatenate([r.train_scores(), sc])
         rl = np.concatenate([np.asarray(r.manifest()["rl_index"]), len(train) + np.arange(len(scenes))])
         refine(cfg.refine, r.generalist_path, fs_all, rl, scores_all, out / "ID4", progress=progress)
+        summary["tail"] = calibrate_online(r, fs_all, len(train), len(scenes), out)
     atomic_write_bytes(out / "online_cases.json", json.dumps(summary, indent=2).encode())
     return summary
