@@ -103,3 +103,14 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
                  "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary) == ["ego_mlp", "generalist", "r2se", "r2se_online"]
+
+
+def test_carla_check_drives_a_run_planner_through_the_adapter(smoke_run, tmp_path, capsys):
+    conf = tmp_path / "agent.yaml"
+    conf.write_text(f"run: {smoke_run}\nplanner: r2se\n")
+    assert main(["carla", "check", str(conf)]) == 0
+    out = capsys.readouterr().out
+    assert "8 replans" in out and "carla" in out  # 4 s at 2 Hz
+    conf.write_text(f"run: {smoke_run}\nplanner: r2se_nope\n")
+    assert main(["carla", "check", str(conf)]) == 2
+    assert main(["carla", "agent"]) == 0 and capsys.readouterr().out.strip().endswith("agent.py")

@@ -364,26 +364,12 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
             raise BadInput(f"--checkpoint {spec}: {exc}") from None
         planners[name or planner.name] = contract_planner(planner)
     if args.run:
-        from r2se.config import GateConfig, from_dict
-        from r2se.expansion.gate import R2SEPlanner
-        from r2se.expansion.gpd import TailModel
-        from r2se.planner.imitation import load_planner
-        from r2se.refine.trainer import load_ensemble
+        from r2se.closedloop.planners import run_planners
 
-        run = Path(args.run)
-        if not (run / "report" / "done.json").exists():
-            raise BadInput(f"--run {run}: not a finished r2se run (no report/done.json)")
-        cfg = json.loads((run / "evaluate" / "config.json").read_text())
-        gate = from_dict(GateConfig, cfg["gate"])
-        gen = run / "pretrain" / "generalist" / "model.safetensors"
-        planners["ego_mlp"] = contract_planner(load_planner(run / "pretrain" / "ego_mlp" / "model.safetensors")[0])
-        planners["generalist"] = contract_planner(load_planner(gen)[0])
-        ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")
-        planners["r2se"] = contract_planner(R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate))
-        online = run / "refine_online"
-        if (online / "ID4" / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
-            ens_on, _ = load_ensemble(gen, online / "ID4" / "adapters.safetensors")  # r2se refine --online
-            planners["r2se_online"] = contract_planner(R2SEPlanner(ens_on, TailModel.load(online / f"tail_{gate.tail}.json"), gate))
+        try:
+            planners.update({k: contract_planner(v) for k, v in run_planners(args.run).items()})
+        except ValueError as exc:
+            raise BadInput(f"--run: {exc}") from None
     if not planners:
         raise BadInput("no planners: name --planners, --checkpoint or --run")
     rows = evaluate_closed_loop(planners, args.routes_per_ability, args.seed, args.workers, not args.no_progress)
@@ -411,6 +397,51 @@ def cmd_refine(args: argparse.Namespace) -> int:
     s = refine_online(run, args.routes_per_ability, progress=not args.no_progress)
     print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed; "
           f"{s['online_scenes']} scenes added to the RL set; wrote {run / 'refine_online'}")
+    return EXIT_OK
+
+
+def cmd_carla(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    from r2se.closedloop.leaderboard import agent as agent_mod
+
+    if args.carla_command == "routes":
+        from r2se.closedloop.leaderboard.routes import BENCH2DRIVE_ABILITIES, RouteFileError, ability_counts, read_routes
+
+        try:
+            routes = read_routes(args.file)
+        except RouteFileError as exc:
+            raise BadInput(str(exc)) from None
+        if args.json:
+            print(json.dumps([{"id": r.id, "town": r.town, "length_m": round(r.length_m, 1),
+                               "scenarios": [s.type for s in r.scenarios], "abilities": list(r.abilities)}
+                              for r in routes], indent=2))
+            return EXIT_OK
+        print(f"{'route':>8} {'town':<8} {'length m':>9}  {'scenario':<32} abilities")
+        for r in routes:
+            first = r.scenarios[0].type if r.scenarios else "-"
+            print(f"{r.id:>8} {r.town:<8} {r.length_m:9.1f}  {first:<32} {', '.join(r.abilities) or '-'}")
+        counts = ability_counts(routes)
+        print(f"{len(routes)} routes; per ability: " + ", ".join(f"{a} {counts[a]}" for a in BENCH2DRIVE_ABILITIES))
+        return EXIT_OK
+    if args.carla_command == "agent":
+        print(agent_mod.__file__)
+        return EXIT_OK
+    # check: config + planner + the adapter's loop on a synthetic road, and what is importable
+    from r2se.closedloop.leaderboard.dryrun import dry_run
+
+    try:
+        conf = agent_mod.load_agent_config(args.config)
+        planner = agent_mod.planner_from_config(conf)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    r = dry_run(planner)
+    print(f"agent config {args.config}: ok ({conf.get('planner', 'checkpoint')})")
+    print(f"dry run, 4 s at 20 Hz on a straight road behind a car at 5 m/s: {r['replans']} replans "
+          f"({r['ms_per_replan']:.1f} ms each), final speed {r['final_speed']:.1f} m/s, gap {r['final_gap_m']:.1f} m, "
+          f"{r['brake_ticks']} braking ticks")
+    for mod in ("carla", "leaderboard", "srunner"):
+        print(f"  {mod:<12} {'importable' if importlib.util.find_spec(mod) else 'not importable (needed to evaluate in CARLA)'}")
     return EXIT_OK
 
 
@@ -550,6 +581,21 @@ def build_parser() -> argparse.ArgumentParser:
     pon.add_argument("--routes-per-ability", type=int, default=4)
     pon.add_argument("--no-progress", action="store_true")
     pon.set_defaults(func=cmd_refine)
+
+    pc = sub.add_parser("carla", help="CARLA adapter: Bench2Drive route files, the leaderboard agent, a dry run",
+                        description="Bench2Drive / leaderboard-2.0 support. `routes FILE` lists a route file with "
+                                    "each route's Bench2Drive ability; `agent` prints the agent file to pass to the "
+                                    "leaderboard's --agent; `check CONFIG` loads an agent config and drives its planner "
+                                    "through the adapter on a synthetic road (no server needed).")
+    csub = pc.add_subparsers(dest="carla_command", metavar="CARLA_COMMAND")
+    csub.required = True
+    pr = csub.add_parser("routes", help="list a route XML file with the Bench2Drive ability of each route")
+    pr.add_argument("file")
+    pr.add_argument("--json", action="store_true")
+    csub.add_parser("agent", help="print the path of the leaderboard agent file (for --agent)")
+    pch = csub.add_parser("check", help="load an agent config and dry-run its planner through the adapter")
+    pch.add_argument("config", help="agent YAML: run + planner, or checkpoint (see docs/closedloop.md)")
+    pc.set_defaults(func=cmd_carla)
 
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
     pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")

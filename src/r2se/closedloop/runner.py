@@ -59,21 +59,18 @@ def kinematic_path(plan_world: np.ndarray, length_m: float) -> np.ndarray:
     return out
 
 
-def pure_pursuit(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, speed: float, t_since_plan: float,
-                 cfg: ClosedLoopConfig, wheelbase_m: float) -> dict[str, float]:
-    """Acceleration and steering that follow a plan [9, 3] (world frame, t = 0 ... 4 s).
-
-    Longitudinal: the speed the plan has ``speed_preview_s`` ahead is reached in that time,
-    a = (v_plan(t + tau) - v) / tau (a feed-forward of the plan's own acceleration; a plain
-    proportional law lags a braking plan by half its deceleration when the plan is renewed every
-    0.5 s). Lateral: pure pursuit of the point max(4 m, v * lookahead_s) ahead on the plan,
-    delta = atan(2 L sin(alpha) / l_d), L the wheelbase about ``rear_xy``.
-    """
+def plan_speed(plan_world: np.ndarray, t_s: float) -> float:
+    """The plan's speed [m/s] at ``t_s`` after its start: segment speeds (8 per 0.5 s) held at the
+    segment midpoints and interpolated linearly between them (constant beyond the ends)."""
     seg = np.hypot(*np.diff(plan_world[:, :2], axis=0).T)  # [8] m per 0.5 s
-    v_target = float(np.interp(t_since_plan + cfg.speed_preview_s, PLAN_T_S[1:] - 0.25, seg / 0.5))
-    accel = (v_target - speed) / cfg.speed_preview_s
-    accel = float(np.clip(accel, -cfg.max_brake, cfg.max_accel))  # v_plan >= 0: the speed never goes below 0
-    ld = max(4.0, speed * cfg.lookahead_s)
+    return float(np.interp(t_s, PLAN_T_S[1:] - 0.25, seg / 0.5))
+
+
+def steer_to(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, speed: float, lookahead_s: float,
+             wheelbase_m: float) -> tuple[float, bool]:
+    """Pure-pursuit steering angle [rad] (positive: left) toward the point max(4 m, v * lookahead_s)
+    ahead on the plan, and whether such a point exists (False: the whole plan lies inside the lookahead)."""
+    ld = max(4.0, speed * lookahead_s)
     d = np.hypot(*(plan_world[:, :2] - rear_xy).T)
     ahead = np.flatnonzero(d >= ld)
     if len(ahead):  # the point at distance ld, between the last pose inside and the first outside
@@ -88,8 +85,24 @@ def pure_pursuit(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, sp
         target = plan_world[-1, :2]
     alpha = np.arctan2(target[1] - rear_xy[1], target[0] - rear_xy[0]) - heading
     alpha = np.arctan2(np.sin(alpha), np.cos(alpha))
-    steer = float(np.arctan2(2.0 * wheelbase_m * np.sin(alpha), max(ld, 1e-3)))
-    if len(ahead) == 0 and v_target < 0.5:  # the plan stops: hold the wheel straight, brake
+    return float(np.arctan2(2.0 * wheelbase_m * np.sin(alpha), max(ld, 1e-3))), bool(len(ahead))
+
+
+def pure_pursuit(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, speed: float, t_since_plan: float,
+                 cfg: ClosedLoopConfig, wheelbase_m: float) -> dict[str, float]:
+    """Acceleration and steering that follow a plan [9, 3] (world frame, t = 0 ... 4 s).
+
+    Longitudinal: the speed the plan has ``speed_preview_s`` ahead is reached in that time,
+    a = (v_plan(t + tau) - v) / tau (a feed-forward of the plan's own acceleration; a plain
+    proportional law lags a braking plan by half its deceleration when the plan is renewed every
+    0.5 s). Lateral: pure pursuit of the point max(4 m, v * lookahead_s) ahead on the plan,
+    delta = atan(2 L sin(alpha) / l_d), L the wheelbase about ``rear_xy``.
+    """
+    v_target = plan_speed(plan_world, t_since_plan + cfg.speed_preview_s)
+    accel = (v_target - speed) / cfg.speed_preview_s
+    accel = float(np.clip(accel, -cfg.max_brake, cfg.max_accel))  # v_plan >= 0: the speed never goes below 0
+    steer, ahead = steer_to(plan_world, rear_xy, heading, speed, cfg.lookahead_s, wheelbase_m)
+    if not ahead and v_target < 0.5:  # the plan stops: hold the wheel straight, brake
         steer = 0.0
     return {"acceleration": accel, "steering": float(np.clip(steer, -cfg.max_steer_rad, cfg.max_steer_rad))}
 

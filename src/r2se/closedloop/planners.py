@@ -1,0 +1,33 @@
+"""The learned planners of a finished ``r2se run`` (for closed loop in the embedded simulator or CARLA)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def run_planners(run_dir: str | Path) -> dict:
+    """{name: planner module} for a finished run: ``ego_mlp``, ``generalist``, ``r2se`` (ID0: the
+    ID4 ensemble gated by the calibrated tail) and, once ``r2se refine --online`` has run,
+    ``r2se_online``. Raises ValueError naming the folder when it is not a finished run."""
+    from r2se.config import GateConfig, from_dict
+    from r2se.expansion.gate import R2SEPlanner
+    from r2se.expansion.gpd import TailModel
+    from r2se.planner.imitation import load_planner
+    from r2se.refine.trainer import load_ensemble
+
+    run = Path(run_dir)
+    if not (run / "report" / "done.json").exists():
+        raise ValueError(f"{run}: not a finished r2se run (no report/done.json); run `r2se run` first")
+    cfg = json.loads((run / "evaluate" / "config.json").read_text())
+    gate = from_dict(GateConfig, cfg["gate"])
+    gen = run / "pretrain" / "generalist" / "model.safetensors"
+    out = {"ego_mlp": load_planner(run / "pretrain" / "ego_mlp" / "model.safetensors")[0],
+           "generalist": load_planner(gen)[0]}
+    ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")
+    out["r2se"] = R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate)
+    online = run / "refine_online"
+    if (online / "ID4" / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
+        ens_on, _ = load_ensemble(gen, online / "ID4" / "adapters.safetensors")
+        out["r2se_online"] = R2SEPlanner(ens_on, TailModel.load(online / f"tail_{gate.tail}.json"), gate)
+    return out
