@@ -427,6 +427,27 @@ def cmd_carla(args: argparse.Namespace) -> int:
     if args.carla_command == "agent":
         print(agent_mod.__file__)
         return EXIT_OK
+    if args.carla_command == "results":
+        from r2se.closedloop.evaluate import write
+        from r2se.closedloop.leaderboard.results import ResultsFileError, read_records, summarize_results
+        from r2se.closedloop.leaderboard.routes import BENCH2DRIVE_ABILITIES, RouteFileError, read_routes
+
+        try:
+            rows, summary = summarize_results(read_routes(args.routes), read_records(args.file))
+        except (RouteFileError, ResultsFileError) as exc:
+            raise BadInput(str(exc)) from None
+        summary = {args.name: summary}
+        if args.out:
+            write(rows, summary, args.out)
+        d = summary[args.name]
+        print(f"{args.name}: DS {100 * d['DS']:.1f}  SR {100 * d['SR']:.1f}  RC {100 * d['RC']:.1f}  IS {100 * d['IS']:.1f}"
+              f"  ({d['records']} of {d['routes']} routes have a record)")
+        print("success per ability: " + ", ".join(f"{a} {100 * d['ability_success'][a]:.1f}"
+                                                   for a in BENCH2DRIVE_ABILITIES if a in d["ability_success"])
+              + " (Traffic_Signs: a lower bound without the CARLA map)")
+        if args.out:
+            print(f"wrote {Path(args.out) / 'per_route.csv'} and {Path(args.out) / 'summary.json'}")
+        return EXIT_OK
     # check: config + planner + the adapter's loop on a synthetic road, and what is importable
     from r2se.closedloop.leaderboard.dryrun import dry_run
 
@@ -593,6 +614,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("file")
     pr.add_argument("--json", action="store_true")
     csub.add_parser("agent", help="print the path of the leaderboard agent file (for --agent)")
+    pres = csub.add_parser("results", help="Bench2Drive's DS, SR and ability success from a leaderboard results file")
+    pres.add_argument("file", help="the evaluator's --checkpoint JSON")
+    pres.add_argument("--routes", required=True, help="the route XML file it ran")
+    pres.add_argument("--name", default="agent", help="the planner's name in summary.json")
+    pres.add_argument("--out", help="write per_route.csv and summary.json here")
     pch = csub.add_parser("check", help="load an agent config and dry-run its planner through the adapter")
     pch.add_argument("config", help="agent YAML: run + planner, or checkpoint (see docs/closedloop.md)")
     pc.set_defaults(func=cmd_carla)

@@ -69,3 +69,36 @@ def test_cli_lists_routes_with_abilities(capsys, tmp_path):
                        "abilities": ["Emergency_Brake"]}
     assert main(["carla", "routes", str(tmp_path / "none.xml")]) == 2
     assert np.isfinite(rows[0]["length_m"])
+
+
+def test_bench2drive_numbers_from_a_results_file(tmp_path):
+    from r2se.closedloop.leaderboard.results import ResultsFileError, read_records, summarize_results
+
+    routes = read_routes(FIXTURE)
+    rows, s = summarize_results(routes, read_records(FIXTURE.parent / "results_small.json"))
+    # 101: complete, only a min-speed infraction -> success; 102: a vehicle collision (x 0.6); 103: no record
+    assert [r["success"] for r in rows] == [True, False, False] and rows[2]["status"].startswith("no record")
+    assert s["DS"] == pytest.approx((1.0 + 0.6 + 0.0) / 3) and s["SR"] == pytest.approx(1 / 3)
+    assert s["RC"] == pytest.approx(2 / 3) and s["IS"] == pytest.approx(1.6 / 3) and s["records"] == 2
+    assert s["ability_success"] == {"Overtaking": 1.0, "Emergency_Brake": 0.0, "Traffic_Signs": 1.0}
+    bad = tmp_path / "r.json"
+    bad.write_text('{"records": []}')
+    with pytest.raises(ResultsFileError, match="_checkpoint.records"):
+        read_records(bad)
+    bad.write_text('{"_checkpoint": {"records": [{"route_id": "x"}]}}')
+    with pytest.raises(ResultsFileError, match=r"records\[0\]"):
+        read_records(bad)
+
+
+def test_cli_results_writes_the_closed_loop_summary(tmp_path, capsys):
+    import json
+
+    from r2se.cli import main
+
+    out = tmp_path / "res"
+    assert main(["carla", "results", str(FIXTURE.parent / "results_small.json"), "--routes", str(FIXTURE),
+                 "--name", "r2se", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert list(s) == ["r2se"] and s["r2se"]["DS"] == pytest.approx(1.6 / 3)
+    assert (out / "per_route.csv").read_text().count("\n") == 4
+    assert "DS 53.3" in capsys.readouterr().out
