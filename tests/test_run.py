@@ -99,7 +99,7 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
     assert s["tail"]["n_hard"] > s["online_scenes"] and (smoke_run / "refine_online" / f"tail_{s['tail']['kind']}.json").exists()
     # closed loop picks the online-refined specialist up next to the offline one
     out = smoke_run / "closedloop"
-    assert main(["closedloop", "--run", str(smoke_run), "--planners", "--routes-per-ability", "1", "--out", str(out),
+    assert main(["closedloop", "--run", str(smoke_run), "--planners", "--preset", "smoke", "--out", str(out),
                  "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary) == ["ego_mlp", "generalist", "r2se", "r2se_online"]

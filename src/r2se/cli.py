@@ -343,7 +343,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_closedloop(args: argparse.Namespace) -> int:
-    from r2se.closedloop.evaluate import evaluate_closed_loop, format_table, summarize, write
+    from r2se.closedloop.evaluate import PRESETS, evaluate_closed_loop, format_table, summarize, write
     from r2se.closedloop.runner import contract_planner
     from r2se.eval.baselines import constant_velocity, pdm_closed
 
@@ -372,7 +372,12 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
             raise BadInput(f"--run: {exc}") from None
     if not planners:
         raise BadInput("no planners: name --planners, --checkpoint or --run")
-    rows = evaluate_closed_loop(planners, args.routes_per_ability, args.seed, args.workers, not args.no_progress)
+    preset = PRESETS[args.preset]
+    per_ability = args.routes_per_ability or preset["per_ability"]
+    duration = args.duration or preset["duration_s"]
+    if per_ability < 1 or not 1.0 <= duration <= 120.0:
+        raise BadInput("--routes-per-ability must be >= 1 and --duration within 1 ... 120 s")
+    rows = evaluate_closed_loop(planners, per_ability, args.seed, args.workers, not args.no_progress, duration)
     summary = summarize(rows)
     out = Path(args.out or Path("runs") / "closedloop")
     write(rows, summary, out)
@@ -584,9 +589,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "pdm_closed (through the same tracker as the learned ones)")
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
                                    "and r2se_online once r2se refine --online has run")
-    pcl.add_argument("--routes-per-ability", type=int, default=20)
+    pcl.add_argument("--preset", default="default", choices=["smoke", "default", "long"],
+                     help="routes per ability and route length: smoke 1 x 8 s, default 20 x 20 s, long 20 x 60 s")
+    pcl.add_argument("--routes-per-ability", type=int, help="override the preset's routes per ability")
+    pcl.add_argument("--duration", type=float, help="override the preset's route length [s]")
     pcl.add_argument("--seed", type=int, default=0, help="benchmark seed whose test episodes give the routes")
-    pcl.add_argument("--preset", default="default", help=argparse.SUPPRESS)
     pcl.add_argument("--out", help="results folder (default runs/closedloop)")
     pcl.add_argument("--workers", type=int, help="processes (default: one per core)")
     pcl.add_argument("--pictures", action="store_true", help="an image strip per ability and planner (first route)")

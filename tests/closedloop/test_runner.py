@@ -121,7 +121,7 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
     from r2se.closedloop.routes import ABILITIES
 
     out = tmp_path / "cl"
-    assert main(["closedloop", "--routes-per-ability", "1", "--out", str(out), "--workers", "2", "--no-progress"]) == 0
+    assert main(["closedloop", "--preset", "smoke", "--out", str(out), "--workers", "2", "--no-progress"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert set(s) == {"constant_velocity", "expert"}
     for d in s.values():
@@ -130,6 +130,7 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
     assert s["expert"]["RC"] > s["constant_velocity"]["RC"]
     assert (out / "per_route.csv").read_text().count("\n") == 1 + 2 * len(ABILITIES)
     assert main(["closedloop", "--planners", "nonsense", "--out", str(out)]) == 2
+    assert main(["closedloop", "--duration", "500", "--out", str(out)]) == 2
 
 
 def test_route_metrics_hand_values():

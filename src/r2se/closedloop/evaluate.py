@@ -51,14 +51,19 @@ def run_route(task: tuple[Route, str]) -> dict:
             "planner": name, "replans": replans, **m}
 
 
+PRESETS = {"smoke": {"per_ability": 1, "duration_s": 8.0},  # 5 routes: a quick look
+           "default": {"per_ability": 20, "duration_s": 20.0},  # 100 routes, the README's table
+           "long": {"per_ability": 20, "duration_s": 60.0}}  # 100 routes of up to 60 s (maps that end stop earlier)
+
+
 def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, seed: int = 0,
-                         workers: int | None = None, progress: bool = True) -> list[dict]:
+                         workers: int | None = None, progress: bool = True, duration_s: float = 20.0) -> list[dict]:
     """Rows for every route and planner (``expert`` is built in: name it in ``planners`` with None)."""
     global _PLANNERS
     from r2se.parallel import run_tasks
 
     _PLANNERS = {k: v for k, v in planners.items() if v is not None}
-    tasks = [(r, n) for r in routes(per_ability, seed) for n in planners]
+    tasks = [(r, n) for r in routes(per_ability, seed, duration_s) for n in planners]
     rows = run_tasks(run_route, tasks, workers, desc="closed loop", progress=progress)
     order = {n: i for i, n in enumerate(planners)}
     return sorted(rows, key=lambda r: (r["route"], order[r["planner"]]))
