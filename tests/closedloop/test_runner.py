@@ -149,3 +149,27 @@ def test_route_metrics_hand_values():
     assert abs(m["RC"] - 0.5) < 1e-9 and abs(m["IS"] - 0.6) < 1e-12 and abs(m["DS"] - 0.3) < 1e-9
     assert not m["success"]
     assert route_metrics(expert, expert, 0, np.ones(11, bool), 0)["success"]
+
+
+def test_the_closed_loop_route_is_the_route_logs_route():
+    """At the takeover the closed-loop scene is the open-loop scene of the expert's log: same route
+    (the intersection exit the expert takes), not the map's first successor."""
+    from r2se.bench.scenes import RoadGeometry, window_scene
+    from r2se.closedloop.routes import expert_log, routes, setup_for
+
+    route = next(r for r in routes(1, 0) if r.ability == "give_way")  # an intersection route
+    expert = expert_log(route)
+    ref = window_scene(expert, RoadGeometry(expert), 20, "ref", "test", with_reference=False)
+    first = {}
+
+    def planner(scene):
+        first.setdefault("scene", scene)
+        return constant_velocity(scene)
+
+    run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=1.0), setup=setup_for(route),
+                    route_log=expert)
+    got = first["scene"].route
+    assert got.lane_ids == ref.route.lane_ids and np.allclose(got.centerline[-1], ref.route.centerline[-1])
+    first.clear()
+    run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=1.0), setup=setup_for(route))
+    assert first["scene"].route.lane_ids != ref.route.lane_ids  # the first successor leads to another exit

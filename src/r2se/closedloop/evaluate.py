@@ -14,18 +14,12 @@ from typing import Callable
 
 import numpy as np
 
-from r2se.bench.episode import run_episode
 from r2se.bench.scenes import HISTORY_FRAMES, RoadGeometry
-from r2se.closedloop.routes import ABILITIES, Route, route_metrics, routes, setup_for
+from r2se.closedloop.routes import ABILITIES, Route, expert_log, route_metrics, routes, setup_for
 from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
 from r2se.data.io import atomic_write_bytes
 
 _PLANNERS: dict[str, Callable] = {}  # set in the parent before forking
-
-
-def _expert_log(route: Route):
-    return run_episode(route.family, route.seed, duration_s=HISTORY_FRAMES * 0.1 + route.duration_s,
-                       setup=setup_for(route), takeover_frame=HISTORY_FRAMES, stop_when_off_road=False)
 
 
 def run_route(task: tuple[Route, str]) -> dict:
@@ -36,13 +30,13 @@ def run_route(task: tuple[Route, str]) -> dict:
         torch.set_num_threads(1)
     except ImportError:  # pragma: no cover
         pass
-    expert = _expert_log(route)
+    expert = expert_log(route)
     if name == "expert":
         log, collided = expert, bool(expert.ego_crashed[HISTORY_FRAMES:].any())
         replans = 0
     else:
         res = run_closed_loop(route.family, route.seed, _PLANNERS[name], ClosedLoopConfig(duration_s=route.duration_s),
-                              setup=setup_for(route))
+                              setup=setup_for(route), route_log=expert)
         log, collided, replans = res.log, res.collision_frame is not None, res.replans
     on_map = RoadGeometry(log).on_map(log.ego[HISTORY_FRAMES:, :2])
     expert_on_map = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
@@ -112,10 +106,11 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0)
     first = {r.ability: r for r in reversed(routes(1, seed))}
     for ability, route in first.items():
         for name, fn in planners.items():
+            expert = expert_log(route)
             if fn is None:
-                log = _expert_log(route)
+                log = expert
             else:
                 log = run_closed_loop(route.family, route.seed, fn, ClosedLoopConfig(duration_s=route.duration_s),
-                                      setup=setup_for(route)).log
+                                      setup=setup_for(route), route_log=expert).log
             paths.append(strip(log, Path(out) / f"{name}_{route.name}.png", title=f"{name}: {route.name} ({route.family})"))
     return paths

@@ -16,8 +16,8 @@ from typing import Callable
 import numpy as np
 
 from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
-from r2se.closedloop.routes import Route, routes, setup_for
-from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop
+from r2se.closedloop.routes import Route, expert_log, routes, setup_for
+from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop, with_route_lanes
 from r2se.data.scene import Scene
 
 CLIP_BEFORE_FAILURE_FRAMES = (10, 15, 20)  # windows 1.0, 1.5, 2.0 s before the failure
@@ -45,8 +45,9 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
     """(hard-case scenes with PDM-Closed references, one record per route)."""
     scenes, records = [], []
     for route in training_routes(per_ability, seed):
+        expert = expert_log(route)
         res = run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=route.duration_s),
-                              setup=setup_for(route))
+                              setup=setup_for(route), route_log=expert)
         roads = RoadGeometry(res.log)
         f_fail = failure_frame(res, roads)
         rec = {"route": route.name, "family": route.family, "seed": route.seed, "failure_frame": f_fail, "scenes": 0}
@@ -56,8 +57,8 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
                 f0 = f_fail - back
                 if f0 < HISTORY_FRAMES:
                     continue
-                try:
-                    s = window_scene(log, roads, f0, f"online_{route.name}_{route.seed}_{f0:04d}", "online")
+                try:  # the window's route: the expert's lanes from the ego's progress on (as in the closed loop)
+                    s = window_scene(with_route_lanes(log, f0, expert), roads, f0, f"online_{route.name}_{route.seed}_{f0:04d}", "online")
                 except ValueError:  # no lane near the ego: nothing to learn from here
                     continue
                 meta = {**(s.meta or {}), "online": True, "ability": route.ability, "hard": True}

@@ -60,6 +60,17 @@ def routes(per_ability: int = 20, seed: int = 0, duration_s: float = 20.0, split
     return out
 
 
+def expert_log(route: Route) -> EpisodeLog:
+    """The IDM/MOBIL expert driving ``route``'s situation: the reference path of route completion
+    and the route the planners are given."""
+    from r2se.bench.episode import run_episode
+
+    from r2se.bench.scenes import HISTORY_FRAMES
+
+    return run_episode(route.family, route.seed, duration_s=HISTORY_FRAMES * DT + route.duration_s,
+                       setup=setup_for(route), takeover_frame=HISTORY_FRAMES, stop_when_off_road=False)
+
+
 def _car_ahead(road, ego, distance_m: float, speed: float, decel: float = 0.0):
     from highway_env.vehicle.kinematics import Vehicle
 

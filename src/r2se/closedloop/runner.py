@@ -39,12 +39,27 @@ class ClosedLoopConfig:
             raise ValueError("ClosedLoopConfig: duration_s > 0, replan_s >= 0.1 s and speed_preview_s >= 0.1 s required")
 
 
-def padded(log: EpisodeLog, frames: int) -> EpisodeLog:
-    """``log`` with ``frames`` copies of its last frame appended (for a window's unused future)."""
+def padded(log: EpisodeLog, frames: int, future_lanes: list | None = None) -> EpisodeLog:
+    """``log`` with ``frames`` copies of its last frame appended (for a window's unused future).
+
+    ``future_lanes``: the lanes the route takes after the last frame (the scene's route follows
+    the ego's lanes, past and future); they replace the padded frames' lanes (as many as fit,
+    then the last one repeated). Without them the padded frames repeat the current lane."""
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], frames, axis=0)])  # noqa: E731
+    lanes = [li for li in (future_lanes or []) if li is not None][:frames]
+    lanes += [lanes[-1] if lanes else log.ego_lane[-1]] * (frames - len(lanes))
     return EpisodeLog(family=log.family, seed=log.seed, t=np.arange(len(log.t) + frames) * DT, ego=pad(log.ego),
-                      ego_lane=list(log.ego_lane) + [log.ego_lane[-1]] * frames, ego_crashed=pad(log.ego_crashed),
+                      ego_lane=list(log.ego_lane) + lanes, ego_crashed=pad(log.ego_crashed),
                       agents={k: pad(v) for k, v in log.agents.items()}, road=log.road)
+
+
+def route_progress(route_xy: np.ndarray, pos: np.ndarray, k_from: int, window: int = 100) -> int:
+    """The frame of the route log nearest to ``pos``, searched in [k_from, k_from + window) so that
+    progress only moves forward (racetrack loops pass the same place twice)."""
+    hi = min(len(route_xy), k_from + window)
+    if hi <= k_from:
+        return len(route_xy) - 1
+    return k_from + int(np.argmin(np.hypot(*(route_xy[k_from:hi] - pos).T)))
 
 
 def kinematic_path(plan_world: np.ndarray, length_m: float) -> np.ndarray:
@@ -120,11 +135,35 @@ class ClosedLoopResult:
     log: EpisodeLog
 
 
+def with_route_lanes(log: EpisodeLog, f0: int, route_log: EpisodeLog) -> EpisodeLog:
+    """``log`` whose ego lanes after frame ``f0`` are those ``route_log`` takes from the ego's
+    progress along it at ``f0`` on (a window cut at ``f0`` then has the route's lanes as its route)."""
+    from dataclasses import replace
+
+    route_xy = np.asarray(route_log.ego[:, :2])
+    k, f = HISTORY_FRAMES, HISTORY_FRAMES
+    while f < f0:  # follow the progress forward, as the closed loop does every replan
+        f = min(f + 5, f0)
+        k = route_progress(route_xy, log.ego[f, :2], k)
+    future = [li for li in route_log.ego_lane[k + 1:] if li is not None]
+    n = len(log.ego_lane) - f0 - 1
+    lanes = (future[:n] + [future[-1] if future else log.ego_lane[f0]] * n)[:n]
+    return replace(log, ego_lane=list(log.ego_lane[:f0 + 1]) + lanes)
+
+
 def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarray],
-                    cfg: ClosedLoopConfig = ClosedLoopConfig(), setup: Callable | None = None) -> ClosedLoopResult:
+                    cfg: ClosedLoopConfig = ClosedLoopConfig(), setup: Callable | None = None,
+                    route_log: EpisodeLog | None = None) -> ClosedLoopResult:
     """Drive one route of ``family`` from the start state of episode ``seed`` with ``planner``
-    (scene -> plan [8, 3] in the ego rear-axle frame)."""
-    state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0}
+    (scene -> plan [8, 3] in the ego rear-axle frame).
+
+    ``route_log``: the log whose ego path is the route to drive (the expert driving the same
+    situation, as ``r2se closedloop`` measures route completion along it). Each scene's route then
+    follows the lanes that log takes from the ego's progress along it on, as a navigation route
+    would (the open-loop scenes' routes are the expert's lanes likewise). Without it the route
+    continues from the current lane through the map's first successors."""
+    state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0, "k": HISTORY_FRAMES}
+    route_xy = None if route_log is None else np.asarray(route_log.ego[:, :2])
     every = int(round(cfg.replan_s / DT))
 
     def controller(f: int, get_log, ego) -> dict[str, float]:
@@ -139,8 +178,12 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
             pos = np.asarray(ego.position)
             if state["roads"] is None or np.hypot(*(pos - state["roads_at"])) > ROADS_REBUILD_M:
                 state["roads"], state["roads_at"] = RoadGeometry(log, margin_m=ROADS_MARGIN_M), pos.copy()
+            future = None
+            if route_xy is not None:  # the route's lanes from the ego's progress along it on
+                state["k"] = route_progress(route_xy, pos, state["k"])
+                future = list(route_log.ego_lane[state["k"] + 1:])
             try:
-                scene = window_scene(padded(log, FUTURE_FRAMES + 1), state["roads"], f,
+                scene = window_scene(padded(log, max(FUTURE_FRAMES + 1, len(future or [])), future), state["roads"], f,
                                      f"{family}_{seed}_cl{f:04d}", "closedloop", with_reference=False)
             except ValueError:  # no lane within the map radius: the ego has left the map; stop it
                 state["off_map"] = f
