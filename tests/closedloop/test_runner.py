@@ -173,3 +173,18 @@ def test_the_closed_loop_route_is_the_route_logs_route():
     first.clear()
     run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=1.0), setup=setup_for(route))
     assert first["scene"].route.lane_ids != ref.route.lane_ids  # the first successor leads to another exit
+
+
+def test_image_strip_shows_the_plan(tmp_path):
+    from PIL import Image
+
+    from r2se.closedloop.show import strip
+
+    r = run_closed_loop("highway", 5, constant_velocity, ClosedLoopConfig(duration_s=3.0))
+    assert len(r.plans) == r.replans == 7 and all(p.shape == (9, 3) for _, p in r.plans)
+    assert [f for f, _ in r.plans] == list(range(20, 51, 5))
+    px = np.asarray(Image.open(strip(r.log, tmp_path / "a.png", plans=r.plans, route_xy=r.log.ego[:, :2])).convert("RGB"))
+    green = (np.abs(px.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()  # tab:green, the plan
+    px0 = np.asarray(Image.open(strip(r.log, tmp_path / "b.png")).convert("RGB"))
+    green0 = (np.abs(px0.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()
+    assert green > 50 and green0 == 0

@@ -105,12 +105,15 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0)
     paths = []
     first = {r.ability: r for r in reversed(routes(1, seed))}
     for ability, route in first.items():
+        expert = expert_log(route)
         for name, fn in planners.items():
-            expert = expert_log(route)
+            plans = None
             if fn is None:
                 log = expert
             else:
-                log = run_closed_loop(route.family, route.seed, fn, ClosedLoopConfig(duration_s=route.duration_s),
-                                      setup=setup_for(route), route_log=expert).log
-            paths.append(strip(log, Path(out) / f"{name}_{route.name}.png", title=f"{name}: {route.name} ({route.family})"))
+                res = run_closed_loop(route.family, route.seed, fn, ClosedLoopConfig(duration_s=route.duration_s),
+                                      setup=setup_for(route), route_log=expert)
+                log, plans = res.log, res.plans
+            paths.append(strip(log, Path(out) / f"{name}_{route.name}.png", title=f"{name}: {route.name} ({route.family})",
+                               plans=plans, route_xy=expert.ego[HISTORY_FRAMES:, :2]))
     return paths

@@ -9,7 +9,7 @@ reacts to the ego. Deterministic in (family, seed). Infractions per step: collis
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -133,6 +133,7 @@ class ClosedLoopResult:
     replans: int
     off_map_frame: int | None  # frame at which the ego left the map (then it is stopped), else None
     log: EpisodeLog
+    plans: list = field(default_factory=list)  # (frame, plan [9, 3] world rear-axle poses t = 0 ... 4 s) per replan
 
 
 def with_route_lanes(log: EpisodeLog, f0: int, route_log: EpisodeLog) -> EpisodeLog:
@@ -162,7 +163,7 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
     follows the lanes that log takes from the ego's progress along it on, as a navigation route
     would (the open-loop scenes' routes are the expert's lanes likewise). Without it the route
     continues from the current lane through the map's first successors."""
-    state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0, "k": HISTORY_FRAMES}
+    state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0, "k": HISTORY_FRAMES, "plans": []}
     route_xy = None if route_log is None else np.asarray(route_log.ego[:, :2])
     every = int(round(cfg.replan_s / DT))
 
@@ -190,7 +191,9 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
                 return {"acceleration": -cfg.max_brake, "steering": 0.0}
             plan = np.asarray(planner(scene), dtype=np.float64)
             world = relative_to_absolute(np.array([rear[0], rear[1], heading]), plan)
-            state["plan"] = kinematic_path(np.vstack([[rear[0], rear[1], heading], world]), float(ego.LENGTH))
+            rear_plan = np.vstack([[rear[0], rear[1], heading], world])
+            state["plans"].append((f, rear_plan))
+            state["plan"] = kinematic_path(rear_plan, float(ego.LENGTH))
             state["t_plan"] = f * DT
             state["replans"] += 1
         return pure_pursuit(state["plan"], pivot, heading, float(ego.speed), f * DT - state["t_plan"], cfg,
@@ -205,7 +208,8 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
                             collision_frame=int(crashed[0]) if len(crashed) else None,
                             off_road_frames=_off_road(log, closed),
                             distance_m=float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0,
-                            replans=state["replans"], off_map_frame=state.get("off_map"), log=log)
+                            replans=state["replans"], off_map_frame=state.get("off_map"), log=log,
+                            plans=state["plans"])
 
 
 def _off_road(log: EpisodeLog, closed: slice) -> int:

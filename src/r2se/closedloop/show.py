@@ -1,4 +1,4 @@
-"""Image strips of closed-loop episodes: the road, the traffic and the ego at several times."""
+"""Image strips of closed-loop episodes: the road, the route, the traffic, the ego and its plan at several times."""
 
 from __future__ import annotations
 
@@ -11,8 +11,12 @@ from r2se.bench.scenes import HISTORY_FRAMES, RoadGeometry
 from r2se.data.geometry import box_corners
 
 
-def strip(log: EpisodeLog, out: str | Path, title: str = "", panels: int = 4, radius_m: float = 45.0) -> Path:
-    """PNG with ``panels`` BEV snapshots (ego-centred) from the takeover to the end of ``log``."""
+def strip(log: EpisodeLog, out: str | Path, title: str = "", panels: int = 4, radius_m: float = 45.0,
+          plans: list | None = None, route_xy: np.ndarray | None = None) -> Path:
+    """PNG with ``panels`` BEV snapshots (ego-centred) from the takeover to the end of ``log``:
+    the map, the route (``route_xy``, dashed: the expert's path), the path driven (blue), the
+    other vehicles (orange), the ego (red once it has collided) and the plan in force at that
+    moment (``plans``: (frame, [9, 3] world poses) per replan; green dots, 0.5 s apart)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -28,7 +32,12 @@ def strip(log: EpisodeLog, out: str | Path, title: str = "", panels: int = 4, ra
             for g in getattr(geom, "geoms", [geom]):
                 if not g.is_empty and hasattr(g, "exterior"):
                     ax.add_patch(Patch(np.asarray(g.exterior.coords), closed=True, fc="0.85", ec="0.6", lw=0.5))
+        if route_xy is not None:
+            ax.plot(*np.asarray(route_xy)[:, :2].T, "--", color="0.35", lw=0.8)
         ax.plot(*log.ego[HISTORY_FRAMES:f + 1, :2].T, "-", color="tab:blue", lw=1.5)
+        current = [p for g, p in (plans or []) if g <= f]
+        if current:
+            ax.plot(*current[-1][:, :2].T, ".-", color="tab:green", lw=1.0, ms=4)
         for arr in log.agents.values():
             if np.isfinite(arr[f, 0]) and np.hypot(arr[f, 0] - cx, arr[f, 1] - cy) < radius_m * 1.5:
                 c = box_corners(arr[f, 0], arr[f, 1], arr[f, 2], arr[f, 4] / 2, arr[f, 5] / 2)
