@@ -188,3 +188,18 @@ def test_image_strip_shows_the_plan(tmp_path):
     px0 = np.asarray(Image.open(strip(r.log, tmp_path / "b.png")).convert("RGB"))
     green0 = (np.abs(px0.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()
     assert green > 50 and green0 == 0
+
+
+def test_route_progress_is_sequential():
+    from r2se.closedloop.routes import path_progress
+
+    u_turn = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 10.0], [0.0, 10.0]])  # 210 m
+    # along the first leg, then a jump across to the last leg: that part of the route is not reached
+    xy = np.array([[0.0, 0.0], [5.0, 0.5], [5.0, 9.5]])
+    prog = path_progress(u_turn, xy)
+    assert prog[1] == 5.0 and np.isnan(prog[2])
+    # driven in order, the same point counts: 100 + 10 + 95 m
+    xy = np.array([[x, 0.0] for x in range(0, 101, 10)] + [[100.0, 5.0]] + [[x, 10.0] for x in range(95, 4, -10)])
+    assert path_progress(u_turn, xy)[-1] == 205.0
+    # an invalid (off-map) point makes no progress
+    assert np.isnan(path_progress(u_turn, xy[:3], valid=np.array([True, True, False]))[2])

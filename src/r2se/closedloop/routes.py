@@ -119,21 +119,34 @@ def setup_for(route: Route):
     return None
 
 
-def path_progress(path: np.ndarray, xy: np.ndarray, max_offset_m: float = 6.0) -> np.ndarray:
-    """Arc length [m] along ``path`` [P, 2] reached by each point of ``xy`` [F, 2] (NaN when farther
-    than ``max_offset_m`` from the path)."""
+def path_progress(path: np.ndarray, xy: np.ndarray, max_offset_m: float = 6.0, window_m: float = 30.0,
+                  valid: np.ndarray | None = None) -> np.ndarray:
+    """Arc length [m] along ``path`` [P, 2] reached by each point of ``xy`` [F, 2], in order (NaN
+    when farther than ``max_offset_m`` from the part of the path searched).
+
+    As CARLA's route-completion test walks the route's waypoints in order, each point is matched
+    only to the path from the progress made so far up to ``window_m`` beyond it: a path that comes
+    back near itself (a racetrack loop, a roundabout) cannot be completed by cutting across it.
+    Points where ``valid`` is False (the ego off the map) make no progress."""
     seg = np.diff(path, axis=0)
-    s0 = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+    L2 = np.maximum((seg ** 2).sum(1), 1e-12)
+    s0 = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
     out = np.full(len(xy), np.nan)
+    reached = 0.0
     for i, p in enumerate(xy):
-        d = p - path[:-1]
-        L2 = np.maximum((seg ** 2).sum(1), 1e-12)
-        u = np.clip((d * seg).sum(1) / L2, 0, 1)
-        proj = path[:-1] + u[:, None] * seg
+        if valid is not None and not valid[i]:
+            continue
+        cand = np.flatnonzero((s0[1:] >= reached - 1e-9) & (s0[:-1] <= reached + window_m))
+        if not len(cand):
+            continue
+        d = p - path[cand]
+        u = np.clip((d * seg[cand]).sum(1) / L2[cand], 0, 1)
+        proj = path[cand] + u[:, None] * seg[cand]
         dist = np.hypot(*(p - proj).T)
         j = int(np.argmin(dist))
         if dist[j] <= max_offset_m:
-            out[i] = s0[j] + u[j] * np.sqrt(L2[j])
+            out[i] = s0[cand[j]] + u[j] * np.sqrt(L2[cand[j]])
+            reached = max(reached, out[i])
     return out
 
 
@@ -152,8 +165,7 @@ def route_metrics(ego_log: EpisodeLog, expert_log: EpisodeLog, start: int, on_ma
         on_map[end:] = True
     eg = ego_log.ego[start:, :2]
     path_len = float(np.hypot(*np.diff(ex, axis=0).T).sum())
-    prog = path_progress(ex, eg)
-    prog = np.where(on_map[: len(prog)], prog, np.nan)
+    prog = path_progress(ex, eg, valid=on_map[: len(eg)])
     reached = float(np.nanmax(prog)) if np.isfinite(prog).any() else 0.0
     rc = float(np.clip(reached / max(path_len, 1e-6), 0.0, 1.0))
     timeout = rc < 0.10
