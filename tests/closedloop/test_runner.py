@@ -203,3 +203,26 @@ def test_route_progress_is_sequential():
     assert path_progress(u_turn, xy)[-1] == 205.0
     # an invalid (off-map) point makes no progress
     assert np.isnan(path_progress(u_turn, xy[:3], valid=np.array([True, True, False]))[2])
+
+
+def test_leaving_the_map_after_the_route_is_complete_is_no_infraction():
+    from r2se.bench.episode import EpisodeLog
+    from r2se.closedloop.routes import route_metrics
+
+    t = np.arange(13) * 0.1
+
+    def log(xs):
+        ego = np.zeros((13, 6))
+        ego[:, 0] = xs
+        ego[:, 3] = 10.0
+        return EpisodeLog("merge", 0, t, ego, [None] * 13, np.zeros(13, bool), {}, None)
+
+    expert = log(np.minimum(np.arange(13), 10.0))  # the road ends at x = 10 m
+    faster = log(np.arange(13) * 1.2)  # reaches the end at frame 9, then drives off the map's end
+    on_map = faster.ego[:, 0] <= 10.0
+    m = route_metrics(faster, expert, 0, on_map, 0)
+    assert m["RC"] == 1.0 and m["off_road_frames"] == 0 and m["success"] and m["first_off_road"] is None
+    early = on_map.copy()
+    early[5] = False  # off the map half-way: an infraction
+    m = route_metrics(faster, expert, 0, early, 0)
+    assert m["off_road_frames"] == 1 and m["first_off_road"] == 5 and not m["success"]

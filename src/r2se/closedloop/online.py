@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
-from r2se.closedloop.routes import Route, expert_log, routes, setup_for
+from r2se.closedloop.routes import Route, expert_log, route_metrics, routes, setup_for
 from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop, with_route_lanes
 from r2se.data.scene import Scene
 
@@ -28,15 +28,18 @@ def training_routes(per_ability: int, seed: int = 0, duration_s: float = 20.0) -
     return routes(per_ability, seed, duration_s, split="train", first_episode=900)
 
 
-def failure_frame(result, roads: RoadGeometry) -> int | None:
-    """Frame of the first failure of a closed-loop result (collision, off the map), or None."""
+def failure_frame(result, expert) -> int | None:
+    """Frame of the first failure of a closed-loop result (a collision, leaving the map before the
+    route is complete, as ``route_metrics`` counts it), or None."""
     cands = []
     if result.collision_frame is not None:
         cands.append(HISTORY_FRAMES + result.collision_frame)
-    on = roads.on_map(result.log.ego[HISTORY_FRAMES:, :2])
-    if not on.all():
-        cands.append(HISTORY_FRAMES + int(np.argmin(on)))
-    if result.off_map_frame is not None:
+    on = RoadGeometry(result.log).on_map(result.log.ego[HISTORY_FRAMES:, :2])
+    expert_on = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
+    m = route_metrics(result.log, expert, HISTORY_FRAMES, on, int(result.collision_frame is not None), expert_on)
+    if m["first_off_road"] is not None:
+        cands.append(HISTORY_FRAMES + m["first_off_road"])
+    if result.off_map_frame is not None and m["RC"] < 0.99:  # stopped off the map before the route's end
         cands.append(int(result.off_map_frame))
     return min(cands) if cands else None
 
@@ -49,7 +52,7 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
         res = run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=route.duration_s),
                               setup=setup_for(route), route_log=expert)
         roads = RoadGeometry(res.log)
-        f_fail = failure_frame(res, roads)
+        f_fail = failure_frame(res, expert)
         rec = {"route": route.name, "family": route.family, "seed": route.seed, "failure_frame": f_fail, "scenes": 0}
         if f_fail is not None:
             log = padded(res.log, FUTURE_FRAMES + 1)

@@ -155,19 +155,22 @@ def route_metrics(ego_log: EpisodeLog, expert_log: EpisodeLog, start: int, on_ma
     """Bench2Drive-style metrics of one closed-loop route against the expert on the same route.
 
     Where the map itself ends (merge ramps, junction exits: the expert is off the map too at that
-    frame) the route ends: the expert's path is cut at its first off-map frame and the ego's
-    off-map frames after that do not count as off-road."""
+    frame) the route ends: the expert's path is cut at its first off-map frame. Once the ego has
+    completed the route (reached its end within 1 m) the route is over, as in CARLA: leaving the
+    map after that (driving on past the end of a merge road) is no infraction."""
     ex = expert_log.ego[start:, :2]
     if expert_on_map is not None and not expert_on_map.all():
-        end = int(np.argmin(expert_on_map))
-        ex = ex[: max(end, 2)]
-        on_map = on_map.copy()
-        on_map[end:] = True
+        ex = ex[: max(int(np.argmin(expert_on_map)), 2)]
     eg = ego_log.ego[start:, :2]
     path_len = float(np.hypot(*np.diff(ex, axis=0).T).sum())
     prog = path_progress(ex, eg, valid=on_map[: len(eg)])
+    done = np.flatnonzero(prog >= path_len - 1.0)  # NaN compares False
+    on_map = on_map.copy()
+    if len(done):
+        on_map[done[0]:] = True
+    off = np.flatnonzero(~on_map)
     reached = float(np.nanmax(prog)) if np.isfinite(prog).any() else 0.0
-    rc = float(np.clip(reached / max(path_len, 1e-6), 0.0, 1.0))
+    rc = 1.0 if len(done) else float(np.clip(reached / max(path_len, 1e-6), 0.0, 1.0))  # complete within 1 m
     timeout = rc < 0.10
     penalty = P_COLLISION_VEHICLE ** collided_with * (P_TIMEOUT if timeout else 1.0)
     v = ego_log.ego[start:, 3]
@@ -175,6 +178,7 @@ def route_metrics(ego_log: EpisodeLog, expert_log: EpisodeLog, start: int, on_ma
     jerk = np.gradient(acc, DT)
     return {"RC": rc, "IS": float(penalty), "DS": rc * penalty, "collisions": int(collided_with),
             "timeout": bool(timeout), "off_road_frames": int((~on_map).sum()),
+            "first_off_road": int(off[0]) if len(off) else None,
             "success": bool(rc >= 0.95 and collided_with == 0 and not timeout and on_map.all()),
             "efficiency": float(np.mean(v) / max(np.mean(expert_log.ego[start:, 3]), 1e-6)),
             "comfort": float(np.mean((np.abs(acc) <= 4.0) & (np.abs(jerk) <= 4.0)))}
