@@ -462,7 +462,7 @@ def cmd_carla(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     r = dry_run(planner)
-    print(f"agent config {args.config}: ok ({conf.get('planner', 'checkpoint')})")
+    print(f"agent config {args.config}: ok ({conf.planner if conf.run else conf.checkpoint})")
     print(f"dry run, 4 s at 20 Hz on a straight road behind a car at 5 m/s: {r['replans']} replans "
           f"({r['ms_per_replan']:.1f} ms each), final speed {r['final_speed']:.1f} m/s, gap {r['final_gap_m']:.1f} m, "
           f"{r['brake_ticks']} braking ticks")

@@ -133,16 +133,21 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
     assert main(["closedloop", "--duration", "500", "--out", str(out)]) == 2
 
 
-def test_route_metrics_hand_values():
+def straight_log(xs, family="highway"):
+    """A log of an ego at 10 m/s along x, at positions ``xs`` (one per 0.1 s frame), no agents."""
     from r2se.bench.episode import EpisodeLog
+
+    n = len(xs)
+    ego = np.zeros((n, 6))
+    ego[:, 0] = xs
+    ego[:, 3] = 10.0
+    return EpisodeLog(family, 0, np.arange(n) * 0.1, ego, [None] * n, np.zeros(n, bool), {}, None)
+
+
+def test_route_metrics_hand_values():
     from r2se.closedloop.routes import route_metrics
 
-    t = np.arange(11) * 0.1
-    def log(xs):
-        ego = np.zeros((11, 6))
-        ego[:, 0] = xs
-        ego[:, 3] = 10.0
-        return EpisodeLog("highway", 0, t, ego, [None] * 11, np.zeros(11, bool), {}, None)
+    log = straight_log
     expert = log(np.linspace(0, 10, 11))
     half = log(np.minimum(np.linspace(0, 10, 11), 5.0))
     m = route_metrics(half, expert, 0, np.ones(11, bool), collided_with=1)
@@ -206,16 +211,10 @@ def test_route_progress_is_sequential():
 
 
 def test_leaving_the_map_after_the_route_is_complete_is_no_infraction():
-    from r2se.bench.episode import EpisodeLog
     from r2se.closedloop.routes import route_metrics
 
-    t = np.arange(13) * 0.1
-
     def log(xs):
-        ego = np.zeros((13, 6))
-        ego[:, 0] = xs
-        ego[:, 3] = 10.0
-        return EpisodeLog("merge", 0, t, ego, [None] * 13, np.zeros(13, bool), {}, None)
+        return straight_log(xs, "merge")
 
     expert = log(np.minimum(np.arange(13), 10.0))  # the road ends at x = 10 m
     faster = log(np.arange(13) * 1.2)  # reaches the end at frame 9, then drives off the map's end

@@ -31,6 +31,7 @@ import numpy as np
 
 from r2se.closedloop.leaderboard.convert import (ActorState, PlanningLoop, WaypointSample, actor_state, map_from_waypoints,
                                                  xy_from_carla)
+from r2se.config import AgentConfig, ConfigError, load_config
 from r2se.data.scene import VehicleParams
 
 try:  # the leaderboard's base class when it is installed
@@ -47,52 +48,28 @@ def get_entry_point() -> str:
     return "R2SEAgent"
 
 
-class AgentConfigError(ValueError):
-    pass
+def load_agent_config(path: str | Path) -> AgentConfig:
+    """The agent's YAML config (``r2se.config.AgentConfig``), validated; errors name the file and field."""
+    return load_config(AgentConfig, path)
 
 
-def load_agent_config(path: str | Path) -> dict:
-    """The agent's YAML config, checked: ``run`` + ``planner`` or ``checkpoint``; ``sensor_seed``."""
-    import yaml
-
-    path = Path(path)
-    try:
-        conf = yaml.safe_load(path.read_text()) or {}
-    except FileNotFoundError:
-        raise AgentConfigError(f"{path}: no such agent config") from None
-    except yaml.YAMLError as exc:
-        raise AgentConfigError(f"{path}: not valid YAML ({exc})") from None
-    if not isinstance(conf, dict):
-        raise AgentConfigError(f"{path}: expected a mapping with 'run' and 'planner', or 'checkpoint'")
-    unknown = set(conf) - {"run", "planner", "checkpoint", "sensor_seed"}
-    if unknown:
-        raise AgentConfigError(f"{path}: field '{sorted(unknown)[0]}' is unknown; use run, planner, checkpoint, sensor_seed")
-    if ("run" in conf) == ("checkpoint" in conf):
-        raise AgentConfigError(f"{path}: give either 'run' (with 'planner') or 'checkpoint', not both or neither")
-    if "run" in conf and conf.setdefault("planner", "r2se") not in ("generalist", "r2se", "r2se_online", "ego_mlp"):
-        raise AgentConfigError(f"{path}: field 'planner': {conf['planner']!r}; use generalist, r2se, r2se_online or ego_mlp")
-    if not isinstance(conf.setdefault("sensor_seed", 0), int):
-        raise AgentConfigError(f"{path}: field 'sensor_seed' must be an integer")
-    return conf
-
-
-def planner_from_config(conf: dict):
+def planner_from_config(conf: AgentConfig):
     """scene -> plan [8, 3] for the configured planner."""
     from r2se.closedloop.runner import contract_planner
 
-    if "checkpoint" in conf:
+    if conf.checkpoint is not None:
         from r2se.planner.imitation import load_planner
 
-        module = load_planner(conf["checkpoint"])[0]
+        module = load_planner(conf.checkpoint)[0]
     else:
         from r2se.closedloop.planners import run_planners
 
-        found = run_planners(conf["run"])
-        if conf["planner"] not in found:
-            raise AgentConfigError(f"planner {conf['planner']!r} not in {conf['run']} (has {', '.join(found)}); "
-                                   f"r2se_online needs `r2se refine --online --run {conf['run']}` first")
-        module = found[conf["planner"]]
-    return contract_planner(module, sensor_seed=conf["sensor_seed"])
+        found = run_planners(conf.run)
+        if conf.planner not in found:
+            raise ConfigError(f"planner {conf.planner!r} not in {conf.run} (has {', '.join(found)}); "
+                              f"r2se_online needs `r2se refine --online --run {conf.run}` first")
+        module = found[conf.planner]
+    return contract_planner(module, sensor_seed=conf.sensor_seed)
 
 
 # --------------------------------------------------------------------------- carla objects -> plain states
