@@ -225,3 +225,13 @@ def test_leaving_the_map_after_the_route_is_complete_is_no_infraction():
     early[5] = False  # off the map half-way: an infraction
     m = route_metrics(faster, expert, 0, early, 0)
     assert m["off_road_frames"] == 1 and m["first_off_road"] == 5 and not m["success"]
+
+
+def test_merging_routes_start_on_the_ramp_and_the_expert_joins_the_main_road():
+    from r2se.closedloop.routes import RAMP_LANE, expert_log, routes
+
+    route = next(r for r in routes(1, 0) if r.ability == "merging")
+    log = expert_log(route)
+    lanes = [li for li in log.ego_lane if li is not None]
+    assert tuple(lanes[0]) == RAMP_LANE and tuple(lanes[-1])[:2] == ("c", "d")  # from the ramp onto the main road
+    assert not log.ego_crashed.any()

@@ -105,14 +105,16 @@ def _seeded_idm(vehicle, rng: np.random.Generator, aggressive: float) -> None:
 
 
 def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0, controller=None,
-                takeover_frame: int = 20, setup=None, stop_when_off_road: bool = True) -> EpisodeLog:
+                takeover_frame: int = 20, setup=None, stop_when_off_road: bool = True, start=None) -> EpisodeLog:
     """Simulate one episode of ``duration_s`` seconds (after ``warmup_s``) and log it at 10 Hz.
 
     Closed loop: with ``controller`` (called as ``controller(frame, get_log, ego)`` every step from
     ``takeover_frame`` on, returning {"acceleration": m/s^2, "steering": rad}), the IDM expert hands
     the ego over to a plain kinematic vehicle driven by the controller; traffic keeps reacting to it.
     ``setup(road, ego, rng)`` may change the traffic once, at ``takeover_frame`` (a stopped car ahead, ...),
-    with or without a controller (so the expert can drive the same situation)."""
+    with or without a controller (so the expert can drive the same situation). ``start(road, ego)``
+    may move the ego to another start state right after the reset, before the warm-up (the
+    closed-loop merging routes start the ego on the on-ramp)."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the envs)
     from highway_env.vehicle.behavior import IDMVehicle
@@ -142,6 +144,8 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     road.vehicles[road.vehicles.index(old)] = ego
     u.controlled_vehicles[0] = ego
     ego.LENGTH, ego.WIDTH = EGO_LENGTH, EGO_WIDTH
+    if start is not None:
+        start(road, ego)
     ego_aggr = float(rng.uniform(0.0, 0.6))
     _seeded_idm(ego, rng, ego_aggr)
     speed_scale = float(rng.uniform(*spec.speed_scale))

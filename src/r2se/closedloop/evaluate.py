@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from r2se.bench.scenes import HISTORY_FRAMES, RoadGeometry
-from r2se.closedloop.routes import ABILITIES, Route, expert_log, route_metrics, routes, setup_for
+from r2se.closedloop.routes import ABILITIES, Route, expert_log, route_metrics, routes, setup_for, start_for
 from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
 from r2se.data.io import atomic_write_bytes
 
@@ -36,7 +36,7 @@ def run_route(task: tuple[Route, str]) -> dict:
         replans = 0
     else:
         res = run_closed_loop(route.family, route.seed, _PLANNERS[name], ClosedLoopConfig(duration_s=route.duration_s),
-                              setup=setup_for(route), route_log=expert)
+                              setup=setup_for(route), route_log=expert, start=start_for(route))
         log, collided, replans = res.log, res.collision_frame is not None, res.replans
     on_map = RoadGeometry(log).on_map(log.ego[HISTORY_FRAMES:, :2])
     expert_on_map = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
@@ -112,7 +112,7 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0)
                 log = expert
             else:
                 res = run_closed_loop(route.family, route.seed, fn, ClosedLoopConfig(duration_s=route.duration_s),
-                                      setup=setup_for(route), route_log=expert)
+                                      setup=setup_for(route), route_log=expert, start=start_for(route))
                 log, plans = res.log, res.plans
             paths.append(strip(log, Path(out) / f"{name}_{route.name}.png", title=f"{name}: {route.name} ({route.family})",
                                plans=plans, route_xy=expert.ego[HISTORY_FRAMES:, :2]))

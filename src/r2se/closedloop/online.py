@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
-from r2se.closedloop.routes import Route, expert_log, route_metrics, routes, setup_for
+from r2se.closedloop.routes import Route, expert_log, route_metrics, routes, setup_for, start_for
 from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop, with_route_lanes
 from r2se.data.scene import Scene
 
@@ -50,7 +50,7 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
     for route in training_routes(per_ability, seed):
         expert = expert_log(route)
         res = run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=route.duration_s),
-                              setup=setup_for(route), route_log=expert)
+                              setup=setup_for(route), route_log=expert, start=start_for(route))
         roads = RoadGeometry(res.log)
         f_fail = failure_frame(res, expert)
         rec = {"route": route.name, "family": route.family, "seed": route.seed, "failure_frame": f_fail, "scenes": 0}

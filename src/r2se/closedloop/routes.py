@@ -2,7 +2,7 @@
 
 Abilities (each route: a highway-env family, a test-split episode seed, a situation set up at the
 takeover, 20 s of driving):
-* ``merging``: the merge map (join the main road from the ramp);
+* ``merging``: the merge map, the ego starting on the on-ramp (join the main road's traffic);
 * ``overtaking``: a stopped car 60 m ahead in the ego's lane (odd routes: a slow car at 5 m/s);
 * ``emergency_brake``: the lead car 25 m ahead at the ego's speed brakes at 6 m/s^2 to a stop;
 * ``give_way``: the intersection and roundabout maps (alternating), yielding to crossing traffic;
@@ -60,6 +60,26 @@ def routes(per_ability: int = 20, seed: int = 0, duration_s: float = 20.0, split
     return out
 
 
+RAMP_LANE = ("j", "k", 0)  # merge-v0's on-ramp
+RAMP_START_M, RAMP_START_SPEED = 30.0, 18.0  # [m] along the ramp, [m/s]
+
+
+def _on_ramp(road, ego) -> None:
+    lane = road.network.get_lane(RAMP_LANE)
+    ego.position = lane.position(RAMP_START_M, 0.0)
+    ego.heading = lane.heading_at(RAMP_START_M)
+    ego.speed = RAMP_START_SPEED
+    ego.lane_index = ego.target_lane_index = RAMP_LANE
+    ego.lane = lane
+
+
+def start_for(route: Route):
+    """Where ``route``'s ego starts (None: the map's own start). Merging routes start on the on-ramp:
+    the ego must join the main road's traffic before the merge lane ends (merge-v0 puts its ego on
+    the main road, where the benchmark's merge scenes have it)."""
+    return _on_ramp if route.ability == "merging" else None
+
+
 def expert_log(route: Route) -> EpisodeLog:
     """The IDM/MOBIL expert driving ``route``'s situation: the reference path of route completion
     and the route the planners are given."""
@@ -68,7 +88,8 @@ def expert_log(route: Route) -> EpisodeLog:
     from r2se.bench.scenes import HISTORY_FRAMES
 
     return run_episode(route.family, route.seed, duration_s=HISTORY_FRAMES * DT + route.duration_s,
-                       setup=setup_for(route), takeover_frame=HISTORY_FRAMES, stop_when_off_road=False)
+                       setup=setup_for(route), takeover_frame=HISTORY_FRAMES, stop_when_off_road=False,
+                       start=start_for(route))
 
 
 def _car_ahead(road, ego, distance_m: float, speed: float, decel: float = 0.0):

@@ -154,7 +154,7 @@ def with_route_lanes(log: EpisodeLog, f0: int, route_log: EpisodeLog) -> Episode
 
 def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarray],
                     cfg: ClosedLoopConfig = ClosedLoopConfig(), setup: Callable | None = None,
-                    route_log: EpisodeLog | None = None) -> ClosedLoopResult:
+                    route_log: EpisodeLog | None = None, start: Callable | None = None) -> ClosedLoopResult:
     """Drive one route of ``family`` from the start state of episode ``seed`` with ``planner``
     (scene -> plan [8, 3] in the ego rear-axle frame).
 
@@ -162,7 +162,8 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
     situation, as ``r2se closedloop`` measures route completion along it). Each scene's route then
     follows the lanes that log takes from the ego's progress along it on, as a navigation route
     would (the open-loop scenes' routes are the expert's lanes likewise). Without it the route
-    continues from the current lane through the map's first successors."""
+    continues from the current lane through the map's first successors. ``start``: moves the ego
+    to its start state after the reset (``r2se.closedloop.routes.start_for``)."""
     state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0, "k": HISTORY_FRAMES, "plans": []}
     route_xy = None if route_log is None else np.asarray(route_log.ego[:, :2])
     every = int(round(cfg.replan_s / DT))
@@ -200,7 +201,7 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
                             wheelbase_m=float(ego.LENGTH))  # highway-env: heading rate = v tan(delta) / L
 
     log = run_episode(family, seed, duration_s=HISTORY_FRAMES * DT + cfg.duration_s, controller=controller,
-                      takeover_frame=HISTORY_FRAMES, setup=setup, stop_when_off_road=False)
+                      takeover_frame=HISTORY_FRAMES, setup=setup, stop_when_off_road=False, start=start)
     closed = slice(HISTORY_FRAMES, len(log.t))
     crashed = np.flatnonzero(log.ego_crashed[closed])
     xy = log.ego[closed, :2]
