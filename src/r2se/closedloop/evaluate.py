@@ -75,6 +75,8 @@ def summarize(rows: list[dict]) -> dict:
              "comfort": float(np.mean([r["comfort"] for r in rs])), "routes": len(rs)}
         d["ability_success"] = {a: float(np.mean([r["success"] for r in rs if r["ability"] == a]))
                                 for a in ABILITIES if any(r["ability"] == a for r in rs)}
+        d["ability_DS"] = {a: float(np.mean([r["DS"] for r in rs if r["ability"] == a]))
+                           for a in ABILITIES if any(r["ability"] == a for r in rs)}
         out[name] = d
     return out
 
