@@ -1,0 +1,95 @@
+"""Routes and Bench2Drive-style route metrics: completion in order, the route end, the expert's route, ramp starts."""
+
+import numpy as np
+
+from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
+from r2se.eval.baselines import constant_velocity
+
+
+def straight_log(xs, family="highway"):
+    """A log of an ego at 10 m/s along x, at positions ``xs`` (one per 0.1 s frame), no agents."""
+    from r2se.bench.episode import EpisodeLog
+
+    n = len(xs)
+    ego = np.zeros((n, 6))
+    ego[:, 0] = xs
+    ego[:, 3] = 10.0
+    return EpisodeLog(family, 0, np.arange(n) * 0.1, ego, [None] * n, np.zeros(n, bool), {}, None)
+
+
+def test_route_metrics_hand_values():
+    from r2se.closedloop.routes import route_metrics
+
+    log = straight_log
+    expert = log(np.linspace(0, 10, 11))
+    half = log(np.minimum(np.linspace(0, 10, 11), 5.0))
+    m = route_metrics(half, expert, 0, np.ones(11, bool), collided_with=1)
+    assert abs(m["RC"] - 0.5) < 1e-9 and abs(m["IS"] - 0.6) < 1e-12 and abs(m["DS"] - 0.3) < 1e-9
+    assert not m["success"]
+    assert route_metrics(expert, expert, 0, np.ones(11, bool), 0)["success"]
+
+
+def test_the_closed_loop_route_is_the_route_logs_route():
+    """At the takeover the closed-loop scene is the open-loop scene of the expert's log: same route
+    (the intersection exit the expert takes), not the map's first successor."""
+    from r2se.bench.scenes import RoadGeometry, window_scene
+    from r2se.closedloop.routes import expert_log, routes, setup_for
+
+    route = next(r for r in routes(1, 0) if r.ability == "give_way")  # an intersection route
+    expert = expert_log(route)
+    ref = window_scene(expert, RoadGeometry(expert), 20, "ref", "test", with_reference=False)
+    first = {}
+
+    def planner(scene):
+        first.setdefault("scene", scene)
+        return constant_velocity(scene)
+
+    run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=1.0), setup=setup_for(route),
+                    route_log=expert)
+    got = first["scene"].route
+    assert got.lane_ids == ref.route.lane_ids and np.allclose(got.centerline[-1], ref.route.centerline[-1])
+    first.clear()
+    run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=1.0), setup=setup_for(route))
+    assert first["scene"].route.lane_ids != ref.route.lane_ids  # the first successor leads to another exit
+
+
+def test_route_progress_is_sequential():
+    from r2se.closedloop.routes import path_progress
+
+    u_turn = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 10.0], [0.0, 10.0]])  # 210 m
+    # along the first leg, then a jump across to the last leg: that part of the route is not reached
+    xy = np.array([[0.0, 0.0], [5.0, 0.5], [5.0, 9.5]])
+    prog = path_progress(u_turn, xy)
+    assert prog[1] == 5.0 and np.isnan(prog[2])
+    # driven in order, the same point counts: 100 + 10 + 95 m
+    xy = np.array([[x, 0.0] for x in range(0, 101, 10)] + [[100.0, 5.0]] + [[x, 10.0] for x in range(95, 4, -10)])
+    assert path_progress(u_turn, xy)[-1] == 205.0
+    # an invalid (off-map) point makes no progress
+    assert np.isnan(path_progress(u_turn, xy[:3], valid=np.array([True, True, False]))[2])
+
+
+def test_leaving_the_map_after_the_route_is_complete_is_no_infraction():
+    from r2se.closedloop.routes import route_metrics
+
+    def log(xs):
+        return straight_log(xs, "merge")
+
+    expert = log(np.minimum(np.arange(13), 10.0))  # the road ends at x = 10 m
+    faster = log(np.arange(13) * 1.2)  # reaches the end at frame 9, then drives off the map's end
+    on_map = faster.ego[:, 0] <= 10.0
+    m = route_metrics(faster, expert, 0, on_map, 0)
+    assert m["RC"] == 1.0 and m["off_road_frames"] == 0 and m["success"] and m["first_off_road"] is None
+    early = on_map.copy()
+    early[5] = False  # off the map half-way: an infraction
+    m = route_metrics(faster, expert, 0, early, 0)
+    assert m["off_road_frames"] == 1 and m["first_off_road"] == 5 and not m["success"]
+
+
+def test_merging_routes_start_on_the_ramp_and_the_expert_joins_the_main_road():
+    from r2se.closedloop.routes import RAMP_LANE, expert_log, routes
+
+    route = next(r for r in routes(1, 0) if r.ability == "merging")
+    log = expert_log(route)
+    lanes = [li for li in log.ego_lane if li is not None]
+    assert tuple(lanes[0]) == RAMP_LANE and tuple(lanes[-1])[:2] == ("c", "d")  # from the ramp onto the main road
+    assert not log.ego_crashed.any()

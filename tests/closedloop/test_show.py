@@ -1,0 +1,21 @@
+"""Image strips of closed-loop episodes."""
+
+import numpy as np
+
+from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
+from r2se.eval.baselines import constant_velocity
+
+
+def test_image_strip_shows_the_plan(tmp_path):
+    from PIL import Image
+
+    from r2se.closedloop.show import strip
+
+    r = run_closed_loop("highway", 5, constant_velocity, ClosedLoopConfig(duration_s=3.0))
+    assert len(r.plans) == r.replans == 7 and all(p.shape == (9, 3) for _, p in r.plans)
+    assert [f for f, _ in r.plans] == list(range(20, 51, 5))
+    px = np.asarray(Image.open(strip(r.log, tmp_path / "a.png", plans=r.plans, route_xy=r.log.ego[:, :2])).convert("RGB"))
+    green = (np.abs(px.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()  # tab:green, the plan
+    px0 = np.asarray(Image.open(strip(r.log, tmp_path / "b.png")).convert("RGB"))
+    green0 = (np.abs(px0.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()
+    assert green > 50 and green0 == 0
