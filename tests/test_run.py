@@ -85,6 +85,14 @@ def test_report_aggregates_seeds(smoke_run, tmp_path, capsys):
     assert abs(agg["ID0"]["test"]["PDMS"]["std"] - 0.05) < 1e-12
     assert agg["ID1"]["test"]["PDMS"]["std"] == 0.0
     assert "mean ± std" in (tmp_path / "agg" / "report.md").read_text()
+    assert agg["platforms"][0] == agg["platforms"][1] and agg["platforms"][0]["cpu_capability"]
+    assert "Warning" not in (tmp_path / "agg" / "report.md").read_text()
+    # a "seed" trained on another CPU's kernels: the aggregate says so
+    s["platforms"]["pretrain"]["cpu_capability"] = "OTHER"
+    (other / "report" / "summary.json").write_text(json.dumps(s))
+    assert main(["report", str(smoke_run), str(other), "--out", str(tmp_path / "agg3")]) == 0
+    md = (tmp_path / "agg3" / "report.md").read_text()
+    assert "different compute platforms" in md and "OTHER" in md
     assert main(["report", str(tmp_path / "nope"), "--out", str(tmp_path / "agg2")]) == 2
 
 

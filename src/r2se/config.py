@@ -7,6 +7,7 @@ override fields; every config validates itself on construction with a message th
 from __future__ import annotations
 
 import dataclasses
+import json
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,6 +99,12 @@ class PretrainConfig:
 
 def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
+
+
+def to_json_dict(cfg: Any) -> dict:
+    """A config (or a dict holding ``to_dict`` parts) as it reads back from JSON (tuples become
+    lists): compare this, not ``to_dict``, with a config stored in a checkpoint or a JSON file."""
+    return json.loads(json.dumps(to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg))
 
 
 def from_dict(cls: type[T], data: dict, source: str = "config") -> T:

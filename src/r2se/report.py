@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
 
 from r2se.data.io import atomic_write_bytes
+
+log = logging.getLogger("r2se.report")
 
 KEYS = ("NC", "DAC", "TTC", "C", "EP", "PDMS")
 IDS = ("ID0", "ID1", "ID2", "ID3", "ID4")
@@ -125,6 +128,8 @@ def write_report(run) -> dict:
     summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when)) for s in run.cfg.sigma_sweep}
     summary["oracle_gate"] = mixed(s4["PDMS"] > s1["PDMS"])  # upper bound: the better of the two per scene
     summary["stage_seconds"] = {k: round(v, 1) for k, v in run.seconds.items()}
+    summary["platforms"] = {st: json.loads((run.out / st / "done.json").read_text()).get("platform")
+                            for st in ("pretrain", "refine")}  # where the learned planners were trained
     summary["mine"] = json.loads((run.out / "mine" / "done.json").read_text())
     summary["gate"] = {"sigma": gc.sigma, "tail": gc.tail, "specialist_when": gc.specialist_when}
     summary["seed"] = run.cfg.seed
@@ -235,6 +240,10 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     for k in ("forget_rate", "specialist_share", "fallback_share"):
         agg[k] = ms([r[k] for r in runs])
     agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
+    agg["platforms"] = [r.get("platforms", {}).get("pretrain") for r in runs]
+    mixed_platforms = _mixed_platforms(agg["platforms"])
+    if mixed_platforms:
+        log.warning("%s", mixed_platforms)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "summary.json", json.dumps(agg, indent=2).encode())
     lines = [f"# R2SE over seeds {agg['seeds']} (mean ± std, x100)", "", "**test**", ""]
@@ -246,5 +255,23 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
               f"hard PDMS {100 * d['hard_PDMS']['mean']:+.2f} ± {100 * d['hard_PDMS']['std']:.2f}; forget rate "
               f"{100 * agg['forget_rate']['mean']:.1f} ± {100 * agg['forget_rate']['std']:.1f}%; specialist share "
               f"{100 * agg['specialist_share']['mean']:.1f}%", ""]
+    if mixed_platforms:
+        lines += [f"**Warning:** {mixed_platforms}", ""]
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
     return agg
+
+
+def _mixed_platforms(platforms: list[dict | None]) -> str:
+    """A sentence when the runs' generalists were trained on different float kernels (or on an
+    unrecorded platform), else ""."""
+    from r2se.planner.checkpoint import same_kernels
+
+    if len(platforms) < 2 or all(same_kernels(platforms[0], p) for p in platforms[1:]):
+        return ""
+    if not all(platforms):
+        return (f"{sum(not p for p in platforms)} of {len(platforms)} runs have no recorded compute platform "
+                "(made before r2se recorded it): their float kernels may differ, and then their spread mixes seeds "
+                "and kernels")
+    seen = sorted({f"{p['cpu_capability']} / torch {p['torch']} / {p['threads']} threads" for p in platforms})
+    return ("the runs were trained on different compute platforms (" + "; ".join(seen) + "): "
+            "their spread mixes seeds and float kernels")

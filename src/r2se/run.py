@@ -106,8 +106,10 @@ class Run:
 
     def finish(self, stage: str, seconds: float, extra: dict | None = None) -> None:
         _write_json(self.out / stage / "config.json", to_dict(self.cfg))
+        from r2se.planner.checkpoint import compute_platform
+
         _write_json(self.out / stage / "done.json", {"key": self.stage_key(stage), "seconds": round(seconds, 2),
-                                                     **(extra or {})})
+                                                     "platform": compute_platform(), **(extra or {})})
 
     def run(self, force: tuple[str, ...] = ()) -> dict:
         first_forced = min((STAGES.index(f) for f in force), default=len(STAGES))

@@ -28,14 +28,17 @@ def _weights(planner):
     return {k: v.clone() for k, v in planner.state_dict().items()}
 
 
-def test_resume_equals_uninterrupted(smoke_train, tmp_path):
+def test_resume_equals_uninterrupted(smoke_train, tmp_path, caplog):
     voc, fs, scores = smoke_train
     full = pretrain(CFG, fs, voc.poses, tmp_path / "full", scores=scores, progress=False, tensorboard=False)
     part = pretrain(CFG, fs, voc.poses, tmp_path / "cut", scores=scores, progress=False, stop_after_epochs=1,
                     tensorboard=False)
     assert not (tmp_path / "cut" / "model.safetensors").exists()  # interrupted: only last.safetensors
     w_part = _weights(part)
-    resumed = pretrain(CFG, fs, voc.poses, tmp_path / "cut", scores=scores, progress=False, tensorboard=False)
+    with caplog.at_level("INFO", logger="r2se"):
+        resumed = pretrain(CFG, fs, voc.poses, tmp_path / "cut", scores=scores, progress=False, tensorboard=False)
+    # it resumed at epoch 1 (a restart from scratch would give the same weights and prove nothing)
+    assert "at epoch 1/2" in caplog.text and "starting from scratch" not in caplog.text
     a, b = _weights(full), _weights(resumed)
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a), "resumed weights differ from the uninterrupted run"
@@ -63,6 +66,8 @@ def test_checkpoint_provenance_and_reload(smoke_train, tmp_path):
     assert meta["format"] == "r2se.checkpoint/1" and meta["kind"] == "generalist"
     assert meta["data_fingerprint"] == fs.fingerprint and meta["git_commit"]
     assert meta["config"]["model"]["d_model"] == 32 and meta["history"][0]["epoch"] == 1
+    assert meta["platform"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert meta["platform"]["threads"] == cfg.threads and meta["platform"]["torch"] == torch.__version__
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     loaded, _ = load_planner(path)
     idx = np.arange(8)
@@ -78,3 +83,29 @@ def test_bad_checkpoint_is_named(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="x.safetensors"):
         load_planner(bad)
+
+
+def test_same_kernels_hand_values():
+    from r2se.planner.checkpoint import compute_platform, same_kernels
+
+    here = compute_platform()
+    assert same_kernels(here, dict(here)) and same_kernels(here, {**here, "cpu": "another model name"})
+    assert not same_kernels(here, {**here, "cpu_capability": "DEFAULT" if here["cpu_capability"] != "DEFAULT" else "AVX2"})
+    assert not same_kernels(here, {**here, "threads": here["threads"] + 1})
+    assert not same_kernels(here, None) and not same_kernels(None, None)  # unrecorded: not the same
+
+
+def test_resuming_on_another_platform_warns(smoke_train, tmp_path, caplog):
+    from safetensors.torch import load_file, save_file
+
+    voc, fs, _ = smoke_train
+    pretrain(CFG, fs, voc.poses, tmp_path, kind="ego_mlp", progress=False, stop_after_epochs=1, tensorboard=False)
+    last = tmp_path / "last.safetensors"
+    with safe_open(str(last), framework="pt") as f:
+        meta = json.loads(f.metadata()["r2se"])
+    meta["platform"]["cpu_capability"] = "NOT_THIS_CPU"  # as if epoch 1 had run on another CPU
+    save_file(load_file(str(last)), str(last), metadata={"r2se": json.dumps(meta)})
+    with caplog.at_level("INFO", logger="r2se"):
+        pretrain(CFG, fs, voc.poses, tmp_path, kind="ego_mlp", progress=False, tensorboard=False)
+    assert "resuming ego_mlp" in caplog.text and "another compute platform" in caplog.text
+    assert (tmp_path / "model.safetensors").exists()  # it still resumes and finishes

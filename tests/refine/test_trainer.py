@@ -41,10 +41,13 @@ def test_generalist_frozen_and_adapters_move(setup):
     assert meta["history"][-1]["epoch"] == 2 and "reward_mean" in meta["history"][-1]
 
 
-def test_refine_resume_equals_uninterrupted(setup):
+def test_refine_resume_equals_uninterrupted(setup, caplog):
     out, fs, scores, rl = setup
     path = out / "gen" / "model.safetensors"
     full = refine(RCFG, path, fs, rl, scores, out / "full", progress=False, tensorboard=False).adapter_state()
     refine(RCFG, path, fs, rl, scores, out / "cut", progress=False, stop_after_epochs=1, tensorboard=False)
-    resumed = refine(RCFG, path, fs, rl, scores, out / "cut", progress=False, tensorboard=False).adapter_state()
+    with caplog.at_level("INFO", logger="r2se"):
+        resumed = refine(RCFG, path, fs, rl, scores, out / "cut", progress=False, tensorboard=False).adapter_state()
+    # it resumed at epoch 1 (a restart from scratch would give the same weights and prove nothing)
+    assert "resuming refinement at epoch 1/2" in caplog.text
     assert all(torch.equal(full[k], resumed[k]) for k in full)

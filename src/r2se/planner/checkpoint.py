@@ -1,10 +1,11 @@
 """Checkpoints as safetensors (loading runs no code): weights, optimizer state and JSON metadata
-(format, planner kind, config, git commit, data fingerprint, epoch). Written atomically."""
+(format, planner kind, config, git commit, data fingerprint, compute platform, epoch). Written atomically."""
 
 from __future__ import annotations
 
 import json
 import os
+import platform
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,32 @@ def git_commit() -> str:
         return sha + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def compute_platform() -> dict[str, Any]:
+    """What fixes a training run's floats besides the seed and the data: torch's version, the CPU
+    instruction set its kernels dispatch to (``torch.backends.cpu.get_cpu_capability()``: AVX2 and
+    AVX512 round differently, so the same seed trains a different network), its thread count and
+    the CPU. Runs agree bit for bit only where these agree."""
+    return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "threads": torch.get_num_threads(), "cpu": _cpu_model(), "machine": platform.machine()}
+
+
+def same_kernels(a: dict | None, b: dict | None) -> bool:
+    """Whether two ``compute_platform`` records run the same float kernels (torch version, CPU
+    capability, threads); a missing record (older checkpoints) matches nothing."""
+    keys = ("torch", "cpu_capability", "threads")
+    return bool(a) and bool(b) and all(a.get(k) == b.get(k) for k in keys)
 
 
 def save_checkpoint(path: str | Path, model: torch.nn.Module, meta: dict[str, Any],

@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from r2se.config import ModelConfig, PretrainConfig, from_dict, to_dict
+from r2se.config import ModelConfig, PretrainConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.base import Observation, Planner
 from r2se.planner.baselines import EgoStatusMLP
-from r2se.planner.checkpoint import git_commit, optimizer_state, read_checkpoint, save_checkpoint
+from r2se.planner.checkpoint import (compute_platform, git_commit, optimizer_state, read_checkpoint, same_kernels,
+                                     save_checkpoint)
 from r2se.planner.features import FeatureSet
 from r2se.planner.losses import (CACHE_TO_HEADS, detection_loss, kl_divergence, segmentation_loss, soft_target,
                                  subscore_loss)
@@ -105,7 +106,7 @@ def perception_error(planner: Planner, fs: FeatureSet, idx: np.ndarray) -> np.nd
 
 def _meta(cfg: PretrainConfig, kind: str, fs: FeatureSet, epoch: int, history: list) -> dict:
     return {"kind": kind, "config": to_dict(cfg), "git_commit": git_commit(), "data_fingerprint": fs.fingerprint,
-            "epoch": epoch, "epochs": cfg.epochs, "history": history}
+            "platform": compute_platform(), "epoch": epoch, "epochs": cfg.epochs, "history": history}
 
 
 def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out_dir: str | Path,
@@ -132,12 +133,16 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
     last = out_dir / "last.safetensors"
     if last.exists():
         model_sd, optim_t, meta = read_checkpoint(last)
-        if meta.get("config") == to_dict(cfg) and meta.get("data_fingerprint") == train.fingerprint \
+        if meta.get("config") == to_json_dict(cfg) and meta.get("data_fingerprint") == train.fingerprint \
                 and meta.get("kind") == kind:
             planner.load_state_dict(model_sd)
             opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
             start_epoch, history = int(meta["epoch"]), list(meta.get("history", []))
             log.info("resuming %s from %s at epoch %d/%d", kind, last, start_epoch, cfg.epochs)
+            if not same_kernels(meta.get("platform"), compute_platform()):
+                log.warning("%s was written on another compute platform (%s, here %s): the resumed weights will "
+                            "not be bit-identical to an uninterrupted run", last, meta.get("platform"),
+                            compute_platform())
         else:
             log.warning("%s: config or data differ from this run; starting from scratch", last)
     writer = None

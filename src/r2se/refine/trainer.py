@@ -14,6 +14,7 @@ One batched head pass evaluates all members. Checkpoint after every epoch (resum
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -24,8 +25,8 @@ import torch
 
 from r2se.adapters.ensemble import AdapterEnsemble
 from r2se.adapters.lora import stacked
-from r2se.config import PretrainConfig, RefineConfig, from_dict, to_dict
-from r2se.planner.checkpoint import optimizer_state, read_checkpoint, save_checkpoint
+from r2se.config import PretrainConfig, RefineConfig, from_dict, to_dict, to_json_dict
+from r2se.planner.checkpoint import compute_platform, optimizer_state, read_checkpoint, same_kernels, save_checkpoint
 from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import load_planner, observation
 from r2se.planner.losses import CACHE_TO_HEADS, kl_divergence, soft_target, subscore_loss
@@ -88,8 +89,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     view = _adapter_module(ens)
     k, s_b, g_n = cfg.adapters.k, cfg.batch_size, cfg.group_size
     steps = math.ceil(len(rl_index) / s_b)
-    key = {"refine": to_dict(cfg), "generalist": str(gmeta.get("data_fingerprint")) + str(gmeta.get("epoch")),
-           "rl": int(np.asarray(rl_index).sum()) * 1000003 % 2 ** 31 + len(rl_index), "data": fs.fingerprint}
+    # what a resumable checkpoint must match, as it reads back from JSON: the config, the generalist's
+    # exact weights (a retrained generalist, e.g. on another CPU, invalidates the adapters), the RL set, the data
+    key = to_json_dict({"refine": to_dict(cfg),
+                        "generalist": hashlib.sha256(Path(generalist_path).read_bytes()).hexdigest()[:16],
+                        "rl": int(np.asarray(rl_index).sum()) * 1000003 % 2 ** 31 + len(rl_index), "data": fs.fingerprint})
     last = out_dir / "last.safetensors"
     start, history = 0, []
     if last.exists():
@@ -99,6 +103,9 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
             opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
             start, history = int(meta["epoch"]), list(meta["history"])
             log.info("resuming refinement at epoch %d/%d", start, cfg.epochs)
+            if not same_kernels(meta.get("platform"), compute_platform()):
+                log.warning("%s was written on another compute platform: the resumed adapters will not be "
+                            "bit-identical to an uninterrupted run", last)
     writer = None
     if tensorboard:
         from torch.utils.tensorboard import SummaryWriter
@@ -166,14 +173,15 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
         rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()}}
         history.append(rec)
         log.info("refine epoch %s", json.dumps(rec))
-        save_checkpoint(last, view, {"key": key, "epoch": epoch + 1, "history": history}, opt)
+        save_checkpoint(last, view, {"key": key, "epoch": epoch + 1, "history": history,
+                                     "platform": compute_platform()}, opt)
     bar.close()
     if writer is not None:
         writer.close()
     if len(history) == cfg.epochs:
         save_checkpoint(out_dir / "adapters.safetensors", view,
                         {"key": key, "epoch": cfg.epochs, "history": history, "refine": to_dict(cfg),
-                         "generalist": str(generalist_path)})
+                         "generalist": str(generalist_path), "platform": compute_platform()})
     return ens
 
 
