@@ -112,6 +112,10 @@ class Run:
                                                      "platform": compute_platform(), **(extra or {})})
 
     def run(self, force: tuple[str, ...] = ()) -> dict:
+        from r2se.planner.checkpoint import compute_platform
+
+        log.info("compute platform: %s (the same seed gives the same numbers only on the same kernels)",
+                 compute_platform())
         first_forced = min((STAGES.index(f) for f in force), default=len(STAGES))
         for i, stage in enumerate(STAGES):
             if i < first_forced and self.done(stage):
