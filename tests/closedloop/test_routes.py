@@ -93,3 +93,30 @@ def test_merging_routes_start_on_the_ramp_and_the_expert_joins_the_main_road():
     lanes = [li for li in log.ego_lane if li is not None]
     assert tuple(lanes[0]) == RAMP_LANE and tuple(lanes[-1])[:2] == ("c", "d")  # from the ramp onto the main road
     assert not log.ego_crashed.any()
+
+
+def test_cut_in_routes_put_a_braking_car_into_the_egos_lane():
+    from r2se.closedloop.routes import CUT_IN_FINAL_SPEED, expert_log, routes, setup_for
+
+    route = next(r for r in routes(2, 0) if r.ability == "emergency_brake" and r.index == 1)  # odd: a cut-in
+    log = expert_log(route)
+    assert not log.ego_crashed.any()  # the IDM expert brakes in time
+    start = 20
+    lane = log.road.network.get_lane(log.ego_lane[start])
+    v0 = log.ego[start, 3]
+    cut = None
+    for a in log.agents.values():  # the cut-in car: in the next lane at the takeover, in the ego's lane later
+        seen = np.flatnonzero(~np.isnan(a[:, 0]))  # logged while near the ego
+        if np.isnan(a[start, 0]):
+            continue
+        last = a[seen[-1]]
+        lat0 = lane.local_coordinates(a[start, :2])[1]
+        lat1 = lane.local_coordinates(last[:2])[1]
+        s0 = lane.local_coordinates(a[start, :2])[0] - lane.local_coordinates(log.ego[start, :2])[0]
+        if 3.0 < abs(lat0) < 5.0 and abs(lat1) < 1.0 and abs(s0 - 25.0) < 1.0:
+            cut = last
+    assert cut is not None
+    assert abs(cut[3] - CUT_IN_FINAL_SPEED * v0) < 0.5  # it braked to 40 % of its speed and held it
+    r = run_closed_loop(route.family, route.seed, constant_velocity, ClosedLoopConfig(duration_s=8.0),
+                        setup=setup_for(route))
+    assert r.collision_frame is not None  # driving on at constant speed runs into it

@@ -90,6 +90,7 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
 
     Writes ``<run>/refine_online/ID4/adapters.safetensors``, the gate's tail model fitted for it
     (``tail_<kind>.json``) and ``online_cases.json``."""
+    import hashlib
     import json
     from pathlib import Path
 
@@ -112,14 +113,18 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
     summary = {"routes": len(records), "failed_routes": sum(x["failure_frame"] is not None for x in records),
                "online_scenes": len(scenes), "records": records}
     if scenes:
-        fs_on = features_of_scenes(scenes, seed=cfg.pretrain.sensor_seed, key="online")
+        fs_on = features_of_scenes(scenes, seed=cfg.pretrain.sensor_seed)
+        h = hashlib.sha256()  # the online cases by content: a new collection must not resume old adapters
+        for arr in (fs_on.tokens.astype(str), fs_on.ego_status, fs_on.expert, fs_on.bev):
+            h.update(np.ascontiguousarray(arr).tobytes())
+        fs_on.key = f"online-{h.hexdigest()[:16]}"
         ok = np.isfinite(fs_on.reference).all(axis=(1, 2))
         fs_on.expert[ok] = fs_on.reference[ok]  # imitate the rule-based fallback, not the failing ego
         voc = r.vocab().poses
         sc = np.stack([np.stack([getattr(t, k) for k in SUBSCORES], axis=1)
                        for t in (MetricCache(s).score(voc) for s in scenes)]).astype(np.float32)
         train = r.features("train")
-        fs_all = FeatureSet.concat([train, fs_on], key=f"{train.fingerprint}+online{len(scenes)}")
+        fs_all = FeatureSet.concat([train, fs_on], key=f"{train.fingerprint}+{fs_on.key}")
         scores_all = np.concatenate([r.train_scores(), sc])
         rl = np.concatenate([np.asarray(r.manifest()["rl_index"]), len(train) + np.arange(len(scenes))])
         refine(cfg.refine, r.generalist_path, fs_all, rl, scores_all, out / "ID4", progress=progress)

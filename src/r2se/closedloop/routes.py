@@ -4,7 +4,9 @@ Abilities (each route: a highway-env family, a test-split episode seed, a situat
 takeover, 20 s of driving):
 * ``merging``: the merge map, the ego starting on the on-ramp (join the main road's traffic);
 * ``overtaking``: a stopped car 60 m ahead in the ego's lane (odd routes: a slow car at 5 m/s);
-* ``emergency_brake``: the lead car 25 m ahead at the ego's speed brakes at 6 m/s^2 to a stop;
+* ``emergency_brake``: the lead car 25 m ahead at the ego's speed brakes at 6 m/s^2 to a stop (odd
+  routes: a cut-in, a car 25 m ahead in the next lane steers into the ego's lane and brakes there
+  to 40 % of its speed);
 * ``give_way``: the intersection and roundabout maps (alternating), yielding to crossing traffic;
 * ``lane_keeping``: the racetrack (tight curves at speed).
 
@@ -134,10 +136,61 @@ def setup_for(route: Route):
                 road.vehicles[road.vehicles.index(car)] = idm
         return setup
     if route.ability == "emergency_brake":
+        if route.index % 2 == 1:
+            def setup(road, ego, rng):
+                _cut_in(road, ego, CUT_IN_AHEAD_M, CUT_IN_DECEL)
+            return setup
+
         def setup(road, ego, rng):
             _Braker(_car_ahead(road, ego, 25.0, float(ego.speed), decel=6.0), 6.0)
         return setup
     return None
+
+
+CUT_IN_AHEAD_M = 25.0  # [m] the cut-in car's start ahead of the ego (centre to centre), in the next lane
+CUT_IN_DECEL = 6.0  # [m/s^2] its braking once it is in the ego's lane
+CUT_IN_LATERAL_M = 1.0  # [m] "in the ego's lane": within this of the lane's centre
+CUT_IN_FINAL_SPEED = 0.4  # it brakes down to this share of its (the ego's) initial speed and holds it
+
+
+def _cut_in(road, ego, ahead_m: float, decel: float):
+    """A car in the lane next to the ego (the left one where there is one), ``ahead_m`` ahead at
+    the ego's speed, steers into the ego's lane (highway-env's lane-following controller) and,
+    once there, brakes at ``decel`` down to ``CUT_IN_FINAL_SPEED`` of its initial speed and holds it."""
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    frm, to, idx = ego.lane_index
+    n_lanes = len(road.network.graph[frm][to])
+    side = idx - 1 if idx > 0 else idx + 1
+    if not 0 <= side < n_lanes:
+        raise ValueError(f"cut-in route: lane {ego.lane_index} has no neighbour")
+    lane = road.network.get_lane(ego.lane_index)
+    s, _ = lane.local_coordinates(ego.position)
+    other = road.network.get_lane((frm, to, side))
+
+    class CutIn(ControlledVehicle):
+        braking = False
+
+        def act(self, action=None):
+            target = self.road.network.get_lane(self.target_lane_index)
+            lateral = abs(target.local_coordinates(self.position)[1])
+            self.braking = self.braking or lateral < CUT_IN_LATERAL_M
+            steering = float(np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                                     self.MAX_STEERING_ANGLE))
+            acc = -decel if self.braking and self.speed > self.final_speed else 0.0
+            super(ControlledVehicle, self).act({"steering": steering, "acceleration": acc})
+
+        def step(self, dt):
+            super().step(dt)
+            if self.braking and self.speed < self.final_speed:
+                self.speed = self.final_speed
+
+    car = CutIn(road, other.position(s + ahead_m, 0.0), other.heading_at(s + ahead_m), float(ego.speed),
+                target_lane_index=ego.lane_index, target_speed=float(ego.speed))
+    car.final_speed = CUT_IN_FINAL_SPEED * float(ego.speed)
+    car.LENGTH, car.WIDTH = 4.8, 2.0
+    road.vehicles.append(car)
+    return car
 
 
 def path_progress(path: np.ndarray, xy: np.ndarray, max_offset_m: float = 6.0, window_m: float = 30.0,
