@@ -347,13 +347,16 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     from r2se.closedloop.runner import contract_planner
     from r2se.eval.baselines import constant_velocity, pdm_closed
 
-    planners: dict = {}
+    from r2se.closedloop.planners import planner_key, run_planners
+    from r2se.planner.checkpoint import git_commit
+
+    raw: dict = {}  # name -> torch planner, plain function, or None (the built-in expert)
     rule_based = {"constant_velocity": constant_velocity, "expert": None, "pdm_closed": pdm_closed}
     for name in args.planners:
         if name not in rule_based:
             raise BadInput(f"--planners: unknown {name!r}; baselines: {', '.join(rule_based)} "
                            f"(learned planners: --checkpoint NAME=PATH or --run DIR)")
-        planners[name] = rule_based[name]
+        raw[name] = rule_based[name]
     for spec in args.checkpoint or []:
         from r2se.planner.imitation import load_planner
 
@@ -362,14 +365,13 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
             planner, _ = load_planner(path)
         except ValueError as exc:
             raise BadInput(f"--checkpoint {spec}: {exc}") from None
-        planners[name or planner.name] = contract_planner(planner)
+        raw[name or planner.name] = planner
     if args.run:
-        from r2se.closedloop.planners import run_planners
-
         try:
-            planners.update({k: contract_planner(v) for k, v in run_planners(args.run).items()})
+            raw.update(run_planners(args.run))
         except ValueError as exc:
             raise BadInput(f"--run: {exc}") from None
+    planners = {k: v if v is None or k in rule_based else contract_planner(v) for k, v in raw.items()}
     if not planners:
         raise BadInput("no planners: name --planners, --checkpoint or --run")
     preset = PRESETS[args.preset]
@@ -377,9 +379,15 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     duration = args.duration or preset["duration_s"]
     if per_ability < 1 or not 1.0 <= duration <= 120.0:
         raise BadInput("--routes-per-ability must be >= 1 and --duration within 1 ... 120 s")
-    rows = evaluate_closed_loop(planners, per_ability, args.seed, args.workers, not args.no_progress, duration)
-    summary = summarize(rows)
     out = Path(args.out or Path("runs") / "closedloop")
+    journal = out / "journal.jsonl"
+    if args.fresh and journal.exists():
+        journal.unlink()
+    code = git_commit()
+    keys = {k: planner_key(v, code) for k, v in raw.items()}
+    rows = evaluate_closed_loop(planners, per_ability, args.seed, args.workers, not args.no_progress, duration,
+                                journal=journal, planner_keys=keys)
+    summary = summarize(rows)
     write(rows, summary, out)
     print(format_table(summary))
     if args.pictures:
@@ -596,6 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--seed", type=int, default=0, help="benchmark seed whose test episodes give the routes")
     pcl.add_argument("--out", help="results folder (default runs/closedloop)")
     pcl.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pcl.add_argument("--fresh", action="store_true",
+                     help="drive every route again (default: routes already in <out>/journal.jsonl for the same "
+                          "planner weights and code are reused, so a killed run resumes)")
     pcl.add_argument("--pictures", action="store_true", help="an image strip per ability and planner (first route)")
     pcl.add_argument("--no-progress", action="store_true")
     pcl.set_defaults(func=cmd_closedloop)

@@ -12,9 +12,10 @@ def _init_worker() -> None:
 
 
 def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: str = "", progress: bool = True,
-              postfix: Callable[[list], dict] | None = None) -> list:
+              postfix: Callable[[list], dict] | None = None, on_result: Callable | None = None) -> list:
     """``[fn(t) for t in tasks]`` in completion order, on ``workers`` forked processes (default: one
-    per core, at most one per task). Modules imported before the call are shared by the workers."""
+    per core, at most one per task). Modules imported before the call are shared by the workers.
+    ``on_result(result)`` runs in the parent as each result arrives (e.g. to journal it)."""
     if not tasks:
         return []
     from tqdm import tqdm
@@ -26,6 +27,8 @@ def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: s
     def take(res_iter: Iterable) -> None:
         for res in res_iter:
             results.append(res)
+            if on_result is not None:
+                on_result(res)
             bar.update(1)
             if postfix is not None:
                 bar.set_postfix(**postfix(results))

@@ -16,5 +16,38 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
         assert 0 <= d["DS"] <= d["RC"] <= 1
     assert s["expert"]["RC"] > s["constant_velocity"]["RC"]
     assert (out / "per_route.csv").read_text().count("\n") == 1 + 2 * len(ABILITIES)
+    assert len((out / "journal.jsonl").read_text().splitlines()) == 2 * len(ABILITIES)
+    csv_before = (out / "per_route.csv").read_text()
+    assert main(["closedloop", "--preset", "smoke", "--out", str(out), "--no-progress"]) == 0  # from the journal
+    assert (out / "per_route.csv").read_text() == csv_before
+    assert main(["closedloop", "--preset", "smoke", "--out", str(out), "--no-progress", "--fresh",
+                 "--planners", "constant_velocity"]) == 0
+    assert len((out / "journal.jsonl").read_text().splitlines()) == len(ABILITIES)  # --fresh: a new journal
     assert main(["closedloop", "--planners", "nonsense", "--out", str(out)]) == 2
     assert main(["closedloop", "--duration", "500", "--out", str(out)]) == 2
+
+
+def test_a_killed_closed_loop_evaluation_resumes_from_its_journal(tmp_path):
+    from r2se.closedloop.evaluate import evaluate_closed_loop
+    from r2se.eval.baselines import constant_velocity
+
+    calls = []
+
+    def cv(scene):
+        calls.append(scene.token)
+        return constant_velocity(scene)
+
+    journal = tmp_path / "journal.jsonl"
+    kw = dict(per_ability=1, seed=0, workers=1, progress=False, duration_s=2.0, journal=journal,
+              planner_keys={"cv": "weights-a"})
+    first = evaluate_closed_loop({"cv": cv}, **kw)
+    n_first = len(calls)
+    assert len(first) == 5 and n_first > 0 and len(journal.read_text().splitlines()) == 5
+    again = evaluate_closed_loop({"cv": cv}, **kw)
+    assert again == first and len(calls) == n_first  # nothing driven again
+    lines = journal.read_text().splitlines()
+    journal.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])  # killed mid-write
+    resumed = evaluate_closed_loop({"cv": cv}, **kw)
+    assert resumed == first and 0 < len(calls) - n_first < n_first  # only the torn route again
+    evaluate_closed_loop({"cv": cv}, **{**kw, "planner_keys": {"cv": "weights-b"}})  # other weights: all again
+    assert len(calls) - n_first > n_first

@@ -50,15 +50,56 @@ PRESETS = {"smoke": {"per_ability": 1, "duration_s": 8.0},  # 5 routes: a quick 
            "long": {"per_ability": 20, "duration_s": 60.0}}  # 100 routes of up to 60 s (maps that end stop earlier)
 
 
+def _task_key(route: Route, name: str, planner_keys: dict[str, str]) -> str:
+    return json.dumps([route.name, route.seed, route.duration_s, name, planner_keys.get(name, name)])
+
+
+def read_journal(path: Path) -> dict[str, dict]:
+    """{task key: row} of a journal; a torn last line (a run killed while writing it) is skipped."""
+    done: dict[str, dict] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+                done[rec["key"]] = rec["row"]
+            except (ValueError, KeyError, TypeError):
+                continue
+    return done
+
+
 def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, seed: int = 0,
-                         workers: int | None = None, progress: bool = True, duration_s: float = 20.0) -> list[dict]:
-    """Rows for every route and planner (``expert`` is built in: name it in ``planners`` with None)."""
+                         workers: int | None = None, progress: bool = True, duration_s: float = 20.0,
+                         journal: str | Path | None = None, planner_keys: dict[str, str] | None = None) -> list[dict]:
+    """Rows for every route and planner (``expert`` is built in: name it in ``planners`` with None).
+
+    With ``journal`` (a JSON-lines file) every finished route is appended to it as it arrives, and
+    routes already there (same route, length, planner name and ``planner_keys[name]``, e.g. a hash
+    of its weights) are not driven again: a killed evaluation resumes where it stopped."""
     global _PLANNERS
     from r2se.parallel import run_tasks
 
+    keys = planner_keys or {}
     _PLANNERS = {k: v for k, v in planners.items() if v is not None}
     tasks = [(r, n) for r in routes(per_ability, seed, duration_s) for n in planners]
-    rows = run_tasks(run_route, tasks, workers, desc="closed loop", progress=progress)
+    done = read_journal(Path(journal)) if journal else {}
+    todo = [t for t in tasks if _task_key(*t, keys) not in done]
+    rows = [done[_task_key(*t, keys)] for t in tasks if _task_key(*t, keys) in done]
+    fh = None
+    if journal:
+        Path(journal).parent.mkdir(parents=True, exist_ok=True)
+        fh = open(journal, "a")
+
+    def record(row: dict) -> None:
+        if fh is not None:
+            route = next(r for r, n in todo if r.name == row["route"] and n == row["planner"])
+            fh.write(json.dumps({"key": _task_key(route, row["planner"], keys), "row": row}) + "\n")
+            fh.flush()
+
+    try:
+        rows += run_tasks(run_route, todo, workers, desc="closed loop", progress=progress, on_result=record)
+    finally:
+        if fh is not None:
+            fh.close()
     order = {n: i for i, n in enumerate(planners)}
     return sorted(rows, key=lambda r: (r["route"], order[r["planner"]]))
 

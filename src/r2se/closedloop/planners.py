@@ -31,3 +31,30 @@ def run_planners(run_dir: str | Path) -> dict:
         ens_on, _ = load_ensemble(gen, online / "ID4" / "adapters.safetensors")
         out["r2se_online"] = R2SEPlanner(ens_on, TailModel.load(online / f"tail_{gate.tail}.json"), gate)
     return out
+
+
+def planner_key(obj, code: str = "") -> str:
+    """A short hash of what decides a planner's closed-loop driving: for a torch module its weights
+    (state dict), its tail model and gate config where it has them (``R2SEPlanner``); for a plain
+    function its qualified name; None is the built-in expert. ``code`` (e.g. the git commit) is
+    mixed in so a journal of another code version is not reused."""
+    import hashlib
+
+    import numpy as np
+    import torch
+
+    h = hashlib.sha256(code.encode())
+    if obj is None:
+        h.update(b"expert")
+    elif isinstance(obj, torch.nn.Module):
+        for k, v in sorted(obj.state_dict().items()):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+        tail = getattr(obj, "tail", None)
+        if tail is not None:
+            h.update(json.dumps([tail.kind, tail.params, tail.n], sort_keys=True,
+                                default=lambda x: np.asarray(x).tolist()).encode())
+        h.update(repr(getattr(obj, "cfg", None)).encode())
+    else:
+        h.update(f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', repr(obj))}".encode())
+    return h.hexdigest()[:16]
