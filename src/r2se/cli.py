@@ -389,6 +389,13 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
                                 journal=journal, planner_keys=keys)
     summary = summarize(rows)
     write(rows, summary, out)
+    from r2se.data.io import atomic_write_bytes
+    from r2se.planner.checkpoint import compute_platform
+
+    provenance = {"preset": args.preset, "routes_per_ability": per_ability, "duration_s": duration, "seed": args.seed,
+                  "planner_keys": keys, "run": str(args.run) if args.run else None,
+                  "checkpoints": list(args.checkpoint or []), "git_commit": code, "platform": compute_platform()}
+    atomic_write_bytes(out / "config.json", json.dumps(provenance, indent=2).encode())
     print(format_table(summary))
     if args.pictures:
         from r2se.closedloop.evaluate import draw_examples

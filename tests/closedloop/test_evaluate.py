@@ -17,6 +17,9 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
     assert s["expert"]["RC"] > s["constant_velocity"]["RC"]
     assert (out / "per_route.csv").read_text().count("\n") == 1 + 2 * len(ABILITIES)
     assert len((out / "journal.jsonl").read_text().splitlines()) == 2 * len(ABILITIES)
+    prov = json.loads((out / "config.json").read_text())
+    assert prov["preset"] == "smoke" and prov["routes_per_ability"] == 1 and set(prov["planner_keys"]) == set(s)
+    assert prov["platform"]["cpu_capability"]
     csv_before = (out / "per_route.csv").read_text()
     assert main(["closedloop", "--preset", "smoke", "--out", str(out), "--no-progress"]) == 0  # from the journal
     assert (out / "per_route.csv").read_text() == csv_before
