@@ -397,11 +397,11 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
                   "checkpoints": list(args.checkpoint or []), "git_commit": code, "platform": compute_platform()}
     atomic_write_bytes(out / "config.json", json.dumps(provenance, indent=2).encode())
     print(format_table(summary))
-    if args.pictures:
+    if args.pictures or args.gif:
         from r2se.closedloop.evaluate import draw_examples
 
-        pics = draw_examples(planners, out / "pictures", args.seed)
-        print(f"wrote {len(pics)} image strips to {out / 'pictures'}")
+        pics = draw_examples(planners, out / "pictures", args.seed, gifs=args.gif, duration_s=duration)
+        print(f"wrote {len(pics)} pictures to {out / 'pictures'}")
     print(f"wrote {out / 'per_route.csv'} and {out / 'summary.json'}")
     return EXIT_OK
 
@@ -614,6 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--fresh", action="store_true",
                      help="drive every route again (default: routes already in <out>/journal.jsonl for the same "
                           "planner weights and code are reused, so a killed run resumes)")
+    pcl.add_argument("--gif", action="store_true",
+                     help="with the image strips, an animated GIF per ability and planner (one frame per replan)")
     pcl.add_argument("--pictures", action="store_true", help="an image strip per ability and planner (first route)")
     pcl.add_argument("--no-progress", action="store_true")
     pcl.set_defaults(func=cmd_closedloop)

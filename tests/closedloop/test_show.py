@@ -19,3 +19,15 @@ def test_image_strip_shows_the_plan(tmp_path):
     px0 = np.asarray(Image.open(strip(r.log, tmp_path / "b.png")).convert("RGB"))
     green0 = (np.abs(px0.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()
     assert green > 50 and green0 == 0
+
+
+def test_gif_has_one_frame_per_replan(tmp_path):
+    from PIL import Image
+
+    from r2se.closedloop.show import gif
+
+    r = run_closed_loop("highway", 5, constant_velocity, ClosedLoopConfig(duration_s=3.0))
+    path = gif(r.log, tmp_path / "a.gif", plans=r.plans, route_xy=r.log.ego[:, :2])
+    im = Image.open(path)
+    assert im.n_frames == len(range(20, len(r.log.t), 5)) == 7  # frames 20, 25, ..., 50: one per replan
+    assert not list(tmp_path.glob(".*tmp*"))  # written to a temporary file, then renamed

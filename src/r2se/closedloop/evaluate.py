@@ -141,12 +141,14 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0) -> list[Path]:
-    """One image strip per ability (its first route) and planner, in ``out``."""
-    from r2se.closedloop.show import strip
+def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0, gifs: bool = False,
+                  duration_s: float = 20.0) -> list[Path]:
+    """One image strip per ability (its first route, ``duration_s`` long) and planner, in ``out``;
+    with ``gifs`` an animated GIF of each too."""
+    from r2se.closedloop.show import gif, strip
 
     paths = []
-    first = {r.ability: r for r in reversed(routes(1, seed))}
+    first = {r.ability: r for r in reversed(routes(1, seed, duration_s))}
     for ability, route in first.items():
         expert = expert_log(route)
         for name, fn in planners.items():
@@ -157,6 +159,9 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0)
                 res = run_closed_loop(route.family, route.seed, fn, ClosedLoopConfig(duration_s=route.duration_s),
                                       setup=setup_for(route), route_log=expert, start=start_for(route))
                 log, plans = res.log, res.plans
-            paths.append(strip(log, Path(out) / f"{name}_{route.name}.png", title=f"{name}: {route.name} ({route.family})",
-                               plans=plans, route_xy=expert.ego[HISTORY_FRAMES:, :2]))
+            title, route_xy = f"{name}: {route.name} ({route.family})", expert.ego[HISTORY_FRAMES:, :2]
+            paths.append(strip(log, Path(out) / f"{name}_{route.name}.png", title=title, plans=plans, route_xy=route_xy))
+            if gifs:
+                paths.append(gif(log, Path(out) / f"{name}_{route.name}.gif", title=title, plans=plans,
+                                 route_xy=route_xy))
     return paths
