@@ -348,7 +348,8 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     from r2se.eval.baselines import constant_velocity, pdm_closed
 
     from r2se.closedloop.planners import planner_key, run_planners
-    from r2se.planner.checkpoint import git_commit
+    from r2se.data.io import atomic_write_bytes
+    from r2se.planner.checkpoint import compute_platform, git_commit
 
     raw: dict = {}  # name -> torch planner, plain function, or None (the built-in expert)
     rule_based = {"constant_velocity": constant_velocity, "expert": None, "pdm_closed": pdm_closed}
@@ -389,9 +390,6 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
                                 journal=journal, planner_keys=keys)
     summary = summarize(rows)
     write(rows, summary, out)
-    from r2se.data.io import atomic_write_bytes
-    from r2se.planner.checkpoint import compute_platform
-
     provenance = {"preset": args.preset, "routes_per_ability": per_ability, "duration_s": duration, "seed": args.seed,
                   "planner_keys": keys, "run": str(args.run) if args.run else None,
                   "checkpoints": list(args.checkpoint or []), "git_commit": code, "platform": compute_platform()}
