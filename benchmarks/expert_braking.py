@@ -10,6 +10,8 @@ import argparse
 
 import numpy as np
 
+from r2se.bench.episode import DT
+from r2se.bench.scenes import HISTORY_FRAMES
 from r2se.closedloop.routes import expert_log, routes
 
 
@@ -18,12 +20,12 @@ def main() -> None:
     ap.add_argument("--routes-per-ability", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    takeover = 20  # frames: the expert drives the first 2 s in every route
+    takeover = HISTORY_FRAMES  # the expert drives the history of every route before the takeover
     peaks, drops, changes = [], [], []
     for r in (r for r in routes(args.routes_per_ability, args.seed) if r.ability == "emergency_brake"):
         log = expert_log(r)
         v_mps = log.ego[takeover:, 3]
-        a_mps2 = np.diff(v_mps) / 0.1
+        a_mps2 = np.diff(v_mps) / DT
         lanes = {tuple(li)[2] for li in log.ego_lane[takeover:] if li is not None}
         peaks.append(-a_mps2.min())
         drops.append(v_mps[0] - v_mps.min())

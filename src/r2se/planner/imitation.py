@@ -139,10 +139,10 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
             opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
             start_epoch, history = int(meta["epoch"]), list(meta.get("history", []))
             log.info("resuming %s from %s at epoch %d/%d", kind, last, start_epoch, cfg.epochs)
-            if not same_kernels(meta.get("platform"), compute_platform()):
+            here = compute_platform()
+            if not same_kernels(meta.get("platform"), here):
                 log.warning("%s was written on another compute platform (%s, here %s): the resumed weights will "
-                            "not be bit-identical to an uninterrupted run", last, meta.get("platform"),
-                            compute_platform())
+                            "not be bit-identical to an uninterrupted run", last, meta.get("platform"), here)
         else:
             log.warning("%s: config or data differ from this run; starting from scratch", last)
     writer = None
