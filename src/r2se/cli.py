@@ -352,7 +352,7 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     from r2se.planner.checkpoint import compute_platform, git_commit
 
     raw: dict = {}  # name -> torch planner, plain function, or None (the built-in expert)
-    rule_based = {"constant_velocity": constant_velocity, "expert": None, "pdm_closed": pdm_closed}
+    rule_based = {"constant_velocity": constant_velocity, "expert": None, "oracle": None, "pdm_closed": pdm_closed}
     for name in args.planners:
         if name not in rule_based:
             raise BadInput(f"--planners: unknown {name!r}; baselines: {', '.join(rule_based)} "
@@ -395,10 +395,19 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
                   "checkpoints": list(args.checkpoint or []), "git_commit": code, "platform": compute_platform()}
     atomic_write_bytes(out / "config.json", json.dumps(provenance, indent=2).encode())
     print(format_table(summary))
-    if args.pictures or args.gif:
-        from r2se.closedloop.evaluate import draw_examples
+    if args.pictures or args.gif or args.picture_routes or args.picture_failures:
+        from r2se.closedloop.evaluate import draw_examples, pick_routes
 
-        pics = draw_examples(planners, out / "pictures", args.seed, gifs=args.gif, duration_s=duration)
+        chosen = None
+        drawn = planners
+        if args.picture_routes or args.picture_failures:
+            try:
+                chosen = pick_routes(args.picture_routes, args.picture_failures, rows, per_ability, args.seed, duration)
+            except ValueError as exc:
+                raise BadInput(str(exc)) from None
+            if args.picture_failures and not args.picture_routes:  # the failing planner beside the expert
+                drawn = {k: v for k, v in planners.items() if k in (args.picture_failures, "expert")}
+        pics = draw_examples(drawn, out / "pictures", args.seed, gifs=args.gif, duration_s=duration, route_list=chosen)
         print(f"wrote {len(pics)} pictures to {out / 'pictures'}")
     print(f"wrote {out / 'per_route.csv'} and {out / 'summary.json'}")
     return EXIT_OK
@@ -597,8 +606,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "each planner replanning at 2 Hz in reactive traffic; writes per_route.csv and "
                                      "summary.json. See r2se.closedloop.routes for the metrics and constants.")
     pcl.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH", help="a learned planner (repeatable)")
-    pcl.add_argument("--planners", nargs="*", default=["constant_velocity", "expert"],
-                     help="rule-based planners: constant_velocity, expert (IDM/MOBIL, drives itself), "
+    pcl.add_argument("--planners", nargs="*", default=["constant_velocity", "expert", "oracle"],
+                     help="rule-based planners: constant_velocity, expert (IDM/MOBIL, drives itself), oracle (the "
+                          "expert's own next 4 s replanned at 2 Hz through the tracker: what the loop costs), "
                           "pdm_closed (through the same tracker as the learned ones)")
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
                                    "and r2se_online once r2se refine --online has run")
@@ -615,6 +625,10 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--gif", action="store_true",
                      help="with the image strips, an animated GIF per ability and planner (one frame per replan)")
     pcl.add_argument("--pictures", action="store_true", help="an image strip per ability and planner (first route)")
+    pcl.add_argument("--picture-routes", nargs="+", metavar="ROUTE",
+                     help="image strips of these routes for every planner (names as in per_route.csv, e.g. merging_003)")
+    pcl.add_argument("--picture-failures", metavar="PLANNER",
+                     help="image strips of every route PLANNER did not succeed on (beside the expert's)")
     pcl.add_argument("--no-progress", action="store_true")
     pcl.set_defaults(func=cmd_closedloop)
 

@@ -10,13 +10,13 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
     out = tmp_path / "cl"
     assert main(["closedloop", "--preset", "smoke", "--out", str(out), "--workers", "2", "--no-progress"]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert set(s) == {"constant_velocity", "expert"}
+    assert set(s) == {"constant_velocity", "expert", "oracle"}
     for d in s.values():
         assert set(d) >= {"DS", "SR", "RC", "IS", "ability_success"} and set(d["ability_success"]) == set(ABILITIES)
         assert 0 <= d["DS"] <= d["RC"] <= 1
     assert s["expert"]["RC"] > s["constant_velocity"]["RC"]
-    assert (out / "per_route.csv").read_text().count("\n") == 1 + 2 * len(ABILITIES)
-    assert len((out / "journal.jsonl").read_text().splitlines()) == 2 * len(ABILITIES)
+    assert (out / "per_route.csv").read_text().count("\n") == 1 + 3 * len(ABILITIES)
+    assert len((out / "journal.jsonl").read_text().splitlines()) == 3 * len(ABILITIES)
     prov = json.loads((out / "config.json").read_text())
     assert prov["preset"] == "smoke" and prov["routes_per_ability"] == 1 and set(prov["planner_keys"]) == set(s)
     assert prov["platform"]["cpu_capability"]

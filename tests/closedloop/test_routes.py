@@ -23,10 +23,42 @@ def test_route_metrics_hand_values():
     log = straight_log
     expert = log(np.linspace(0, 10, 11))
     half = log(np.minimum(np.linspace(0, 10, 11), 5.0))
-    m = route_metrics(half, expert, 0, np.ones(11, bool), collided_with=1)
+    m = route_metrics(half, expert, 0, np.ones(11, bool), [{"frame": 3, "id": "a", "type": "vehicle"}])
     assert abs(m["RC"] - 0.5) < 1e-9 and abs(m["IS"] - 0.6) < 1e-12 and abs(m["DS"] - 0.3) < 1e-9
-    assert not m["success"]
-    assert route_metrics(expert, expert, 0, np.ones(11, bool), 0)["success"]
+    assert not m["success"] and m["timeout"]
+    assert route_metrics(expert, expert, 0, np.ones(11, bool), [])["success"]
+    # every infraction counts, each with its own coefficient: vehicle 0.60 x static 0.65 x pedestrian 0.50
+    three = [{"frame": 1, "id": "a", "type": "vehicle"}, {"frame": 2, "id": "b", "type": "barrier"},
+             {"frame": 4, "id": "c", "type": "pedestrian"}]
+    m = route_metrics(expert, expert, 0, np.ones(11, bool), three)
+    assert abs(m["IS"] - 0.60 * 0.65 * 0.50) < 1e-12 and m["RC"] == 1.0 and not m["success"]
+    assert (m["collisions_vehicle"], m["collisions_static"], m["collisions_pedestrian"]) == (1, 1, 1)
+    # off the map for 2 of the 9 m driven until the route is complete (the end within 1 m, at
+    # frame 9): IS is scaled by 1 - 2 / 9
+    off = np.ones(11, bool)
+    off[4:6] = False
+    m = route_metrics(expert, expert, 0, off, [])
+    assert abs(m["off_road_share"] - 2 / 9) < 1e-9 and abs(m["IS"] - 7 / 9) < 1e-9 and not m["success"]
+
+
+def test_collision_events_count_every_contact_once():
+    from r2se.bench.episode import EpisodeLog
+    from r2se.closedloop.routes import collision_events
+
+    n = 100
+    ego = np.zeros((n, 6))
+    ego[:, 0] = np.arange(n) * 1.0
+    crashed = np.zeros(n, bool)
+    crashed[[10, 11, 12, 40, 90]] = True  # one contact of 3 frames, 2.8 s later again, 5 s after that again
+    car = np.full((n, 6), np.nan)
+    car[:, :] = [0, 0, 0, 0, 4.5, 2.0]
+    car[:, 0] = ego[:, 0] + 3.0  # always just ahead
+    wall = np.full((n, 6), np.nan)
+    wall[88:92] = [91.0, 0.0, 0.0, 0.0, 2.0, 2.0]
+    log = EpisodeLog("merge", 0, np.arange(n) * 0.1, ego, [None] * n, crashed, {"veh_000": car, "obj_000": wall},
+                     None, agent_types={"obj_000": "barrier"})
+    ev = collision_events(log, 0)
+    assert [(e["frame"], e["id"], e["type"]) for e in ev] == [(10, "veh_000", "vehicle"), (90, "obj_000", "barrier")]
 
 
 def test_the_closed_loop_route_is_the_route_logs_route():
@@ -77,11 +109,11 @@ def test_leaving_the_map_after_the_route_is_complete_is_no_infraction():
     expert = log(np.minimum(np.arange(13), 10.0))  # the road ends at x = 10 m
     faster = log(np.arange(13) * 1.2)  # reaches the end at frame 9, then drives off the map's end
     on_map = faster.ego[:, 0] <= 10.0
-    m = route_metrics(faster, expert, 0, on_map, 0)
+    m = route_metrics(faster, expert, 0, on_map, [])
     assert m["RC"] == 1.0 and m["off_road_frames"] == 0 and m["success"] and m["first_off_road"] is None
     early = on_map.copy()
     early[5] = False  # off the map half-way: an infraction
-    m = route_metrics(faster, expert, 0, early, 0)
+    m = route_metrics(faster, expert, 0, early, [])
     assert m["off_road_frames"] == 1 and m["first_off_road"] == 5 and not m["success"]
 
 

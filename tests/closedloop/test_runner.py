@@ -112,3 +112,29 @@ def test_a_contract_planner_drives_in_closed_loop():
     g = Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=1))
     r = run_closed_loop("highway", 5, contract_planner(g), ClosedLoopConfig(duration_s=3.0))
     assert r.replans == 7 and r.frames == 31  # frames 20, 25, ..., 50 and r.distance_m > 0
+
+
+def test_speed_law_feeds_back_the_arc_length_lag_by_hand():
+    from r2se.closedloop.runner import plan_arc_length, progress_on_plan
+
+    plan = np.stack([np.arange(9) * 2.5, np.zeros(9), np.zeros(9)], axis=1)  # 5 m/s straight
+    assert plan_arc_length(plan, 1.0) == 5.0 and plan_arc_length(plan, 9.0) == 20.0
+    assert progress_on_plan(plan, np.array([4.0, 0.7])) == 4.0
+    # at t = 1 s the plan is at 5 m; the ego at 4 m at 5 m/s lags 1 m: a = 0 + 0.5 * 1
+    act = pure_pursuit(plan, np.array([4.0, 0.0]), 0.0, 5.0, 1.0, CFG, wheelbase_m=5.0)
+    assert abs(act["acceleration"] - CFG.position_gain * 1.0) < 1e-9
+    # a plan that has stopped at 2 m; the ego 0.5 m past it, rolling at 0.3 m/s: it brakes harder than
+    # the speed term alone, a = (0 - 0.3) / 0.5 + 0.5 * (2.0 - 2.5), but never into reverse
+    stop = np.zeros((9, 3))
+    stop[1:, 0] = 2.0
+    a = pure_pursuit(stop, np.array([2.5, 0.0]), 0.0, 0.3, 2.0, CFG, wheelbase_m=5.0)["acceleration"]
+    assert abs(a - max(-0.3 / 0.5 - 0.25, -0.3 / 0.1)) < 1e-9
+
+
+def test_steering_limit_is_highway_envs():
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    assert CFG.max_steer_rad == ControlledVehicle.MAX_STEERING_ANGLE
+    hard_left = np.stack([np.zeros(9), np.arange(9) * 3.0, np.full(9, np.pi / 2)], axis=1)  # 90 deg to the left
+    steer = pure_pursuit(hard_left, np.zeros(2), 0.0, 3.0, 0.0, CFG, wheelbase_m=5.176)["steering"]
+    assert 0.6 < steer <= np.pi / 3 + 1e-12

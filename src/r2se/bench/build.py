@@ -57,7 +57,9 @@ class BenchPreset:
             raise ValueError(f"BenchPreset {self.name}: stride_frames and episodes_per_shard must be >= 1")
 
     def config_hash(self, seed: int) -> str:
-        blob = json.dumps({"preset": asdict(self), "seed": seed, "format": 1}, sort_keys=True).encode()
+        # format 2: the sound benchmark (curve-speed expert, 1.5 m shoulder, lane-change routes, static
+        # objects, causal accelerations, no windows reaching an expert collision)
+        blob = json.dumps({"preset": asdict(self), "seed": seed, "format": 2}, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 

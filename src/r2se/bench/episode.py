@@ -67,6 +67,7 @@ class EpisodeLog:
     ego_crashed: np.ndarray  # [F] bool
     agents: dict[str, np.ndarray]  # id -> [F, 6] x, y, heading, speed, length, width (NaN when absent)
     road: object  # highway_env Road (network for the map)
+    agent_types: dict[str, str] = field(default_factory=dict)  # id -> r2se object type (absent: "vehicle")
 
 
 def _take_over(road, u, ego):
@@ -81,7 +82,10 @@ def _take_over(road, u, ego):
     return new
 
 
-def _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road) -> EpisodeLog:
+STATIC_OBJECT_TYPE = "barrier"  # highway-env's collidable road objects (the merge lane's end) as r2se static objects
+
+
+def _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road, agent_types=None) -> EpisodeLog:
     """The log of the frames simulated so far (the whole episode once it has ended)."""
     n = len(ego_rows)
     agents = {}
@@ -91,7 +95,8 @@ def _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road) -> Ep
             arr[f] = row
         agents[name] = arr
     return EpisodeLog(family=family, seed=seed, t=np.arange(n) * DT, ego=np.asarray(ego_rows, dtype=np.float64),
-                      ego_lane=list(lanes), ego_crashed=np.asarray(crashed), agents=agents, road=road)
+                      ego_lane=list(lanes), ego_crashed=np.asarray(crashed), agents=agents, road=road,
+                      agent_types=dict(agent_types or {}))
 
 
 def _seeded_idm(vehicle, rng: np.random.Generator, aggressive: float) -> None:
@@ -104,8 +109,93 @@ def _seeded_idm(vehicle, rng: np.random.Generator, aggressive: float) -> None:
     vehicle.LANE_CHANGE_MIN_ACC_GAIN = float(np.clip(0.3 - 0.25 * aggressive, 0.02, 1.0))
 
 
+EXPERT_LATERAL_ACC_MAX = 3.0  # [m/s^2] the expert slows for curves to keep |v^2 kappa| below this
+EXPERT_CURVE_PREVIEW_S = 4.0  # [s] how far ahead (at the current speed) it looks for curves
+EXPERT_CURVE_STEP_M = 2.0  # [m] path sampling of that preview
+EXPERT_CURVE_BASE_M = 6.0  # [m] curvature is measured as the heading change over this arc length
+
+
+def _expert_class():
+    """highway-env's IDM/MOBIL driver with a curve-speed law: the IDM acceleration is capped by the
+    deceleration needed to reach sqrt(a_lat / kappa) at every curve within the preview ahead.
+
+    highway-env's IDM ignores curvature: its expert took junction turns, the roundabout and the
+    racetrack at up to 6-8 m/s^2 of lateral acceleration (twice a comfortable human's ~3 m/s^2,
+    beyond NAVSIM's comfort bound of 4.89), paths that no plan tracked from a straight wheel (as
+    NAVSIM's tracker starts) can follow (``docs/benchmark.md``)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    class ExpertVehicle(IDMVehicle):
+        def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+            a = super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+            if ego_vehicle is self:
+                a = min(a, self.curve_acceleration())
+            return a
+
+        def curve_acceleration(self) -> float:
+            v = float(max(self.speed, 0.0))
+            kappa, dist = path_curvature_ahead(self.road.network, self.lane_index, self.position, self.route,
+                                               max(20.0, v * EXPERT_CURVE_PREVIEW_S))
+            if not len(kappa):
+                return np.inf
+            v_max2 = EXPERT_LATERAL_ACC_MAX / np.maximum(kappa, 1e-6)
+            need = (v_max2 - v * v) / (2.0 * np.maximum(dist, 2.0))
+            return float(np.min(need))
+
+    return ExpertVehicle
+
+
+def _next_lane(network, index, route):
+    """The lane after ``index``: the vehicle's route's next edge where it has one, else the
+    successor edge that turns least; the same lane id where that edge has it (no randomness,
+    unlike highway-env's ``next_lane`` without a route)."""
+    _, to, lane_id = index
+    nexts = network.graph.get(to, {})
+    if not nexts:
+        return None
+    edge = next((r[1] for r in (route or []) if r[0] == to and r[1] in nexts), None)
+    if edge is None:
+        h0 = network.get_lane(index).heading_at(network.get_lane(index).length)
+        turn = {b: abs(np.angle(np.exp(1j * (network.get_lane((to, b, 0)).heading_at(0.0) - h0)))) for b in nexts}
+        edge = min(sorted(turn), key=turn.get)
+    k = lane_id if lane_id is not None and lane_id < len(nexts[edge]) else 0
+    return (to, edge, k)
+
+
+def path_curvature_ahead(network, lane_index, position, route, horizon_m: float):
+    """|curvature| [1/m] [N] and distance ahead [m] [N] of the lane path from ``position`` over
+    ``horizon_m`` (following ``route`` where the lane ends, else the network's next lane)."""
+    lane = network.get_lane(lane_index)
+    s, _ = lane.local_coordinates(position)
+    s = float(np.clip(s, 0.0, lane.length))
+    heads, dists = [], []
+    d = 0.0
+    idx = lane_index
+    while d <= horizon_m + EXPERT_CURVE_BASE_M:
+        if s > lane.length:
+            nxt = _next_lane(network, idx, route)
+            if nxt is None:
+                break
+            s -= lane.length
+            idx, lane = nxt, network.get_lane(nxt)
+            if lane.length <= 0:
+                break
+            continue
+        heads.append(lane.heading_at(s))
+        dists.append(d)
+        s += EXPERT_CURVE_STEP_M
+        d += EXPERT_CURVE_STEP_M
+    h = np.unwrap(np.asarray(heads, dtype=np.float64))
+    k = int(round(EXPERT_CURVE_BASE_M / EXPERT_CURVE_STEP_M))
+    if len(h) <= k:
+        return np.zeros(0), np.zeros(0)
+    kappa = np.abs(h[k:] - h[:-k]) / EXPERT_CURVE_BASE_M
+    return kappa, np.asarray(dists[:-k])
+
+
 def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0, controller=None,
-                takeover_frame: int = 20, setup=None, stop_when_off_road: bool = True, start=None) -> EpisodeLog:
+                takeover_frame: int = 20, setup=None, stop_when_off_road: bool = True, start=None,
+                keep_driving_after_collision: bool = False, stop=None) -> EpisodeLog:
     """Simulate one episode of ``duration_s`` seconds (after ``warmup_s``) and log it at 10 Hz.
 
     Closed loop: with ``controller`` (called as ``controller(frame, get_log, ego)`` every step from
@@ -114,7 +204,10 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     ``setup(road, ego, rng)`` may change the traffic once, at ``takeover_frame`` (a stopped car ahead, ...),
     with or without a controller (so the expert can drive the same situation). ``start(road, ego)``
     may move the ego to another start state right after the reset, before the warm-up (the
-    closed-loop merging routes start the ego on the on-ramp)."""
+    closed-loop merging routes start the ego on the on-ramp). ``keep_driving_after_collision``:
+    a collision is logged (``ego_crashed``) but does not stop the ego (highway-env would brake it
+    to a standstill for good; in CARLA a car drives on and every collision counts). ``stop(frame,
+    ego)``: end the episode after that frame is logged when it returns True."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the envs)
     from highway_env.vehicle.behavior import IDMVehicle
@@ -137,10 +230,11 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     u = env.unwrapped
     road = u.road
     old = u.vehicle
+    Expert = _expert_class()
     if hasattr(old, "target_lane_index"):
-        ego = IDMVehicle.create_from(old)
+        ego = Expert.create_from(old)
     else:  # the racetrack's ego is a plain Vehicle
-        ego = IDMVehicle(road, old.position, old.heading, old.speed)
+        ego = Expert(road, old.position, old.heading, old.speed)
     road.vehicles[road.vehicles.index(old)] = ego
     u.controlled_vehicles[0] = ego
     ego.LENGTH, ego.WIDTH = EGO_LENGTH, EGO_WIDTH
@@ -171,6 +265,7 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     names: dict[int, str] = {}
     ego_rows, lanes, crashed = [], [], []
     agent_rows: dict[str, dict[int, tuple]] = {}
+    agent_types: dict[str, str] = {}
     spawn_every = int(round(spec.spawn_every_s / DT)) if spec.spawn_every_s else 0
     off_road = 0
     for step in range(n_warm + n_log):
@@ -202,16 +297,31 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
                     names[id(v)] = f"veh_{len(names):03d}"
                 agent_rows.setdefault(names[id(v)], {})[f] = (v.position[0], v.position[1], v.heading, v.speed,
                                                               v.LENGTH, v.WIDTH)
+            # every collidable road object (merge-v0's obstacle at the end of the merge lane) is
+            # logged as a static object: highway-env crashes vehicles into it (``road.objects``)
+            for k, o in enumerate(getattr(road, "objects", [])):
+                if not getattr(o, "collidable", True):
+                    continue
+                if np.hypot(*(np.asarray(o.position) - ego.position)) >= (spec.crop_m or np.inf):
+                    continue
+                name = f"obj_{k:03d}"
+                agent_types[name] = STATIC_OBJECT_TYPE
+                agent_rows.setdefault(name, {})[f] = (o.position[0], o.position[1], o.heading, 0.0, o.LENGTH, o.WIDTH)
             # the road ended (merge, junction and roundabout exits): once the expert has been off
             # its lanes for 1 s no further window can keep it on the map, so stop simulating
             off_road = 0 if ego.on_road else off_road + 1
             if stop_when_off_road and off_road >= OFF_ROAD_STOP_STEPS:
                 break
+            if keep_driving_after_collision and ego.crashed:
+                ego.crashed = False
+            if stop is not None and f >= takeover_frame and stop(f, ego):
+                break
             if controller is not None and f >= takeover_frame:
-                ego.action = controller(f, lambda: _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road),
+                ego.action = controller(f, lambda: _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road,
+                                                                     agent_types),
                                         ego)
         road.act()
         road.step(DT)
         style_new_vehicles()
     env.close()
-    return _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road)
+    return _partial_log(family, seed, ego_rows, lanes, crashed, agent_rows, road, agent_types)

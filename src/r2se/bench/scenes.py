@@ -1,13 +1,15 @@
 """Cut an episode log into ``r2se.scene/1`` windows: 2 s history, the current frame, 5 s future.
 
-Map: every lane of the road network sampled as a polygon (boundaries at +-width/2) with its
-centerline, cropped to the neighbourhood of the ego; the drivable area is the union of the lane
-polygons grown by a 1 m shoulder (this closes the gaps at roundabout entries, and the IDM expert's
-box, 2.3 m wide, touches the lane edges in tight curves; measured in shared/specs/ecosystem.md)
-and cut into hole-free pieces; junction areas
-(intersection connectors, the roundabout ring) are the intersections. The route is the chain of
-lanes the expert drives through. The reference is PDM-Closed, computed once here (the metric
-cache). Windows where the expert crashes stay in, flagged in ``meta``.
+Map: every lane of the road network sampled as a polygon (boundaries at +-width/2, highway-env's
+own lane widths) with its centerline, cropped to the neighbourhood of the ego; the drivable area
+is the union of the lane polygons grown by a ``SHOULDER_M`` shoulder and cut into hole-free pieces
+(highway-env counts a vehicle on the road while its centre is on a lane, so its box reaches past
+the lane edge by up to its half width plus the yaw of a curve; ``docs/benchmark.md``); junction
+areas (intersection connectors, the roundabout ring) are the intersections. The route is the
+chain of lanes the expert drives through, lane changes included (``route_centerline``). The ego's
+accelerations are backward differences (no sample depends on a later one). The reference is
+PDM-Closed, computed once here (the metric cache). Windows that reach an expert collision, or
+the U-turn highway-env makes at the end of a road, are not cut (``RoadGeometry.valid_windows``).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ HISTORY_FRAMES = 20  # 2 s
 FUTURE_FRAMES = 50  # 5 s
 MAP_RADIUS_M = 100.0  # as NAVSIM's metric cache
 LANE_STEP_M = 2.0
+SHOULDER_M = 1.5  # [m] drivable margin beyond the outer lane edges (docs/benchmark.md: why 1.5)
 
 
 def lane_name(index) -> str:
@@ -75,14 +78,24 @@ class RoadGeometry:
         else:  # the roundabout ring (its island is not drivable)
             self.junctions = [shapely.Polygon(p) for p in _hole_free(_closed_union(junction, 0.0))] if junction else []
 
-    def continues(self, a: str, b: str, max_turn_rad: float = np.deg2rad(60)) -> bool:
+    def continues(self, a: str, b: str, max_turn_rad: float = np.deg2rad(60), max_gap_m: float = 3.0) -> bool:
         """Lane ``b`` starts roughly where and in the direction that lane ``a`` ends (no U-turns)."""
         ca, cb = self.lanes[a]["c"], self.lanes[b]["c"]
-        if np.hypot(*(ca[-1] - cb[0])) > 3.0:
+        if np.hypot(*(ca[-1] - cb[0])) > max_gap_m:
             return False
         ha = np.arctan2(*(ca[-1] - ca[-2])[::-1])
         hb = np.arctan2(*(cb[1] - cb[0])[::-1])
         return abs(np.angle(np.exp(1j * (hb - ha)))) <= max_turn_rad
+
+    def same_edge(self, a: str, b: str) -> bool:
+        return self.lanes[a]["edge"] == self.lanes[b]["edge"]
+
+    def connected(self, a: str, b: str) -> bool:
+        """The expert can go from lane ``a`` to lane ``b`` directly: a lane change within one road
+        edge, or ``b`` on an edge after ``a``'s that continues it (into another lane of that edge
+        too: a roundabout entry joins the ring's outer lane, the expert may take the inner one)."""
+        return self.same_edge(a, b) or (self.lanes[a]["edge"][1] == self.lanes[b]["edge"][0]
+                                        and self.continues(a, b, max_gap_m=6.0))
 
     def on_map(self, xy: np.ndarray) -> np.ndarray:
         """[F] True where the points [F, 2] lie on the episode's drivable area (shoulder included)."""
@@ -92,15 +105,42 @@ class RoadGeometry:
         return out
 
     def valid_windows(self, log: EpisodeLog, stride: int) -> list[int]:
-        """Current frames of the windows whose whole span keeps the expert on the map.
+        """Current frames of the windows whose whole span keeps the expert on the map and free of
+        collisions.
 
         highway-env roads end (merge, junction and roundabout exits): once the expert drives past
-        the last lane its scenes would score it off-road, so such windows are not cut.
+        the last lane its scenes would score it off-road, so such windows are not cut. highway-env's
+        IDM expert is not collision-free at junctions; a window whose span reaches its collision
+        (or lies after it: a crashed vehicle stands still for good) is no demonstration, so it is
+        not cut either (NAVSIM's human has NC = 100 on navtest).
         """
         ok = self.on_map(log.ego[:, :2])
+        crashed = np.cumsum(log.ego_crashed) > 0  # from the expert's first collision on
+        ended = np.cumsum(self.turned_back(log)) > 0  # from a U-turn at the end of the road on
         n = len(ok)
         return [f0 for f0 in range(HISTORY_FRAMES, n - FUTURE_FRAMES, stride)
-                if ok[f0 - HISTORY_FRAMES:f0 + FUTURE_FRAMES + 1].all()]
+                if ok[f0 - HISTORY_FRAMES:f0 + FUTURE_FRAMES + 1].all() and not crashed[f0 + FUTURE_FRAMES]
+                and not ended[f0 + FUTURE_FRAMES]]
+
+    def turned_back(self, log: EpisodeLog, min_turn_rad: float = np.deg2rad(120)) -> np.ndarray:
+        """[F] True at the frames where the expert enters a lane that starts where its previous
+        one ends but runs back the other way: highway-env turns a vehicle around at the end of
+        its road (the intersection's and the roundabout's outer ends), which no route does."""
+        out = np.zeros(len(log.ego_lane), dtype=bool)
+        prev = None
+        for f, li in enumerate(log.ego_lane):
+            if li is None:
+                continue
+            n = lane_name(li)
+            if n not in self.lanes:
+                continue
+            if prev is not None and n != prev and self.lanes[prev]["edge"][1] == self.lanes[n]["edge"][0]:
+                ca, cb = self.lanes[prev]["c"], self.lanes[n]["c"]
+                ha = np.arctan2(*(ca[-1] - ca[-2])[::-1])
+                hb = np.arctan2(*(cb[1] - cb[0])[::-1])
+                out[f] = abs(np.angle(np.exp(1j * (hb - ha)))) > min_turn_rad
+            prev = n
+        return out
 
     @staticmethod
     def clip(pieces: list, center: np.ndarray, radius: float) -> list[np.ndarray]:
@@ -174,12 +214,154 @@ def _hole_free(geom) -> list[np.ndarray]:
     return out
 
 
-def _closed_union(polys: list[np.ndarray], shoulder_m: float = 1.0):
+def _closed_union(polys: list[np.ndarray], shoulder_m: float = SHOULDER_M):
     """Union of lane polygons grown by a ``shoulder_m`` margin (closes the gaps between lanes)."""
     if not polys:
         return shapely.Polygon()
     u = shapely.union_all([shapely.Polygon(p).buffer(0) for p in polys])
     return u.buffer(shoulder_m, quad_segs=2).simplify(0.05)
+
+
+LANE_CHANGE_BLEND_S = 2.0  # [s] a lane change in the route is a blend over this much driving ...
+LANE_CHANGE_BLEND_M = (10.0, 60.0)  # [m] ... clipped to this range of arc length
+
+
+def _lane(log: EpisodeLog, name: str):
+    a, b, k = name.split(">")
+    return log.road.network.get_lane((a, b, int(k)))
+
+
+def route_runs(log: EpisodeLog, roads: RoadGeometry, first: int) -> list[list]:
+    """The expert's lanes from frame ``first`` on as runs [lane name, first frame, last frame],
+    each run connected to the one before it: the same road edge (a lane change) or a successor
+    edge that continues it. highway-env assigns the closest lane each step; a lane that does not
+    connect (a wrong connector inside a junction, an entry lane passed at a roundabout exit) is
+    dropped, and so is a run that the next one does not continue from when the one before it does."""
+    runs: list[list] = []
+    for f in range(max(first, 0), len(log.ego_lane)):
+        li = log.ego_lane[f]
+        if li is None:
+            continue
+        n = lane_name(li)
+        if n not in roads.lanes:
+            continue
+        if runs and runs[-1][0] == n:
+            runs[-1][2] = f
+        else:
+            runs.append([n, f, f])
+    seq: list[list] = []
+    for r in runs:
+        if not seq:
+            seq.append(r)
+        elif seq[-1][0] == r[0]:  # back on the lane after a dropped run
+            seq[-1][2] = r[2]
+        elif roads.connected(seq[-1][0], r[0]):
+            seq.append(r)
+        elif len(seq) >= 2 and roads.connected(seq[-2][0], r[0]):
+            seq.pop()
+            if seq[-1][0] == r[0]:
+                seq[-1][2] = r[2]
+            else:
+                seq.append(r)
+    return seq
+
+
+def route_centerline(log: EpisodeLog, roads: RoadGeometry, f0: int, kept: set, center: np.ndarray,
+                     radius: float) -> tuple[list[str], np.ndarray]:
+    """(lanes, centerline [P, 2]) of the route of the window at ``f0``: the lanes the expert
+    drives from 2 s before t0 on (``route_runs``), a lane change blended over
+    ``LANE_CHANGE_BLEND_S`` of driving around where the expert crossed into the new lane, then
+    extended ahead through successors (no U-turns); sampled every ``LANE_STEP_M`` from the
+    simulator's own lane geometry and cut to ``radius`` around ``center``. The line never turns
+    back (a point that would go backwards along the line is dropped)."""
+    runs = route_runs(log, roads, f0 - HISTORY_FRAMES)
+    if not runs:
+        near = min(kept, key=lambda n: np.min(np.hypot(*(roads.lanes[n]["c"] - center).T)))
+        runs = [[near, f0, f0]]
+    names = [r[0] for r in runs]
+    while len(names) < 12:  # extend ahead through successors so the centerline outlasts the window
+        last = names[-1]
+        nxt = [s for s in roads.successors.get(last, []) if s not in names and roads.continues(last, s)]
+        if not nxt:
+            break
+        same = [s for s in nxt if s.split(">")[2] == last.split(">")[2]]
+        names.append((same or nxt)[0])
+        runs.append([names[-1], None, None])
+    pts: list[np.ndarray] = []
+    s_start = 0.0
+    for i, (name, _, _) in enumerate(runs):
+        lane = _lane(log, name)
+        s_end = float(lane.length)
+        blend = None
+        if i + 1 < len(runs) and runs[i + 1][1] is not None and roads.same_edge(name, runs[i + 1][0]):
+            f_sw = runs[i + 1][1]  # the first frame in the new lane: the expert is about midway
+            s_sw = float(lane.local_coordinates(log.ego[f_sw, :2])[0])
+            half = 0.5 * float(np.clip(LANE_CHANGE_BLEND_S * log.ego[f_sw, 3], *LANE_CHANGE_BLEND_M))
+            s_end = float(np.clip(max(s_sw - half, s_start), 0.0, lane.length))
+            blend = (s_end, float(np.clip(max(s_sw + half, s_end), 0.0, lane.length)), _lane(log, runs[i + 1][0]))
+        lo, hi = s_start, s_end
+        if lane.length > 2 * radius + 40.0:  # a long (straight) lane: sample only near the ego
+            s_c = float(lane.local_coordinates(center)[0])
+            lo, hi = max(lo, s_c - radius - 10.0), min(hi, s_c + radius + 10.0)
+        n = max(2, int(np.ceil((hi - lo) / LANE_STEP_M)) + 1)
+        if hi > lo:
+            pts.extend(np.array([lane.position(si, 0.0) for si in np.linspace(lo, hi, n)]))
+        if blend is not None:
+            b0, b1, other = blend
+            nb = max(2, int(np.ceil((b1 - b0) / LANE_STEP_M)) + 1)
+            sb = np.linspace(b0, b1, nb)
+            w = 0.5 - 0.5 * np.cos(np.pi * (sb - b0) / max(b1 - b0, 1e-9))  # smooth 0 -> 1
+            for si, wi in zip(sb, w):
+                pa = lane.position(si, 0.0)
+                pb = other.position(other.local_coordinates(pa)[0], 0.0)
+                pts.append((1 - wi) * pa + wi * pb)
+            s_start = float(np.clip(other.local_coordinates(lane.position(b1, 0.0))[0], 0.0, other.length))
+        else:
+            s_start = 0.0
+    line = _forward_only(np.asarray(pts, dtype=np.float64))
+    inside = np.hypot(*(line - center).T) <= radius
+    if inside.any():  # the contiguous stretch within the radius around the point nearest the ego
+        k = int(np.argmin(np.hypot(*(line - center).T)))
+        lo, hi = k, k
+        while lo > 0 and inside[lo - 1]:
+            lo -= 1
+        while hi + 1 < len(line) and inside[hi + 1]:
+            hi += 1
+        line = line[lo:hi + 1]
+    if len(line) < 2:
+        line = np.asarray(pts[:2] if len(pts) >= 2 else [center, center + 1.0], dtype=np.float64)
+    return names, line
+
+
+def _forward_only(line: np.ndarray, min_step_m: float = 0.2) -> np.ndarray:
+    """``line`` [P, 2] without the points that would go backwards along it: a point is kept when it
+    is at least ``min_step_m`` ahead of the last kept one along the last kept direction (lane
+    pieces overlap by a sample where they join; a blend's end can lie behind the next lane's start)."""
+    if len(line) < 2:
+        return line
+    out = [line[0]]
+    d = None
+    for p in line[1:]:
+        step = p - out[-1]
+        n = float(np.hypot(*step))
+        if n < 1e-6:
+            continue
+        if d is not None and float(step @ d) < min_step_m:
+            continue
+        d = step / n
+        out.append(p)
+    return np.asarray(out)
+
+
+def backward_rate(x: np.ndarray, dt: float = DT) -> np.ndarray:
+    """d x / d t [unit/s] per sample by a backward difference, (x[k] - x[k - 1]) / dt (the first
+    sample repeats the second): what an estimator running on the log up to sample k would read,
+    so no sample depends on a later one (a central difference at t0 would contain t0 + 0.1 s)."""
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) < 2:
+        return np.zeros_like(x)
+    d = np.diff(x) / dt
+    return np.concatenate([d[:1], d])
 
 
 def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, split_name: str,
@@ -192,8 +374,8 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
     speed = e[:, 3]
     rear_x = e[:, 0] - EGO_REAR_AXLE_TO_CENTER * np.cos(heading)
     rear_y = e[:, 1] - EGO_REAR_AXLE_TO_CENTER * np.sin(heading)
-    ax = np.gradient(speed, DT)
-    ay = speed * np.gradient(heading, DT)
+    ax, yaw_rate = backward_rate(speed), backward_rate(heading)  # causal: sample k uses k - 1 and k only
+    ay = speed * yaw_rate
     ego = EgoTrack(t=t, x=rear_x, y=rear_y, heading=np.arctan2(np.sin(heading), np.cos(heading)), vx=speed,
                    vy=np.zeros_like(t), ax=ax, ay=ay)
     center0 = log.ego[f0, :2]
@@ -208,7 +390,7 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
             continue
         a = a[ok]
         h = np.unwrap(a[:, 2])
-        agents.append(AgentTrack(id=name, type="vehicle", length=float(a[0, 4]), width=float(a[0, 5]), t=t[ok],
+        agents.append(AgentTrack(id=name, type=log.agent_types.get(name, "vehicle"), length=float(a[0, 4]), width=float(a[0, 5]), t=t[ok],
                                  x=a[:, 0], y=a[:, 1], heading=np.arctan2(np.sin(h), np.cos(h)),
                                  vx=a[:, 3] * np.cos(h), vy=a[:, 3] * np.sin(h)))
     # map around the ego
@@ -225,32 +407,9 @@ def window_scene(log: EpisodeLog, roads: RoadGeometry, f0: int, token: str, spli
                           speed_limit=float(d["speed_limit"]) if d["speed_limit"] else None))
     drivable = roads.clip(roads.drivable, center0, MAP_RADIUS_M + 20.0)
     intersections = roads.clip(roads.junctions, center0, MAP_RADIUS_M + 20.0)
-    # route: the lanes the expert drives through, from 2 s before t0 to the end of the episode
-    seq: list[str] = []
-    for li in log.ego_lane[max(f0 - HISTORY_FRAMES, 0):]:
-        if li is None:
-            continue
-        n = lane_name(li)
-        if n not in kept or (seq and roads.lanes[seq[-1]]["edge"] == roads.lanes[n]["edge"]):
-            continue
-        # highway-env assigns the closest lane; inside a junction that can briefly be a wrong
-        # connector: drop a lane that the next one does not continue from
-        while len(seq) >= 2 and not roads.continues(seq[-1], n) and roads.continues(seq[-2], n):
-            seq.pop()
-        seq.append(n)
-    if not seq:
-        seq = [min(kept, key=lambda n: np.min(np.hypot(*(roads.lanes[n]["c"] - center0).T)))]
-    while len(seq) < 12:  # extend ahead through successors so the centerline outlasts the window
-        nxt = [s for s in roads.successors.get(seq[-1], []) if s in kept and s not in seq
-               and roads.continues(seq[-1], s)]
-        if not nxt:
-            break
-        seq.append(nxt[0])
-    pieces = [crops[n][0] for n in seq]
-    line = np.concatenate(pieces)
-    keep = np.concatenate([[True], np.hypot(*np.diff(line, axis=0).T) > 1e-6])
-    line = line[keep]
-    on_route = [n for n in kept if roads.lanes[n]["edge"] in {roads.lanes[s]["edge"] for s in seq}]
+    # route: the lanes the expert drives through, from 2 s before t0 on, lane changes included
+    seq, line = route_centerline(log, roads, f0, kept, center0, MAP_RADIUS_M + 20.0)
+    on_route = [n for n in kept if roads.lanes[n]["edge"] in {roads.lanes[s]["edge"] for s in seq if s in roads.lanes}]
     crashed_window = bool(log.ego_crashed[f0:f0 + 41].any())
     scene = Scene(
         token=token, dt=DT, ego=ego, agents=tuple(agents),

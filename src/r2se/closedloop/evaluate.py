@@ -15,11 +15,37 @@ from typing import Callable
 import numpy as np
 
 from r2se.bench.scenes import HISTORY_FRAMES, RoadGeometry
-from r2se.closedloop.routes import ABILITIES, Route, expert_log, route_metrics, routes, setup_for, start_for
+from r2se.bench.episode import EpisodeLog
+from r2se.closedloop.routes import (ABILITIES, TIME_BUDGET_FACTOR, Route, collision_events, expert_log, route_metrics,
+                                    routes, setup_for, start_for)
 from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
 from r2se.data.io import atomic_write_bytes
 
 _PLANNERS: dict[str, Callable] = {}  # set in the parent before forking
+
+
+def oracle_planner(expert: EpisodeLog) -> Callable:
+    """The expert's own future as a planner: at each replan, the expert's next 4 s (8 rear-axle
+    poses every 0.5 s) from the point of its path nearest to the ego, in the ego's frame. Driven
+    through the same tracker and metrics, it measures what the loop itself costs (the oracle row)."""
+    from r2se.bench.episode import EGO_REAR_AXLE_TO_CENTER
+    from r2se.closedloop.runner import route_progress
+    from r2se.data.geometry import absolute_to_relative
+
+    h = expert.ego[:, 2]
+    rear = np.stack([expert.ego[:, 0] - EGO_REAR_AXLE_TO_CENTER * np.cos(h),
+                     expert.ego[:, 1] - EGO_REAR_AXLE_TO_CENTER * np.sin(h), h], axis=1)  # [F, 3]
+    state = {"k": HISTORY_FRAMES}
+
+    def plan(scene) -> np.ndarray:
+        e = scene.ego
+        i = e.index_t0
+        origin = np.array([e.x[i], e.y[i], e.heading[i]])
+        state["k"] = route_progress(rear[:, :2], origin[:2], state["k"])
+        idx = np.minimum(state["k"] + 5 * np.arange(1, 9), len(rear) - 1)
+        return absolute_to_relative(origin, rear[idx])
+
+    return plan
 
 
 def run_route(task: tuple[Route, str]) -> dict:
@@ -32,15 +58,16 @@ def run_route(task: tuple[Route, str]) -> dict:
         pass
     expert = expert_log(route)
     if name == "expert":
-        log, collided = expert, bool(expert.ego_crashed[HISTORY_FRAMES:].any())
-        replans = 0
+        log, replans = expert, 0
     else:
-        res = run_closed_loop(route.family, route.seed, _PLANNERS[name], ClosedLoopConfig(duration_s=route.duration_s),
-                              setup=setup_for(route), route_log=expert, start=start_for(route))
-        log, collided, replans = res.log, res.collision_frame is not None, res.replans
+        planner = oracle_planner(expert) if name == "oracle" else _PLANNERS[name]
+        cfg = ClosedLoopConfig(duration_s=route.duration_s * TIME_BUDGET_FACTOR)
+        res = run_closed_loop(route.family, route.seed, planner, cfg, setup=setup_for(route), route_log=expert,
+                              start=start_for(route))
+        log, replans = res.log, res.replans
     on_map = RoadGeometry(log).on_map(log.ego[HISTORY_FRAMES:, :2])
     expert_on_map = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
-    m = route_metrics(log, expert, HISTORY_FRAMES, on_map, int(collided), expert_on_map)
+    m = route_metrics(log, expert, HISTORY_FRAMES, on_map, collision_events(log, HISTORY_FRAMES), expert_on_map)
     return {"route": route.name, "ability": route.ability, "family": route.family, "seed": route.seed,
             "planner": name, "replans": replans, **m}
 
@@ -70,7 +97,8 @@ def read_journal(path: Path) -> dict[str, dict]:
 def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, seed: int = 0,
                          workers: int | None = None, progress: bool = True, duration_s: float = 20.0,
                          journal: str | Path | None = None, planner_keys: dict[str, str] | None = None) -> list[dict]:
-    """Rows for every route and planner (``expert`` is built in: name it in ``planners`` with None).
+    """Rows for every route and planner (``expert`` and ``oracle`` are built in: name them in
+    ``planners`` with None).
 
     With ``journal`` (a JSON-lines file) every finished route is appended to it as it arrives, and
     routes already there (same route, length, planner name and ``planner_keys[name]``, e.g. a hash
@@ -80,6 +108,8 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
 
     keys = planner_keys or {}
     _PLANNERS = {k: v for k, v in planners.items() if v is not None}
+    # the rules of a route (budget, metrics) are part of its key: a journal of older rules is not reused
+    keys = {**{n: f"{keys.get(n, n)}|rules{RULES_VERSION}" for n in planners}}
     tasks = [(r, n) for r in routes(per_ability, seed, duration_s) for n in planners]
     done = read_journal(Path(journal)) if journal else {}
     todo = [t for t in tasks if _task_key(*t, keys) not in done]
@@ -102,6 +132,9 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
             fh.close()
     order = {n: i for i, n in enumerate(planners)}
     return sorted(rows, key=lambda r: (r["route"], order[r["planner"]]))
+
+
+RULES_VERSION = 2  # closed-loop rules: 2 = Bench2Drive penalties per infraction, time budget, tracker at pi/3
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -142,21 +175,25 @@ def format_table(summary: dict) -> str:
 
 
 def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0, gifs: bool = False,
-                  duration_s: float = 20.0) -> list[Path]:
-    """One image strip per ability (its first route, ``duration_s`` long) and planner, in ``out``;
-    with ``gifs`` an animated GIF of each too."""
+                  duration_s: float = 20.0, route_list: list[Route] | None = None) -> list[Path]:
+    """An image strip per route and planner in ``out`` (``<planner>_<route>.png``), with ``gifs``
+    an animated GIF of each too. Routes: ``route_list`` (see ``pick_routes``), by default the
+    first route of each ability. Planners named with None are the built-ins (expert, oracle)."""
     from r2se.closedloop.show import gif, strip
 
     paths = []
-    first = {r.ability: r for r in reversed(routes(1, seed, duration_s))}
-    for ability, route in first.items():
+    if route_list is None:
+        route_list = list({r.ability: r for r in reversed(routes(1, seed, duration_s))}.values())[::-1]
+    for route in route_list:
         expert = expert_log(route)
         for name, fn in planners.items():
             plans = None
-            if fn is None:
+            if fn is None and name != "oracle":
                 log = expert
             else:
-                res = run_closed_loop(route.family, route.seed, fn, ClosedLoopConfig(duration_s=route.duration_s),
+                fn = oracle_planner(expert) if fn is None else fn
+                res = run_closed_loop(route.family, route.seed, fn,
+                                      ClosedLoopConfig(duration_s=route.duration_s * TIME_BUDGET_FACTOR),
                                       setup=setup_for(route), route_log=expert, start=start_for(route))
                 log, plans = res.log, res.plans
             title, route_xy = f"{name}: {route.name} ({route.family})", expert.ego[HISTORY_FRAMES:, :2]
@@ -165,3 +202,25 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0,
                 paths.append(gif(log, Path(out) / f"{name}_{route.name}.gif", title=title, plans=plans,
                                  route_xy=route_xy))
     return paths
+
+
+def pick_routes(names: list[str] | None, failures_of: str | None, rows: list[dict], per_ability: int, seed: int,
+                duration_s: float) -> list[Route]:
+    """The routes to draw: those named (``merging_003``), and every route ``failures_of`` did not
+    succeed on in ``rows``. ValueError naming what is unknown."""
+    by_name = {r.name: r for r in routes(per_ability, seed, duration_s)}
+    picked: dict[str, Route] = {}
+    for n in names or []:
+        if n not in by_name:
+            raise ValueError(f"unknown route {n!r}; routes are <ability>_<index>, e.g. {next(iter(by_name))} "
+                             f"(abilities: {', '.join(ABILITIES)}; {per_ability} per ability)")
+        picked[n] = by_name[n]
+    if failures_of is not None:
+        mine = [r for r in rows if r["planner"] == failures_of]
+        if not mine:
+            raise ValueError(f"--picture-failures {failures_of!r}: no such planner in this run "
+                             f"({', '.join(dict.fromkeys(r['planner'] for r in rows))})")
+        for r in mine:
+            if not r["success"]:
+                picked[r["route"]] = by_name[r["route"]]
+    return list(picked.values())

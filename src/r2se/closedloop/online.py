@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
-from r2se.closedloop.routes import Route, expert_log, route_metrics, routes, setup_for, start_for
+from r2se.closedloop.routes import Route, collision_events, expert_log, route_metrics, routes, setup_for, start_for
 from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop, with_route_lanes
 from r2se.data.scene import Scene
 
@@ -36,7 +36,7 @@ def failure_frame(result, expert) -> int | None:
         cands.append(HISTORY_FRAMES + result.collision_frame)
     on = RoadGeometry(result.log).on_map(result.log.ego[HISTORY_FRAMES:, :2])
     expert_on = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
-    m = route_metrics(result.log, expert, HISTORY_FRAMES, on, int(result.collision_frame is not None), expert_on)
+    m = route_metrics(result.log, expert, HISTORY_FRAMES, on, collision_events(result.log, HISTORY_FRAMES), expert_on)
     if m["first_off_road"] is not None:
         cands.append(HISTORY_FRAMES + m["first_off_road"])
     if result.off_map_frame is not None and m["RC"] < 0.99:  # stopped off the map before the route's end

@@ -10,14 +10,14 @@ takeover, 20 s of driving):
 * ``give_way``: the intersection and roundabout maps (alternating), yielding to crossing traffic;
 * ``lane_keeping``: the racetrack (tight curves at speed).
 
-Metrics (Bench2Drive / CARLA leaderboard 2.0, adopted constants):
-* route completion RC: the share of the expert's path over the same 20 s (the IDM/MOBIL expert
-  driving the same situation) that the ego covers on the road; progress made off the map does not
-  count (CARLA reduces completion by the off-road distance);
-* infraction penalty IS = 0.60 ^ (collisions with vehicles) x 0.7 ^ (route timeouts), the
-  leaderboard's coefficients for vehicle collisions and for an agent that stops progressing
-  (here: less than 10 % of the expert's path); a collision counts once per other vehicle;
-* driving score DS = RC x IS per route; success = RC >= 0.95 and no infraction;
+Metrics (Bench2Drive / CARLA leaderboard 2.0; ``docs/closedloop.md`` cites each rule and lists
+the deviations):
+* route completion RC: the share of the route (the expert's path over the route's 20 s) reached
+  in order, within a time budget of ``TIME_BUDGET_FACTOR`` x the expert's time; progress made off
+  the map does not count; once the route is completed nothing after counts;
+* infraction penalty IS: the product over every collision of 0.50 (pedestrian), 0.60 (vehicle)
+  or 0.65 (static object), times (1 - share of the driven distance off the map);
+* driving score DS = RC x IS per route; success = route completed with no infraction;
 * efficiency = the ego's mean speed / the expert's; comfort = share of steps with
   |longitudinal acceleration| <= 4 m/s^2 and |jerk| <= 4 m/s^3 (nuPlan-like comfort bounds).
 """
@@ -32,8 +32,12 @@ from r2se.bench.build import episode_seed
 from r2se.bench.episode import DT, EpisodeLog
 
 ABILITIES = ("merging", "overtaking", "emergency_brake", "give_way", "lane_keeping")
-P_COLLISION_VEHICLE = 0.60  # CARLA leaderboard 2.0 / Bench2Drive penalty per vehicle collision
-P_TIMEOUT = 0.70  # scenario / route timeout penalty
+# CARLA leaderboard 2.0 / Bench2Drive infraction coefficients (statistics manager), one per event
+P_COLLISION_PEDESTRIAN = 0.50
+P_COLLISION_VEHICLE = 0.60
+P_COLLISION_STATIC = 0.65
+SAME_OBJECT_S = 5.0  # [s] without contact before a collision with the same object counts again
+TIME_BUDGET_FACTOR = 1.5  # the ego may drive this many times the expert's time on the route
 
 
 @dataclass(frozen=True)
@@ -91,7 +95,7 @@ def expert_log(route: Route) -> EpisodeLog:
 
     return run_episode(route.family, route.seed, duration_s=HISTORY_FRAMES * DT + route.duration_s,
                        setup=setup_for(route), takeover_frame=HISTORY_FRAMES, stop_when_off_road=False,
-                       start=start_for(route))
+                       start=start_for(route), keep_driving_after_collision=True)
 
 
 def _car_ahead(road, ego, distance_m: float, speed: float, decel: float = 0.0):
@@ -224,14 +228,66 @@ def path_progress(path: np.ndarray, xy: np.ndarray, max_offset_m: float = 6.0, w
     return out
 
 
-def route_metrics(ego_log: EpisodeLog, expert_log: EpisodeLog, start: int, on_map: np.ndarray,
-                  collided_with: int, expert_on_map: np.ndarray | None = None) -> dict:
-    """Bench2Drive-style metrics of one closed-loop route against the expert on the same route.
+def _box(x: float, y: float, h: float, length: float, width: float):
+    import shapely
 
-    Where the map itself ends (merge ramps, junction exits: the expert is off the map too at that
-    frame) the route ends: the expert's path is cut at its first off-map frame. Once the ego has
-    completed the route (reached its end within 1 m) the route is over, as in CARLA: leaving the
-    map after that (driving on past the end of a merge road) is no infraction."""
+    c, s_ = np.cos(h), np.sin(h)
+    dx, dy = length / 2, width / 2
+    pts = [(x + c * a - s_ * b, y + s_ * a + c * b) for a, b in ((dx, dy), (-dx, dy), (-dx, -dy), (dx, -dy))]
+    return shapely.Polygon(pts)
+
+
+def collision_events(log: EpisodeLog, start: int, contact_margin_m: float = 0.5) -> list[dict]:
+    """Collisions of the ego from frame ``start`` on, one event per object and contact: at every
+    frame highway-env marks the ego crashed, the object whose box touches the ego's (within
+    ``contact_margin_m``; else the nearest) is the one hit; contact with the same object counts
+    again only after ``SAME_OBJECT_S`` without contact (the leaderboard's collision test does not
+    repeat an actor within a few seconds either). [{"frame", "id", "type"}], frames from ``start``."""
+    from r2se.bench.episode import EGO_LENGTH, EGO_WIDTH
+
+    events: list[dict] = []
+    last_contact: dict[str, int] = {}
+    gap = int(round(SAME_OBJECT_S / DT))
+    for f in np.flatnonzero(log.ego_crashed[start:]) + start:
+        ego = _box(*log.ego[f, :3], EGO_LENGTH, EGO_WIDTH).buffer(contact_margin_m)
+        best, best_d = None, np.inf
+        for name, arr in log.agents.items():
+            a = arr[f]
+            if not np.isfinite(a[0]):
+                continue
+            d = float(np.hypot(a[0] - log.ego[f, 0], a[1] - log.ego[f, 1]))
+            if _box(a[0], a[1], a[2], a[4], a[5]).intersects(ego):
+                d -= 1e6  # touching beats merely near
+            if d < best_d:
+                best, best_d = name, d
+        name = best or "unknown"
+        if name not in last_contact or f - last_contact[name] > gap:
+            events.append({"frame": int(f - start), "id": name,
+                           "type": log.agent_types.get(name, "vehicle") if best else "vehicle"})
+        last_contact[name] = int(f)
+    return events
+
+
+def collision_penalty(kind: str) -> float:
+    """The leaderboard's coefficient for a collision with an object of r2se type ``kind``."""
+    if kind == "pedestrian":
+        return P_COLLISION_PEDESTRIAN
+    if kind in ("vehicle", "bicycle"):
+        return P_COLLISION_VEHICLE
+    return P_COLLISION_STATIC
+
+
+def route_metrics(ego_log: EpisodeLog, expert_log: EpisodeLog, start: int, on_map: np.ndarray,
+                  collisions: list[dict], expert_on_map: np.ndarray | None = None) -> dict:
+    """Bench2Drive-style metrics of one closed-loop route (``collisions`` from ``collision_events``).
+
+    The route is the expert's path over the route's duration; where the map itself ends (merge
+    ramps, junction exits: the expert is off the map too at that frame) the route ends at the
+    expert's first off-map frame. The ego has the whole log (the time budget) to complete it; once
+    it has (reached the end within 1 m) the route is over, as in CARLA: nothing after that counts.
+    RC = share of the route reached in order, progress off the map not counting; IS = the product
+    of every collision's coefficient x (1 - share of the driven distance off the map), the
+    leaderboard's outside-route-lanes rule; DS = RC x IS; success = completed with no infraction."""
     ex = expert_log.ego[start:, :2]
     if expert_on_map is not None and not expert_on_map.all():
         ex = ex[: max(int(np.argmin(expert_on_map)), 2)]
@@ -239,20 +295,26 @@ def route_metrics(ego_log: EpisodeLog, expert_log: EpisodeLog, start: int, on_ma
     path_len = float(np.hypot(*np.diff(ex, axis=0).T).sum())
     prog = path_progress(ex, eg, valid=on_map[: len(eg)])
     done = np.flatnonzero(prog >= path_len - 1.0)  # NaN compares False
-    on_map = on_map.copy()
-    if len(done):
-        on_map[done[0]:] = True
-    off = np.flatnonzero(~on_map)
-    reached = float(np.nanmax(prog)) if np.isfinite(prog).any() else 0.0
-    rc = 1.0 if len(done) else float(np.clip(reached / max(path_len, 1e-6), 0.0, 1.0))  # complete within 1 m
-    timeout = rc < 0.10
-    penalty = P_COLLISION_VEHICLE ** collided_with * (P_TIMEOUT if timeout else 1.0)
-    v = ego_log.ego[start:, 3]
-    acc = np.gradient(v, DT)
-    jerk = np.gradient(acc, DT)
-    return {"RC": rc, "IS": float(penalty), "DS": rc * penalty, "collisions": int(collided_with),
-            "timeout": bool(timeout), "off_road_frames": int((~on_map).sum()),
+    end = int(done[0]) + 1 if len(done) else len(eg)  # frames that count
+    on = on_map[:end].copy()
+    off = np.flatnonzero(~on)
+    reached = float(np.nanmax(prog[:end])) if np.isfinite(prog[:end]).any() else 0.0
+    rc = 1.0 if len(done) else float(np.clip(reached / max(path_len, 1e-6), 0.0, 1.0))
+    step = np.concatenate([[0.0], np.hypot(*np.diff(eg[:end], axis=0).T)])
+    off_share = float(step[~on].sum() / max(step.sum(), 1e-6)) if len(off) else 0.0
+    counted = [c for c in collisions if c["frame"] < end]
+    penalty = float(np.prod([collision_penalty(c["type"]) for c in counted])) * (1.0 - off_share)
+    v = ego_log.ego[start:start + end, 3]
+    acc = np.gradient(v, DT) if len(v) > 1 else np.zeros_like(v)
+    jerk = np.gradient(acc, DT) if len(v) > 1 else np.zeros_like(v)
+    kinds = [c["type"] for c in counted]
+    return {"RC": rc, "IS": penalty, "DS": rc * penalty, "collisions": len(counted),
+            "collisions_vehicle": sum(k in ("vehicle", "bicycle") for k in kinds),
+            "collisions_static": sum(k not in ("vehicle", "bicycle", "pedestrian") for k in kinds),
+            "collisions_pedestrian": sum(k == "pedestrian" for k in kinds),
+            "completed": bool(len(done)), "timeout": not bool(len(done)), "frames": int(end),
+            "off_road_frames": int((~on).sum()), "off_road_share": off_share,
             "first_off_road": int(off[0]) if len(off) else None,
-            "success": bool(rc >= 0.95 and collided_with == 0 and not timeout and on_map.all()),
+            "success": bool(len(done) and penalty == 1.0),
             "efficiency": float(np.mean(v) / max(np.mean(expert_log.ego[start:, 3]), 1e-6)),
             "comfort": float(np.mean((np.abs(acc) <= 4.0) & (np.abs(jerk) <= 4.0)))}

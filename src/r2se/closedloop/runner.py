@@ -28,11 +28,14 @@ ROADS_REBUILD_M = 100.0  # [m] ... and re-sampled after this much driving (a win
 class ClosedLoopConfig:
     duration_s: float = 20.0  # [s] of closed-loop driving after the 2 s handover history
     replan_s: float = 0.5  # [s] 2 Hz
-    lookahead_s: float = 1.0  # [s] pure-pursuit lookahead time (distance = max(4 m, v * t))
+    lookahead_s: float = 1.0  # [s] pure-pursuit lookahead time (distance = max(min_lookahead_m, v * t))
     speed_preview_s: float = 0.5  # [s] the plan's speed this far ahead is the speed target
+    min_lookahead_m: float = 3.0  # [m] pure-pursuit lookahead floor
+    position_gain: float = 0.5  # [1/s^2] speed law's feedback on the arc-length lag behind the plan
     max_accel: float = 4.0  # [m/s^2]
     max_brake: float = 8.0  # [m/s^2]
-    max_steer_rad: float = 0.6
+    max_steer_rad: float = float(np.pi / 3)  # highway-env's steering limit (ControlledVehicle.MAX_STEERING_ANGLE)
+    stop_when_completed: bool = True  # end the episode once the route log's end is reached
 
     def __post_init__(self) -> None:
         if self.duration_s <= 0 or self.replan_s < DT or self.speed_preview_s < DT:
@@ -50,7 +53,8 @@ def padded(log: EpisodeLog, frames: int, future_lanes: list | None = None) -> Ep
     lanes += [lanes[-1] if lanes else log.ego_lane[-1]] * (frames - len(lanes))
     return EpisodeLog(family=log.family, seed=log.seed, t=np.arange(len(log.t) + frames) * DT, ego=pad(log.ego),
                       ego_lane=list(log.ego_lane) + lanes, ego_crashed=pad(log.ego_crashed),
-                      agents={k: pad(v) for k, v in log.agents.items()}, road=log.road)
+                      agents={k: pad(v) for k, v in log.agents.items()}, road=log.road,
+                      agent_types=dict(log.agent_types))
 
 
 def route_progress(route_xy: np.ndarray, pos: np.ndarray, k_from: int, window: int = 100) -> int:
@@ -81,11 +85,38 @@ def plan_speed(plan_world: np.ndarray, t_s: float) -> float:
     return float(np.interp(t_s, PLAN_T_S[1:] - 0.25, seg / 0.5))
 
 
+def plan_arc_length(plan_world: np.ndarray, t_s: float) -> float:
+    """Arc length [m] of the plan [9, 3] from its start to where it is at ``t_s`` (linear between
+    the 0.5 s poses, constant after the end)."""
+    seg = np.hypot(*np.diff(plan_world[:, :2], axis=0).T)
+    return float(np.interp(t_s, PLAN_T_S, np.concatenate([[0.0], np.cumsum(seg)])))
+
+
+def progress_on_plan(plan_world: np.ndarray, xy: np.ndarray) -> float:
+    """Arc length [m] along the plan's polyline [9, 3] of the point nearest to ``xy`` (beyond the
+    end, the plan's last direction of travel is extended: an ego past where the plan stops is
+    ahead of it)."""
+    a, b = plan_world[:-1, :2], plan_world[1:, :2]
+    seg = b - a
+    L2 = np.maximum((seg ** 2).sum(1), 1e-12)
+    u = np.clip(((xy - a) * seg).sum(1) / L2, 0.0, 1.0)
+    d = np.hypot(*(a + u[:, None] * seg - xy).T)
+    j = int(np.argmin(d))
+    s0 = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
+    s = float(s0[j] + u[j] * np.sqrt(L2[j]))
+    moving = np.flatnonzero(L2 > 1e-10)
+    if len(moving) and s >= s0[moving[-1] + 1] - 1e-6:  # past the plan's end: extend its last direction
+        k = moving[-1]
+        s += max(0.0, float((xy - b[-1]) @ (seg[k] / np.sqrt(L2[k]))))
+    return s
+
+
 def steer_to(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, speed: float, lookahead_s: float,
-             wheelbase_m: float) -> tuple[float, bool]:
-    """Pure-pursuit steering angle [rad] (positive: left) toward the point max(4 m, v * lookahead_s)
-    ahead on the plan, and whether such a point exists (False: the whole plan lies inside the lookahead)."""
-    ld = max(4.0, speed * lookahead_s)
+             wheelbase_m: float, min_lookahead_m: float = 3.0) -> tuple[float, bool]:
+    """Pure-pursuit steering angle [rad] (positive: left) toward the point max(min_lookahead_m,
+    v * lookahead_s) ahead on the plan, and whether such a point exists (False: the whole plan
+    lies inside the lookahead)."""
+    ld = max(min_lookahead_m, speed * lookahead_s)
     d = np.hypot(*(plan_world[:, :2] - rear_xy).T)
     ahead = np.flatnonzero(d >= ld)
     if len(ahead):  # the point at distance ld, between the last pose inside and the first outside
@@ -108,15 +139,18 @@ def pure_pursuit(plan_world: np.ndarray, rear_xy: np.ndarray, heading: float, sp
     """Acceleration and steering that follow a plan [9, 3] (world frame, t = 0 ... 4 s).
 
     Longitudinal: the speed the plan has ``speed_preview_s`` ahead is reached in that time,
-    a = (v_plan(t + tau) - v) / tau (a feed-forward of the plan's own acceleration; a plain
-    proportional law lags a braking plan by half its deceleration when the plan is renewed every
-    0.5 s). Lateral: pure pursuit of the point max(4 m, v * lookahead_s) ahead on the plan,
+    a = (v_plan(t + tau) - v) / tau + k_s (s_plan(t) - s_ego) (a feed-forward of the plan's own
+    acceleration, which a plain proportional law lags by half when the plan is renewed every 0.5 s,
+    plus feedback on the arc length the ego lags behind where the plan is at t, so that it stops
+    where the plan stops and not past it), never into reverse. Lateral: pure pursuit of the point max(min_lookahead_m, v * lookahead_s) ahead on the plan,
     delta = atan(2 L sin(alpha) / l_d), L the wheelbase about ``rear_xy``.
     """
     v_target = plan_speed(plan_world, t_since_plan + cfg.speed_preview_s)
-    accel = (v_target - speed) / cfg.speed_preview_s
-    accel = float(np.clip(accel, -cfg.max_brake, cfg.max_accel))  # v_plan >= 0: the speed never goes below 0
-    steer, ahead = steer_to(plan_world, rear_xy, heading, speed, cfg.lookahead_s, wheelbase_m)
+    lag_m = plan_arc_length(plan_world, t_since_plan) - progress_on_plan(plan_world, rear_xy)
+    accel = (v_target - speed) / cfg.speed_preview_s + cfg.position_gain * lag_m
+    accel = max(accel, -speed / DT)  # brake to a stop, never into reverse
+    accel = float(np.clip(accel, -cfg.max_brake, cfg.max_accel))
+    steer, ahead = steer_to(plan_world, rear_xy, heading, speed, cfg.lookahead_s, wheelbase_m, cfg.min_lookahead_m)
     if not ahead and v_target < 0.5:  # the plan stops: hold the wheel straight, brake
         steer = 0.0
     return {"acceleration": accel, "steering": float(np.clip(steer, -cfg.max_steer_rad, cfg.max_steer_rad))}
@@ -200,8 +234,13 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
         return pure_pursuit(state["plan"], pivot, heading, float(ego.speed), f * DT - state["t_plan"], cfg,
                             wheelbase_m=float(ego.LENGTH))  # highway-env: heading rate = v tan(delta) / L
 
+    def completed(f: int, ego) -> bool:  # the route's end reached (within 1 m): the route is over
+        return (route_xy is not None and state["k"] >= len(route_xy) - 11
+                and float(np.hypot(*(np.asarray(ego.position) - route_xy[-1]))) <= 1.0)
+
     log = run_episode(family, seed, duration_s=HISTORY_FRAMES * DT + cfg.duration_s, controller=controller,
-                      takeover_frame=HISTORY_FRAMES, setup=setup, stop_when_off_road=False, start=start)
+                      takeover_frame=HISTORY_FRAMES, setup=setup, stop_when_off_road=False, start=start,
+                      keep_driving_after_collision=True, stop=completed if cfg.stop_when_completed else None)
     closed = slice(HISTORY_FRAMES, len(log.t))
     crashed = np.flatnonzero(log.ego_crashed[closed])
     xy = log.ego[closed, :2]
