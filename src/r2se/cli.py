@@ -380,6 +380,13 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     duration = args.duration or preset["duration_s"]
     if per_ability < 1 or not 1.0 <= duration <= 120.0:
         raise BadInput("--routes-per-ability must be >= 1 and --duration within 1 ... 120 s")
+    if args.picture_routes:  # a misspelt route name fails before anything is driven
+        from r2se.closedloop.evaluate import pick_routes
+
+        try:
+            pick_routes(args.picture_routes, None, [], per_ability, args.seed, duration)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
     out = Path(args.out or Path("runs") / "closedloop")
     journal = out / "journal.jsonl"
     if args.fresh and journal.exists():

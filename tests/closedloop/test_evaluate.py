@@ -54,3 +54,21 @@ def test_a_killed_closed_loop_evaluation_resumes_from_its_journal(tmp_path):
     assert resumed == first and 0 < len(calls) - n_first < n_first  # only the torn route again
     evaluate_closed_loop({"cv": cv}, **{**kw, "planner_keys": {"cv": "weights-b"}})  # other weights: all again
     assert len(calls) - n_first > n_first
+
+
+def test_pick_routes_by_name_and_by_failure():
+    import pytest
+
+    from r2se.closedloop.evaluate import pick_routes
+
+    rows = [{"route": "merging_000", "planner": "a", "success": False},
+            {"route": "overtaking_001", "planner": "a", "success": True},
+            {"route": "give_way_001", "planner": "a", "success": False},
+            {"route": "give_way_001", "planner": "b", "success": True}]
+    got = pick_routes(["lane_keeping_001"], "a", rows, per_ability=2, seed=0, duration_s=20.0)
+    assert [r.name for r in got] == ["lane_keeping_001", "merging_000", "give_way_001"]
+    assert pick_routes(None, "b", rows, 2, 0, 20.0) == []
+    with pytest.raises(ValueError, match="unknown route 'merging_009'"):
+        pick_routes(["merging_009"], None, rows, 2, 0, 20.0)
+    with pytest.raises(ValueError, match="no such planner"):
+        pick_routes(None, "c", rows, 2, 0, 20.0)

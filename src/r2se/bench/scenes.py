@@ -236,7 +236,8 @@ def route_runs(log: EpisodeLog, roads: RoadGeometry, first: int) -> list[list]:
     each run connected to the one before it: the same road edge (a lane change) or a successor
     edge that continues it. highway-env assigns the closest lane each step; a lane that does not
     connect (a wrong connector inside a junction, an entry lane passed at a roundabout exit) is
-    dropped, and so is a run that the next one does not continue from when the one before it does."""
+    dropped, and so is a run that the next one does not continue from when the one before it
+    does, or that leaves the same node as the next one (the other branch of a fork)."""
     runs: list[list] = []
     for f in range(max(first, 0), len(log.ego_lane)):
         li = log.ego_lane[f]
@@ -257,9 +258,10 @@ def route_runs(log: EpisodeLog, roads: RoadGeometry, first: int) -> list[list]:
             seq[-1][2] = r[2]
         elif roads.connected(seq[-1][0], r[0]):
             seq.append(r)
-        elif len(seq) >= 2 and roads.connected(seq[-2][0], r[0]):
-            seq.pop()
-            if seq[-1][0] == r[0]:
+        elif (len(seq) >= 2 and roads.connected(seq[-2][0], r[0])) or \
+                roads.lanes[seq[-1][0]]["edge"][0] == roads.lanes[r[0]]["edge"][0]:
+            seq.pop()  # the other branch of a fork: highway-env had assigned the wrong one by proximity
+            if seq and seq[-1][0] == r[0]:
                 seq[-1][2] = r[2]
             else:
                 seq.append(r)
@@ -289,6 +291,7 @@ def route_centerline(log: EpisodeLog, roads: RoadGeometry, f0: int, kept: set, c
         runs.append([names[-1], None, None])
     pts: list[np.ndarray] = []
     s_start = 0.0
+    carry = None  # (offset [2] m, length m) to ease out at the start of the next lane
     for i, (name, _, _) in enumerate(runs):
         lane = _lane(log, name)
         s_end = float(lane.length)
@@ -305,7 +308,20 @@ def route_centerline(log: EpisodeLog, roads: RoadGeometry, f0: int, kept: set, c
             lo, hi = max(lo, s_c - radius - 10.0), min(hi, s_c + radius + 10.0)
         n = max(2, int(np.ceil((hi - lo) / LANE_STEP_M)) + 1)
         if hi > lo:
-            pts.extend(np.array([lane.position(si, 0.0) for si in np.linspace(lo, hi, n)]))
+            ss = np.linspace(lo, hi, n)
+            piece = np.array([lane.position(si, 0.0) for si in ss])
+            if carry is not None:  # the previous lane ended beside this one's start: ease across
+                offset, length = carry
+                w = np.clip(ss / length, 0.0, 1.0)
+                piece += (0.5 + 0.5 * np.cos(np.pi * w))[:, None] * offset
+            pts.extend(piece)
+        carry = None
+        if blend is None and i + 1 < len(runs) and not roads.same_edge(name, runs[i + 1][0]):
+            nxt = _lane(log, runs[i + 1][0])
+            gap = np.asarray(lane.position(lane.length, 0.0)) - np.asarray(nxt.position(0.0, 0.0))
+            if np.hypot(*gap) > 0.5:  # into another lane of the next edge (a roundabout entry)
+                v = log.ego[runs[i + 1][1], 3] if runs[i + 1][1] is not None else 10.0
+                carry = (gap, float(np.clip(LANE_CHANGE_BLEND_S * v, *LANE_CHANGE_BLEND_M)))
         if blend is not None:
             b0, b1, other = blend
             nb = max(2, int(np.ceil((b1 - b0) / LANE_STEP_M)) + 1)
@@ -339,18 +355,20 @@ def _forward_only(line: np.ndarray, min_step_m: float = 0.2) -> np.ndarray:
     pieces overlap by a sample where they join; a blend's end can lie behind the next lane's start)."""
     if len(line) < 2:
         return line
-    out = [line[0]]
-    d = None
-    for p in line[1:]:
-        step = p - out[-1]
-        n = float(np.hypot(*step))
-        if n < 1e-6:
+    pts = line.tolist()  # plain floats: this loop runs once per route sample
+    keep = [0]
+    lx, ly = pts[0]
+    dx = dy = None
+    for i in range(1, len(pts)):
+        x, y = pts[i]
+        sx, sy = x - lx, y - ly
+        n = (sx * sx + sy * sy) ** 0.5
+        if n < 1e-6 or (dx is not None and sx * dx + sy * dy < min_step_m):
             continue
-        if d is not None and float(step @ d) < min_step_m:
-            continue
-        d = step / n
-        out.append(p)
-    return np.asarray(out)
+        dx, dy = sx / n, sy / n
+        lx, ly = x, y
+        keep.append(i)
+    return line[keep]
 
 
 def backward_rate(x: np.ndarray, dt: float = DT) -> np.ndarray:
