@@ -213,7 +213,7 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     from highway_env.vehicle.behavior import IDMVehicle
 
     spec = FAMILIES[family]
-    if spec.max_episode_s is not None:
+    if spec.max_episode_s is not None and controller is None:  # a planner may be slower than the expert
         duration_s = min(duration_s, spec.max_episode_s)
     for k, v in _IDM_DEFAULTS.items():
         setattr(IDMVehicle, k, v)

@@ -134,7 +134,8 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
     return sorted(rows, key=lambda r: (r["route"], order[r["planner"]]))
 
 
-RULES_VERSION = 2  # closed-loop rules: 2 = Bench2Drive penalties per infraction, time budget, tracker at pi/3
+RULES_VERSION = 3  # closed-loop rules: 2 = Bench2Drive penalties per infraction, time budget, tracker at pi/3;
+# 3 = the budget holds on the maps whose road ends too (merge, intersection)
 
 
 def summarize(rows: list[dict]) -> dict:
