@@ -18,20 +18,7 @@ import numpy as np
 import shapely
 
 from r2se.bench.build import iter_scenes
-
-
-def route_progress(line: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    seg = np.diff(line, axis=0)
-    L2 = np.maximum((seg ** 2).sum(1), 1e-12)
-    s0 = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
-    prog, off = [], []
-    for p in xy:
-        u = np.clip(((p - line[:-1]) * seg).sum(1) / L2, 0, 1)
-        d = np.hypot(*(p - (line[:-1] + u[:, None] * seg)).T)
-        j = int(np.argmin(d))
-        prog.append(s0[j] + u[j] * np.sqrt(L2[j]))
-        off.append(d[j])
-    return np.asarray(prog), np.asarray(off)
+from r2se.bench.scenes import progress_along
 
 
 def check(scene) -> list[str]:
@@ -43,7 +30,7 @@ def check(scene) -> list[str]:
         bad.append("route_turns_back")
     e, v = scene.ego, scene.vehicle
     fut = (e.t > -1e-6) & (e.t < 4.0 + 1e-6)
-    prog, off = route_progress(line, np.stack([e.x[fut], e.y[fut]], 1))
+    prog, off = progress_along(line, np.stack([e.x[fut], e.y[fut]], 1))
     if np.any(np.diff(prog) < -0.5):
         bad.append("progress_not_monotone")
     if off.max() >= 3.0:

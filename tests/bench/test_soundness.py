@@ -9,29 +9,13 @@ import shapely
 
 from r2se.bench.build import iter_scenes
 from r2se.bench.episode import STATIC_OBJECT_TYPE, EpisodeLog, run_episode
-from r2se.bench.scenes import RoadGeometry, backward_rate, route_centerline, window_scene
+from r2se.bench.scenes import RoadGeometry, backward_rate, progress_along, route_centerline, window_scene
 from r2se.data.sensors import sense
 
 
 def _box(x, y, h, length, width):
     b = shapely.box(-length / 2, -width / 2, length / 2, width / 2)
     return shapely.affinity.translate(shapely.affinity.rotate(b, h, use_radians=True, origin=(0, 0)), x, y)
-
-
-def _route_progress(line: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length of the projection of each point on ``line`` and its distance to it."""
-    seg = np.diff(line, axis=0)
-    L2 = np.maximum((seg ** 2).sum(1), 1e-12)
-    s0 = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
-    prog, off = [], []
-    for p in xy:
-        u = np.clip(((p - line[:-1]) * seg).sum(1) / L2, 0, 1)
-        proj = line[:-1] + u[:, None] * seg
-        d = np.hypot(*(p - proj).T)
-        j = int(np.argmin(d))
-        prog.append(s0[j] + u[j] * np.sqrt(L2[j]))
-        off.append(d[j])
-    return np.asarray(prog), np.asarray(off)
 
 
 def test_backward_rate_by_hand():
@@ -73,7 +57,7 @@ def test_routes_never_turn_back_and_the_expert_progresses_along_them(smoke_data)
         assert np.abs(np.angle(np.exp(1j * np.diff(h)))).max(initial=0.0) < np.pi / 2, scene.token
         e = scene.ego
         fut = (e.t > -1e-6) & (e.t < 4.0 + 1e-6)
-        prog, off = _route_progress(line, np.stack([e.x[fut], e.y[fut]], 1))
+        prog, off = progress_along(line, np.stack([e.x[fut], e.y[fut]], 1))
         assert np.all(np.diff(prog) > -0.5), scene.token
         assert off.max() < 3.0, (scene.token, off.max())  # lane changes are in the route
         n += 1

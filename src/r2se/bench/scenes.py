@@ -371,6 +371,22 @@ def _forward_only(line: np.ndarray, min_step_m: float = 0.2) -> np.ndarray:
     return line[keep]
 
 
+def progress_along(line: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(arc length [m] of each point's projection on the polyline ``line`` [P, 2], its distance
+    [m] to it), for points ``xy`` [N, 2] (the nearest segment of the whole line)."""
+    seg = np.diff(line, axis=0)
+    L2 = np.maximum((seg ** 2).sum(1), 1e-12)
+    s0 = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
+    prog, off = [], []
+    for p in xy:
+        u = np.clip(((p - line[:-1]) * seg).sum(1) / L2, 0, 1)
+        d = np.hypot(*(p - (line[:-1] + u[:, None] * seg)).T)
+        j = int(np.argmin(d))
+        prog.append(s0[j] + u[j] * np.sqrt(L2[j]))
+        off.append(d[j])
+    return np.asarray(prog), np.asarray(off)
+
+
 def backward_rate(x: np.ndarray, dt: float = DT) -> np.ndarray:
     """d x / d t [unit/s] per sample by a backward difference, (x[k] - x[k - 1]) / dt (the first
     sample repeats the second): what an estimator running on the log up to sample k would read,
