@@ -1,57 +1,70 @@
 """Refinement settings compared on the *validation* split (never the test split), from a finished run.
 
-    python benchmarks/refine_sweep.py runs/default-s0 --set lr=0.005 --set epochs=24 [--set ...] [--name NAME]
+    python benchmarks/refine_sweep.py runs/default-s0 --set refine.objective=dense --set mine.eps_percent=5 [--name NAME]
 
-Re-refines the ID4 specialist of the run's generalist on the run's RL set with the given
-RefineConfig overrides (into <run>/sweep/<name>/), then scores the generalist (ID1), the
-specialist always on (ID4) and the oracle gate on the val split. Prints and appends one JSON line
-to <run>/sweep/results.jsonl.
+Re-mines the run's training split with the given ``mine.*`` overrides, re-refines the ID4
+specialist of the run's generalist with the ``refine.*`` overrides (into <run>/sweep/<name>/), and
+scores the generalist (ID1), the specialist always on (ID4) and the per-scene oracle gate on the
+val split, from the val score cache (every vocabulary candidate scored once by the PDM scorer).
+Prints and appends one JSON line to <run>/sweep/results.jsonl.
 """
 
 import argparse
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from r2se.config import RefineConfig, apply_overrides, from_dict, to_dict
-from r2se.eval.benchmark import evaluate_baselines
+from r2se.config import MineConfig, RefineConfig, apply_overrides, from_dict, to_dict
+from r2se.mining.hard_cases import rl_set
+from r2se.refine.trainer import load_ensemble, refine
 from r2se.run import Run, RunConfig
-from r2se.refine.trainer import refine
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run")
-    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--set", action="append", default=[], help="mine.FIELD=VALUE or refine.FIELD=VALUE")
     ap.add_argument("--name")
     args = ap.parse_args()
     run_dir = Path(args.run)
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
+    base = {"mine": to_dict(cfg.mine), "refine": to_dict(cfg.refine)}
+    over = apply_overrides(base, args.set)
+    cfg = replace(cfg, mine=from_dict(MineConfig, over["mine"]), refine=from_dict(RefineConfig, over["refine"]))
     r = Run(cfg, run_dir, progress=False)
-    rcfg = from_dict(RefineConfig, apply_overrides(to_dict(r.cfg.refine), args.set))
     name = args.name or ("_".join(s.replace("=", "") for s in args.set) or "default")
     out = run_dir / "sweep" / name
-    man = r.manifest()
-    refine(rcfg, r.generalist_path, r.features("train"), np.asarray(man["rl_index"]), r.train_scores(), out,
-           progress=False, tensorboard=False)
-    from r2se.refine.trainer import load_ensemble
-
-    ens, _ = load_ensemble(r.generalist_path, out / "adapters.safetensors")
-    fs = r.features("val")
-    o = r.members_outputs(ens, fs)
-    voc = r.vocab().poses
-    toks = [str(t) for t in fs.tokens]
-    learned = {"ID1": dict(zip(toks, voc[o["generalist_choice"]])), "ID4": dict(zip(toks, voc[o["specialist_choice"]]))}
-    rows = evaluate_baselines(cfg.data_dir, [], "val", None, learned=learned)
-    by = {(x["planner"], x["token"]): x["PDMS"] for x in rows}
-    g = np.array([by[("ID1", t)] for t in toks])
-    s = np.array([by[("ID4", t)] for t in toks])
-    res = {"name": name, "overrides": args.set, "val_ID1": float(g.mean()), "val_ID4": float(s.mean()),
-           "val_oracle": float(np.maximum(g, s).mean()), "changed_share": float(np.mean(o["generalist_choice"] != o["specialist_choice"])),
+    fs = r.features("train")
+    d = r.difficulty("train")
+    hard = d["hard"]
+    mc = r.cfg.mine
+    rl = rl_set(hard, fs.episode, fs.frame, fs.family, mc.clip_halfwidth, mc.n_normal_clips, mc.retrieval, mc.seed)
+    t0 = time.perf_counter()
+    refine(r.cfg.refine, r.generalist_path, fs, rl["index"], r.train_scores(), out, progress=False,
+           tensorboard=False, hard_index=hard)
+    seconds = time.perf_counter() - t0
+    ens, meta = load_ensemble(r.generalist_path, out / "adapters.safetensors")
+    val = r.features("val")
+    o = r.members_outputs(ens, val)
+    sv = r.split_scores("val")
+    n = np.arange(len(val))
+    g, s = sv[n, o["generalist_choice"], 6], sv[n, o["specialist_choice"], 6]
+    fail = g < 0.5
+    last = meta["history"][-1]
+    res = {"name": name, "overrides": args.set, "hard": int(len(hard)), "rl": int(len(rl["index"])),
+           "hard_train_pdms": float(d["F_plan"][hard].mean()), "hard_ceiling": float(d["ceiling"][hard].mean()),
+           "val_ID1": float(g.mean()), "val_ID4": float(s.mean()), "val_oracle": float(np.maximum(g, s).mean()),
+           "val_fail_ID1": float(g[fail].mean()), "val_fail_ID4": float(s[fail].mean()),
+           "fixed": int((fail & (s >= 0.5)).sum()), "of_failures": int(fail.sum()),
+           "broken": int(((g >= 0.5) & (s < 0.5)).sum()),
            "forget_rate": float(np.mean(s < g - 1e-9)), "improve_rate": float(np.mean(s > g + 1e-9)),
-           "u_mean": float(o["uncertainty"].mean())}
+           "changed_share": float(np.mean(o["generalist_choice"] != o["specialist_choice"])),
+           "u_val_mean": float(o["uncertainty"].mean()), "u_val_failures": float(o["uncertainty"][fail].mean()),
+           "gradnorms_last_epoch": {k: v for k, v in last.items() if k.startswith("gradnorm_")},
+           "refine_seconds": round(seconds, 1)}
     print(json.dumps(res))
     with open(run_dir / "sweep" / "results.jsonl", "a") as f:
         f.write(json.dumps(res) + "\n")

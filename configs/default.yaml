@@ -7,12 +7,14 @@ pretrain:
   lr: 0.002
   sigma: 0.5
   model: {d_model: 64, n_heads: 4, d_ffn: 128, n_decoder_layers: 3, selection: hydra}
-mine: {beta_per: 0.1, beta_ent: 0.01, eps_percent: 1.0, clip_halfwidth: 2, n_normal_clips: 2, retrieval: same_log}
+mine: {beta_per: 0.1, beta_ent: 0.01, eps_percent: 5.0, min_ceiling: 0.8, clip_halfwidth: 2, n_normal_clips: 2, retrieval: same_log}
 refine:
+  objective: dense
   epochs: 12
-  group_size: 16
-  lr: 0.005
+  lr: 0.02
   lam: 0.5
   alpha_pretrain: 2.0
+  imitation_on_hard: false
+  imitation_min_pdms: 0.8
   adapters: {k: 6, rank: 16}
-gate: {sigma: 0.75, tail: gpd, specialist_when: cdf_above}
+gate: {tail: gpd, specialist_when: cdf_above, fit_on: val, choose_sigma: true}

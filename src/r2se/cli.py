@@ -367,11 +367,17 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise BadInput(f"--checkpoint {spec}: {exc}") from None
         raw[name or planner.name] = planner
+    if args.run_planners and not args.run:
+        raise BadInput("--run-planners needs --run DIR")
     if args.run:
         try:
-            raw.update(run_planners(args.run))
+            found = run_planners(args.run)
         except ValueError as exc:
             raise BadInput(f"--run: {exc}") from None
+        unknown = [n for n in args.run_planners or [] if n not in found]
+        if unknown:
+            raise BadInput(f"--run-planners: {unknown[0]!r} is not a planner of {args.run}; it has {', '.join(found)}")
+        raw.update({n: p for n, p in found.items() if not args.run_planners or n in args.run_planners})
     planners = {k: v if v is None or k in rule_based else contract_planner(v) for k, v in raw.items()}
     if not planners:
         raise BadInput("no planners: name --planners, --checkpoint or --run")
@@ -619,6 +625,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "pdm_closed (through the same tracker as the learned ones)")
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
                                    "and r2se_online once r2se refine --online has run")
+    pcl.add_argument("--run-planners", nargs="+", metavar="NAME",
+                     help="with --run: only these of its planners (ego_mlp, generalist, r2se, r2se_online)")
     pcl.add_argument("--preset", default="default", choices=["smoke", "default", "long"],
                      help="routes per ability and route length: smoke 1 x 8 s, default 20 x 20 s, long 20 x 60 s")
     pcl.add_argument("--routes-per-ability", type=int, help="override the preset's routes per ability")

@@ -188,7 +188,10 @@ class MineConfig:
 
     beta_per: float = 0.1
     beta_ent: float = 0.01
-    eps_percent: float = 1.0  # D_hard = scenes with F_X at or above the (100 - eps) percentile
+    eps_percent: float = 5.0  # D_hard = scenes with F_X at or above the (100 - eps) percentile (val: 1, 5, 10)
+    # a hard case must be fixable: some vocabulary plan scores >= min_ceiling (its best-of-M PDMS, the
+    # "ceiling"); 0 keeps every scene eligible (the paper's rule, which on this benchmark mines ties at PDMS 0)
+    min_ceiling: float = 0.8
     clip_halfwidth: int = 2  # a hard case's clip: its window +- this many windows of the same episode
     n_normal_clips: int = 2  # L retrieved normal clips per hard case
     retrieval: str = "same_log"  # "same_log" (AlgEngine) or "random" (anywhere in the training split)
@@ -199,6 +202,8 @@ class MineConfig:
             raise ConfigError(f"mine.eps_percent = {self.eps_percent}: a percentage in (0, 100]")
         if self.beta_per < 0 or self.beta_ent < 0 or self.clip_halfwidth < 0 or self.n_normal_clips < 0:
             raise ConfigError("mine: beta_per, beta_ent, clip_halfwidth and n_normal_clips must be >= 0")
+        if not 0 <= self.min_ceiling <= 1:
+            raise ConfigError(f"mine.min_ceiling = {self.min_ceiling}: a PDMS in [0, 1] (0 disables the filter)")
         if self.retrieval not in ("same_log", "random"):
             raise ConfigError(f"mine.retrieval = {self.retrieval!r}: use 'same_log' or 'random'")
 
@@ -229,15 +234,24 @@ class RefineConfig:
     """Reinforced fine-tuning (Eq. 11, Algorithm 1): GRPO over G sampled candidates per RL scene."""
 
     adapters: AdapterConfig = field(default_factory=AdapterConfig)
+    # "dense": the exact expectation over all M cached candidates (r2se.refine.grpo.dense_loss);
+    # "sampled": GRPO over group_size candidates sampled per scene, IS against the sampling policy
+    # "dense_target": the KL-regularised optimum over all M candidates, fitted by cross-entropy (tau)
+    objective: str = "dense"
+    tau: float = 1.0  # dense_target: temperature of pi* = softmax(log pi_gen + A / tau)
     epochs: int = 12
     batch_size: int = 32  # scenes per step
     group_size: int = 16  # G candidates sampled per scene and member
     inner_steps: int = 2  # gradient steps per sampled group (importance weights != 1 after the first)
-    lr: float = 5e-3  # chosen on the val split of seed 0 among 1e-3, 5e-3, 2e-2 (benchmarks/refine_sweep.py)
+    lr: float = 2e-2  # chosen on the val split of seed 0 (docs/refinement.md, benchmarks/refine_sweep.py)
     w_reward: float = 1.0  # GRPO-RL: reward (PDMS) advantage
     lam: float = 0.5  # GRPO-Cost: lambda of the cost C = sum over NC, DAC, EP, TTC, C of (1 - sub-score)
     alpha_pretrain: float = 2.0  # imitation (KL + sub-score BCE) kept on the RL set (val: 0.5, 1, 2 tried)
     is_clip: float = 5.0  # importance weights are clipped to [0, is_clip] (a safety bound; logged)
+    # imitation masks (AlgEngine): no imitation KL on the hard cases themselves, nor on scenes whose
+    # imitation target (the vocabulary entry nearest the expert) scores <= imitation_min_pdms
+    imitation_on_hard: bool = False
+    imitation_min_pdms: float = 0.8
     bootstrap: bool = True  # each member trains on its own bootstrap resample of the RL set
     seed: int = 0
     threads: int = 2
@@ -249,6 +263,12 @@ class RefineConfig:
             raise ConfigError(f"refine.group_size = {self.group_size}: group-relative advantages need G >= 2")
         if self.epochs < 1 or self.batch_size < 1 or self.inner_steps < 1:
             raise ConfigError("refine: epochs, batch_size and inner_steps must be >= 1")
+        if self.objective not in ("dense", "dense_target", "sampled"):
+            raise ConfigError(f"refine.objective = {self.objective!r}: 'dense', 'dense_target' or 'sampled'")
+        if self.tau <= 0:
+            raise ConfigError(f"refine.tau = {self.tau}: the target temperature must be > 0")
+        if not 0 <= self.imitation_min_pdms <= 1:
+            raise ConfigError(f"refine.imitation_min_pdms = {self.imitation_min_pdms}: a PDMS in [0, 1]")
         if min(self.w_reward, self.lam, self.alpha_pretrain) < 0:
             raise ConfigError("refine: w_reward, lam and alpha_pretrain must be >= 0")
 
@@ -279,6 +299,13 @@ class GateConfig:
     tail: str = "gpd"  # gpd | power_law | lognormal | percentile | kde
     specialist_when: str = "cdf_above"  # "cdf_above": specialist iff P(U) > sigma (Eq. 16); "cdf_below": reversed
     u0: str = "zero"  # GPD location: "zero" (U >= 0) or "min" (just below the smallest hard-case U)
+    # which hard cases the tail is fitted on: "val" (the validation scenes the mining rule selects, held
+    # out from refinement) or "train" (the mined training hard cases themselves, in-sample)
+    fit_on: str = "val"
+    # choose sigma on the validation split (the grid value with the best val PDMS; ties: the larger
+    # sigma, i.e. fewer specialist plans); false: use ``sigma`` as given
+    choose_sigma: bool = True
+    sigma_grid: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.9, 0.95)
 
     def __post_init__(self) -> None:
         if not 0 <= self.sigma <= 1:
@@ -287,5 +314,10 @@ class GateConfig:
             raise ConfigError(f"gate.tail = {self.tail!r}: gpd, power_law, lognormal, percentile or kde")
         if self.specialist_when not in ("cdf_above", "cdf_below"):
             raise ConfigError(f"gate.specialist_when = {self.specialist_when!r}: 'cdf_above' or 'cdf_below'")
+        object.__setattr__(self, "sigma_grid", tuple(float(x) for x in self.sigma_grid))
+        if self.fit_on not in ("val", "train"):
+            raise ConfigError(f"gate.fit_on = {self.fit_on!r}: 'val' (held-out hard cases) or 'train'")
+        if not self.sigma_grid or not all(0 <= x <= 1 for x in self.sigma_grid):
+            raise ConfigError("gate.sigma_grid: one or more probabilities in [0, 1]")
         if self.u0 not in ("zero", "min"):
             raise ConfigError(f"gate.u0 = {self.u0!r}: 'zero' or 'min'")

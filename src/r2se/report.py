@@ -119,10 +119,11 @@ def write_report(run) -> dict:
         return d
 
     gc = run.cfg.gate
+    sigma = run.gate_sigma()  # chosen on the val split by the calibrate stage (or the config's)
     summary["tails"] = {}
     for kind in TAILS:
         t = TailModel.load(run.out / "calibrate" / f"tail_{kind}.json")
-        summary["tails"][kind] = mixed(decide(t.cdf(u), gc.sigma, gc.specialist_when))
+        summary["tails"][kind] = mixed(decide(t.cdf(u), sigma, gc.specialist_when))
     gpd = TailModel.load(run.out / "calibrate" / f"tail_{gc.tail}.json")
     p = gpd.cdf(u)
     summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when)) for s in run.cfg.sigma_sweep}
@@ -131,14 +132,64 @@ def write_report(run) -> dict:
     summary["platforms"] = {st: json.loads((run.out / st / "done.json").read_text()).get("platform")
                             for st in ("pretrain", "refine")}  # where the learned planners were trained
     summary["mine"] = json.loads((run.out / "mine" / "done.json").read_text())
-    summary["gate"] = {"sigma": gc.sigma, "tail": gc.tail, "specialist_when": gc.specialist_when}
+    summary["gate"] = {"sigma": sigma, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
+                       "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
     summary["seed"] = run.cfg.seed
+    summary["story"] = story(run, tokens, rows, u, use)
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
     _plots(run, out, summary, tokens, rows, s1, s4)
     pics = "\n".join(f"![{p.stem}]({p.name})" for p in sorted(out.glob("scene_*.png")))
     atomic_write_bytes(out / "report.md", (markdown(summary) + "\nMost improved / degraded test scenes (ID0 vs ID1; "
                        "plans: generalist, specialist):\n\n" + pics + "\n").encode())
     return summary
+
+
+def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarray) -> dict:
+    """What refinement did, case by case: the mined hard cases and the test failures with their
+    ceilings (best-of-M PDMS: what choosing among the vocabulary can reach), fixed / broken counts,
+    U on the hard, normal and test scenes, and how well U ranks the scenes where the specialist helps."""
+    from r2se.bench.build import iter_scenes
+    from r2se.eval.stats import auroc
+    from r2se.sim.scorer import MetricCache
+
+    man = run.manifest()
+    g = np.array([rows["ID1"][t]["PDMS"] for t in tokens])
+    s4 = np.array([rows["ID4"][t]["PDMS"] for t in tokens])
+    s0 = np.array([rows["ID0"][t]["PDMS"] for t in tokens])
+    fail = g < 0.5
+    # ceilings of the test failures: every vocabulary candidate of those scenes scored (the PDM scorer)
+    want = {t for t, f in zip(tokens, fail) if f}
+    voc = run.vocab().poses
+    ceil = {}
+    for sc in iter_scenes(run.cfg.data_dir, "test"):
+        if sc.token in want:
+            ceil[sc.token] = float(MetricCache(sc).score(voc).PDMS.max())
+    c = np.array([ceil.get(t, np.nan) for t, f in zip(tokens, fail) if f])
+    out = {"mined": {"hard": man["counts"]["hard"], "hard_generalist_pdms": man["hard_pdms"],
+                     "hard_ceiling": man.get("hard_ceiling"), **man.get("failures", {})},
+           "test_failures": {"n": int(fail.sum()), "ceiling_mean": float(np.nanmean(c)) if len(c) else float("nan"),
+                             "ceiling_ge_0.8": int((c >= 0.8).sum()),
+                             "fixed_ID4": int((fail & (s4 >= 0.5)).sum()), "fixed_ID0": int((fail & (s0 >= 0.5)).sum()),
+                             "broken_ID4": int((~fail & (s4 < 0.5)).sum()), "broken_ID0": int((~fail & (s0 < 0.5)).sum())}}
+    cal = run.out / "calibrate"
+    u = {"test": u_test, "test_failures": u_test[fail]}
+    if (cal / "u_hard.npy").exists():
+        u["calibration_hard"] = np.load(cal / "u_hard.npy")
+    gate_file = cal / "gate.json"
+    if (cal / "u_val.npy").exists() and gate_file.exists():
+        uv = np.load(cal / "u_val.npy")
+        hv = json.loads(gate_file.read_text()).get("hard_val_index")
+        if hv is not None:
+            m = np.zeros(len(uv), dtype=bool)
+            m[np.asarray(hv, dtype=np.int64)] = True
+            u["val_hard"], u["val_normal"] = uv[m], uv[~m]
+    out["uncertainty"] = {k: {"mean": float(np.mean(v)), "median": float(np.median(v)), "n": int(len(v))}
+                          for k, v in u.items() if len(v)}
+    out["gate"] = {"auroc_specialist_better": auroc(u_test, s4 > g + 1e-9),
+                   "auroc_generalist_fails": auroc(u_test, fail),
+                   "specialist_share_on_failures": float(use[fail].mean()) if fail.any() else float("nan"),
+                   "specialist_share_elsewhere": float(use[~fail].mean()) if (~fail).any() else float("nan")}
+    return out
 
 
 def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
@@ -216,6 +267,24 @@ def markdown(s: dict) -> str:
     lines += ["", "**sigma sweep (GPD)**", "", "| sigma | PDMS | hard PDMS | specialist share |", "|---|---|---|---|"]
     for k, v in s["sigma_sweep"].items():
         lines.append(f"| {k} | {100 * v['PDMS']:.1f} | {100 * v['hard_PDMS']:.1f} | {100 * v['specialist_share']:.1f}% |")
+    st = s.get("story")
+    if st:
+        mi, tf, gt = st["mined"], st["test_failures"], st["gate"]
+        lines += ["", "**What refinement did**", "",
+                  f"- Mined {mi['hard']} training hard cases: generalist PDMS {100 * mi['hard_generalist_pdms']:.1f}, "
+                  f"ceiling (best of the vocabulary) {100 * (mi.get('hard_ceiling') or float('nan')):.1f}; the "
+                  f"generalist fails {mi.get('generalist_failures', '?')} training scenes, "
+                  f"{mi.get('fixable_failures', '?')} of them fixable (ceiling >= 0.8).",
+                  f"- Test failures of the generalist: {tf['n']}, ceiling {100 * tf['ceiling_mean']:.1f} "
+                  f"({tf['ceiling_ge_0.8']} with a plan >= 0.8). Fixed: ID4 {tf['fixed_ID4']}, ID0 {tf['fixed_ID0']}; "
+                  f"broken (pass -> fail): ID4 {tf['broken_ID4']}, ID0 {tf['broken_ID0']}.",
+                  "- Ensemble disagreement U (mean / median x1e3): " + "; ".join(
+                      f"{k} {1e3 * v['mean']:.2f} / {1e3 * v['median']:.2f} (n {v['n']})"
+                      for k, v in st["uncertainty"].items()) + ".",
+                  f"- Gate: AUROC of U for 'the specialist is better' {gt['auroc_specialist_better']:.2f}, for 'the "
+                  f"generalist fails' {gt['auroc_generalist_fails']:.2f}; the specialist plans "
+                  f"{100 * gt['specialist_share_on_failures']:.0f}% of the failures and "
+                  f"{100 * gt['specialist_share_elsewhere']:.0f}% of the other scenes."]
     lines += ["", f"Stage seconds: {s['stage_seconds']}", "", "![GPD fit](gpd_fit.png)", "",
               "![sigma sweep](sigma_sweep.png)", ""]
     return "\n".join(lines) + "\n"
@@ -239,6 +308,7 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     agg["ID0_minus_ID1"] = {"test_PDMS": ms(diff), "hard_PDMS": ms(dhard)}
     for k in ("forget_rate", "specialist_share", "fallback_share"):
         agg[k] = ms([r[k] for r in runs])
+    agg["paired"] = paired_differences(run_dirs)
     agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
     agg["platforms"] = [r.get("platforms", {}).get("pretrain") for r in runs]
     mixed_platforms = _mixed_platforms(agg["platforms"])
@@ -255,10 +325,42 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
               f"hard PDMS {100 * d['hard_PDMS']['mean']:+.2f} ± {100 * d['hard_PDMS']['std']:.2f}; forget rate "
               f"{100 * agg['forget_rate']['mean']:.1f} ± {100 * agg['forget_rate']['std']:.1f}%; specialist share "
               f"{100 * agg['specialist_share']['mean']:.1f}%", ""]
+    lines += ["**Paired per-scene differences** (x100 PDMS; mean over seeds and scenes, bootstrap 95 % interval "
+              "over scenes; 'failures': the scenes where that seed's generalist scores < 0.5)", "",
+              "| difference | test | rule hard subset | generalist failures |", "|---|---|---|---|"]
+    for pair, v in agg["paired"].items():
+        cells = [f"{100 * c['mean']:+.2f} [{100 * c['lo']:+.2f}, {100 * c['hi']:+.2f}] (n {c['n']})"
+                 for c in (v["test"], v["hard"], v["failures"])]
+        lines.append(f"| {pair} | " + " | ".join(cells) + " |")
+    lines.append("")
     if mixed_platforms:
         lines += [f"**Warning:** {mixed_platforms}", ""]
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
     return agg
+
+
+PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"))
+
+
+def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
+    """{'A - B': {'test' | 'hard' | 'failures': paired_bootstrap result}} over the runs' test scenes."""
+    from r2se.eval.stats import paired_bootstrap
+
+    per = [read_rows(Path(d) / "evaluate" / "per_scene.csv") for d in run_dirs]
+    tokens = sorted(per[0]["ID1"])
+    if any(sorted(p["ID1"]) != tokens for p in per):
+        raise ValueError("paired differences need the same test scenes in every run")
+    hard = np.array([per[0]["ID1"][t]["hard"] for t in tokens])
+    pdms = {n: np.array([[p[n][t]["PDMS"] for t in tokens] for p in per]) for n in IDS if all(n in p for p in per)}
+    fail = pdms["ID1"] < 0.5  # [S, N]
+    out = {}
+    for a, b in PAIRS:
+        if a in pdms and b in pdms:
+            d = pdms[a] - pdms[b]
+            out[f"{a} - {b}"] = {"test": paired_bootstrap(d, n_boot=n_boot),
+                                 "hard": paired_bootstrap(d, np.broadcast_to(hard, d.shape), n_boot=n_boot),
+                                 "failures": paired_bootstrap(d, fail, n_boot=n_boot)}
+    return out
 
 
 def _mixed_platforms(platforms: list[dict | None]) -> str:

@@ -172,11 +172,23 @@ class Run:
                      val=val, progress=self.progress)
         return {}
 
-    def stage_mine(self) -> dict:
-        from r2se.mining.hard_cases import case_difficulty, normalized_entropy, rl_set, select_hard
+    def split_scores(self, split: str) -> np.ndarray:
+        """The score cache [N, M, 7] of a split (train: built by the data stage; val: by calibrate)."""
+        if split == "train":
+            return self.train_scores()
+        key = f"scores_{split}"
+        if key not in self._cache:
+            self._cache[key] = pipeline.score_cache(self.cfg.data_dir, self.vocab(), split, self.features(split).tokens,
+                                                    workers=self.workers, progress=self.progress)
+        return self._cache[key]
+
+    def difficulty(self, split: str) -> dict[str, np.ndarray]:
+        """The generalist's F_X on a split and what it is made of: F, F_per, F_ent, PDMS (of its
+        chosen plan), ceiling (best-of-M PDMS), log_probs [N, M] and the hard cases by the mining rule."""
+        from r2se.mining.hard_cases import case_difficulty, ceiling, normalized_entropy, select_hard
         from r2se.planner.imitation import load_planner, observation, perception_error
 
-        fs, scores = self.features("train"), self.train_scores()
+        fs, scores = self.features(split), self.split_scores(split)
         planner, _ = load_planner(self.generalist_path)
         lps, per = [], []
         with torch.no_grad():
@@ -185,21 +197,32 @@ class Run:
                 lps.append(planner(observation(fs, idx)).log_probs.double().numpy())
                 per.append(perception_error(planner, fs, idx))
         lp, per = np.concatenate(lps), np.concatenate(per)
-        choice = lp.argmax(1)
-        pdms = scores[np.arange(len(fs)), choice, 6]
+        pdms = scores[np.arange(len(fs)), lp.argmax(1), 6]
         mc = self.cfg.mine
         d = case_difficulty(pdms, per, normalized_entropy(lp), mc.beta_per, mc.beta_ent)
-        hard = select_hard(d["F"], mc.eps_percent)
+        d["ceiling"] = ceiling(scores[..., 6])
+        d["hard"] = select_hard(d["F"], mc.eps_percent, d["ceiling"] >= mc.min_ceiling)
+        d["log_probs"] = lp
+        return d
+
+    def stage_mine(self) -> dict:
+        from r2se.mining.hard_cases import rl_set
+
+        fs, scores = self.features("train"), self.train_scores()
+        mc = self.cfg.mine
+        d = self.difficulty("train")
+        hard, pdms = d["hard"], d["F_plan"]
         rl = rl_set(hard, fs.episode, fs.frame, fs.family, mc.clip_halfwidth, mc.n_normal_clips, mc.retrieval, mc.seed)
         role = dict(zip(rl["index"].tolist(), rl["role"].tolist()))
         rank = np.empty(len(fs), dtype=np.int64)
         rank[np.lexsort((np.arange(len(fs)), -d["F"]))] = np.arange(len(fs))
         buf = io.StringIO()
         w = csv.writer(buf)
-        w.writerow(["token", "family", "episode", "frame", "PDMS", "F_per", "F_ent", "F", "rank", "hard", "rl_role"])
+        w.writerow(["token", "family", "episode", "frame", "PDMS", "ceiling", "F_per", "F_ent", "F", "rank", "hard",
+                    "rl_role"])
         for i in range(len(fs)):
             w.writerow([fs.tokens[i], fs.family[i], int(fs.episode[i]), int(fs.frame[i]), f"{pdms[i]:.6f}",
-                        f"{d['F_per'][i]:.6f}", f"{d['F_ent'][i]:.6f}", f"{d['F'][i]:.6f}", int(rank[i]),
+                        f"{d['ceiling'][i]:.6f}", f"{d['F_per'][i]:.6f}", f"{d['F_ent'][i]:.6f}", f"{d['F'][i]:.6f}", int(rank[i]),
                         int(i in set(hard.tolist())), role.get(i, "")])
         atomic_write_bytes(self.out / "mine" / "hard_cases.csv", buf.getvalue().encode())
         man = {"format": "r2se.hard_cases/1", "split": "train", "n_scenes": len(fs),
@@ -208,8 +231,17 @@ class Run:
                "counts": {"hard": int(len(hard)), "rl": int(len(rl["index"])),
                           **{r: int((rl["role"] == r).sum()) for r in ("hard", "clip", "normal")}},
                "generalist_train_pdms": float(pdms.mean()), "hard_pdms": float(pdms[hard].mean()),
+               "hard_ceiling": float(d["ceiling"][hard].mean()),
+               "failures": {"generalist_failures": int((pdms < 0.5).sum()),
+                            "fixable_failures": int(((pdms < 0.5) & (d["ceiling"] >= 0.8)).sum()),
+                            "eligible": int((d["ceiling"] >= mc.min_ceiling).sum()),
+                            "hard_failures": int((pdms[hard] < 0.5).sum()),
+                            "hard_ceiling_below_0.5": int((d["ceiling"][hard] < 0.5).sum())},
                "sign_convention": "F_ent = H(pi) / log M (more entropy = harder); F_per = L_per / max L_per"}
         _write_json(self.out / "mine" / "manifest.json", man)
+        log.info("mined %d hard cases (eps %.1f %%, ceiling >= %.2f): generalist PDMS %.3f, ceiling %.3f; "
+                 "RL set %d scenes", len(hard), mc.eps_percent, mc.min_ceiling, man["hard_pdms"], man["hard_ceiling"],
+                 len(rl["index"]))
         return man["counts"]
 
     def manifest(self) -> dict:
@@ -224,7 +256,7 @@ class Run:
         for name, over in variants.items():
             cfg = replace(self.cfg.refine, **over)
             refine(cfg, self.generalist_path, fs, np.asarray(man["rl_index"]), scores, self.out / "refine" / name,
-                   progress=self.progress)
+                   progress=self.progress, hard_index=np.asarray(man["hard_index"]))
         return {}
 
     def ensemble(self, variant: str):
@@ -249,22 +281,62 @@ class Run:
                 "uncertainty": np.concatenate(u)}
 
     def stage_calibrate(self) -> dict:
+        """Fit the gate's tail on hard cases' U and (``gate.choose_sigma``) choose sigma on the val split.
+
+        ``gate.fit_on = "val"``: the hard cases are the validation scenes that the mining rule (same F,
+        eps and ceiling filter) selects for the generalist, held out from refinement; "train": the mined
+        training hard cases themselves (in-sample: the adapters were fitted on them)."""
+        from r2se.expansion.gate import choose_sigma, sigma_sweep
         from r2se.expansion.gpd import TAILS, fit_tail
         from r2se.report import plot_gpd
 
-        man = self.manifest()
-        fs = self.features("train").subset(np.asarray(man["hard_index"]))
-        u = self.members_outputs(self.ensemble("ID4"), fs)["uncertainty"]
+        gc = self.cfg.gate
         out = self.out / "calibrate"
         out.mkdir(parents=True, exist_ok=True)
+        ens = self.ensemble("ID4")
+        val = self.features("val")
+        ov = self.members_outputs(ens, val)
+        if gc.fit_on == "val":
+            dv = self.difficulty("val")
+            hard_val = dv["hard"]
+            if len(hard_val) < 3:  # a tiny val split (smoke): the three hardest, fixable or not
+                log.warning("only %d val hard cases by the mining rule: fitting the tail on the 3 hardest val scenes",
+                            len(hard_val))
+                hard_val = np.lexsort((np.arange(len(dv["F"])), -dv["F"]))[:3]
+            u = ov["uncertainty"][hard_val]
+        else:
+            man = self.manifest()
+            u = self.members_outputs(ens, self.features("train").subset(np.asarray(man["hard_index"])))["uncertainty"]
         np.save(out / "u_hard.npy", u)
+        np.save(out / "u_val.npy", ov["uncertainty"])
         fits = {}
         for kind in TAILS:
-            t = fit_tail(u, kind, self.cfg.gate.u0)
+            t = fit_tail(u, kind, gc.u0)
             t.save(out / f"tail_{kind}.json")
             fits[kind] = t.params if kind not in ("percentile", "kde") else {"n": t.n}
-        plot_gpd(u, out / "tail_gpd.json", self.cfg.gate.sigma, out / "gpd_fit.png")
-        return {"n_hard": int(len(u)), "u_hard_mean": float(u.mean()), "gpd": fits["gpd"]}
+        # sigma on the validation split: PDMS of the gated plan per grid value, read from the val score cache
+        sv = self.split_scores("val")
+        n = np.arange(len(val))
+        g, sp = sv[n, ov["generalist_choice"], 6], sv[n, ov["specialist_choice"], 6]
+        p = fit_tail(u, gc.tail, gc.u0).cdf(ov["uncertainty"])
+        sweep = sigma_sweep(p, sp, g, tuple(gc.sigma_grid) + (gc.sigma,), gc.specialist_when)
+        chosen = choose_sigma([r for r in sweep if r["sigma"] in gc.sigma_grid]) if gc.choose_sigma else gc.sigma
+        gate = {"format": "r2se.gate/1", "sigma": chosen, "chosen_on": "val" if gc.choose_sigma else "config",
+                "tail": gc.tail, "fit_on": gc.fit_on, "n_hard": int(len(u)), "val_ID1": float(g.mean()),
+                "val_ID4": float(sp.mean()), "val_oracle": float(np.maximum(g, sp).mean()), "val_sweep": sweep,
+                "hard_val_index": hard_val.tolist() if gc.fit_on == "val" else None}
+        _write_json(out / "gate.json", gate)
+        log.info("gate: tail %s on %d %s hard cases, sigma = %.2f (%s); val PDMS ID1 %.4f, ID4 %.4f, gated %.4f",
+                 gc.tail, len(u), gc.fit_on, chosen, gate["chosen_on"], g.mean(), sp.mean(),
+                 next(r["PDMS"] for r in sweep if r["sigma"] == chosen))
+        plot_gpd(u, out / "tail_gpd.json", chosen, out / "gpd_fit.png")
+        return {"n_hard": int(len(u)), "u_hard_mean": float(u.mean()), "gpd": fits["gpd"], "sigma": chosen}
+
+    def gate_sigma(self) -> float:
+        try:
+            return float(json.loads((self.out / "calibrate" / "gate.json").read_text())["sigma"])
+        except (OSError, KeyError, ValueError):
+            return self.cfg.gate.sigma
 
     def stage_evaluate(self) -> dict:
         from r2se.eval.benchmark import evaluate_baselines, summarize, write_results
@@ -287,7 +359,7 @@ class Run:
         learned["ID1"] = dict(zip(tokens, voc[o4["generalist_choice"]]))
         tail = TailModel.load(self.out / "calibrate" / f"tail_{self.cfg.gate.tail}.json")
         p = tail.cdf(o4["uncertainty"])
-        use = decide(p, self.cfg.gate.sigma, self.cfg.gate.specialist_when)
+        use = decide(p, self.gate_sigma(), self.cfg.gate.specialist_when)
         learned["ID0"] = {t: (learned["ID4"][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
         rows = evaluate_baselines(self.cfg.data_dir, ["constant_velocity", "expert", "pdm_closed"], "test",
                                   self.workers, learned=learned)

@@ -28,6 +28,7 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
     assert len((out / "journal.jsonl").read_text().splitlines()) == len(ABILITIES)  # --fresh: a new journal
     assert main(["closedloop", "--planners", "nonsense", "--out", str(out)]) == 2
     assert main(["closedloop", "--duration", "500", "--out", str(out)]) == 2
+    assert main(["closedloop", "--run-planners", "generalist", "--out", str(out)]) == 2  # needs --run
 
 
 def test_a_killed_closed_loop_evaluation_resumes_from_its_journal(tmp_path):

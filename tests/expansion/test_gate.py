@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy import stats
 
-from r2se.expansion.gate import decide
+from r2se.expansion.gate import choose_sigma, decide, sigma_sweep
 from r2se.expansion.gpd import TAILS, TailModel, fit_tail
 from r2se.expansion.uncertainty import ensemble_uncertainty
 
@@ -70,3 +70,14 @@ def test_r2se_planner_passes_contract_and_gates_per_scene():
         assert float(out.aux["use_specialist"].mean()) == expect
         if expect == 0.0:
             assert torch.equal(out.log_probs, lp[0])  # the generalist's policy, untouched
+
+
+def test_sigma_sweep_and_choice_hand_values():
+    p = np.array([0.1, 0.5, 0.9])
+    spec, gen = np.array([1.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+    sweep = sigma_sweep(p, spec, gen, (0.0, 0.3, 0.6, 0.95))
+    # sigma 0: all specialist (1, 0, 1); 0.3: scenes 1, 2 (0, 0, 1); 0.6: scene 2 (0, 1, 1); 0.95: none (0, 1, 0)
+    assert [round(r["PDMS"], 6) for r in sweep] == [round(2 / 3, 6), round(1 / 3, 6), round(2 / 3, 6), round(1 / 3, 6)]
+    assert [r["specialist_share"] for r in sweep] == [1.0, 2 / 3, 1 / 3, 0.0]
+    assert choose_sigma(sweep) == 0.6  # best 2/3 at sigma 0 and 0.6: the larger wins
+    assert choose_sigma([{"sigma": 0.2, "PDMS": 0.5}, {"sigma": 0.7, "PDMS": 0.5}]) == 0.7  # tie: fewer specialist

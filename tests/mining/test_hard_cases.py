@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from r2se.mining.hard_cases import case_difficulty, normalized_entropy, rl_set, select_hard
+from r2se.mining.hard_cases import case_difficulty, ceiling, normalized_entropy, rl_set, select_hard
 
 
 def test_difficulty_hand_values():
@@ -41,3 +41,14 @@ def test_rl_set_clips_and_retrieval():
     normal = [i for i, r in roles.items() if r == "normal"]
     assert normal and all(episode[i] == 0 for i in normal)  # same log by default
     assert all(i < 10 for i in roles)
+
+
+def test_select_hard_among_eligible_and_ceiling():
+    f = np.array([1.05, 1.04, 0.6, 0.3, 0.1] * 4)  # 20 scenes
+    cand = np.zeros((20, 3))
+    cand[:, 2] = np.tile([0.2, 0.9, 0.95, 1.0, 1.0], 4)  # scene 0 of every 5 has no good candidate
+    ceil = ceiling(cand)
+    assert np.allclose(ceil[:5], [0.2, 0.9, 0.95, 1.0, 1.0])
+    hard = select_hard(f, eps_percent=20, eligible=ceil >= 0.8)  # 20 % of 20 = 4 scenes
+    assert list(hard) == [1, 6, 11, 16]  # the unfixable F = 1.05 scenes are skipped
+    assert len(select_hard(f, 100, eligible=ceil >= 0.99)) == 8  # fewer when fewer are eligible

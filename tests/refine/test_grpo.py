@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from r2se.refine.grpo import cost, group_advantages, grpo_loss
+from r2se.refine.grpo import advantages, cost, dense_loss, group_advantages, grpo_loss, target_loss
 
 
 def test_group_advantages_hand_values():
@@ -46,3 +46,45 @@ def test_importance_weight_and_clip():
     old = torch.log(torch.tensor([[0.4, 0.4]]))
     _, st = grpo_loss(new, old, torch.tensor([[1.0, 0.0]]), torch.zeros(1, 2), is_clip=1.5)
     assert abs(st["is_max"] - 1.5) < 1e-6 and abs(st["is_min"] - 0.5) < 1e-6  # 2.0 clipped to 1.5
+
+
+def test_dense_loss_value_and_exact_policy_gradient():
+    logits = torch.log(torch.tensor([[0.75, 0.25]])).requires_grad_(True)
+    logp = torch.log_softmax(logits, 1)
+    rewards, costs = torch.tensor([[1.0, 0.0]]), torch.zeros(1, 2)
+    loss, st = dense_loss(logp, rewards, costs, w_reward=1.0, lam=0.5)
+    a = 0.5 / (1 / math.sqrt(2) + 1e-4)  # standardised over the two candidates: (+a, -a)
+    assert abs(float(loss.detach()) - -(0.75 * a - 0.25 * a)) < 1e-6
+    assert abs(st["expected_reward"] - 0.75) < 1e-6 and st["zero_var_frac"] == 0.0
+    loss.backward()
+    # exact policy gradient of -sum_m pi_m A_m in the logits: -pi_j (A_j - sum_m pi_m A_m)
+    mean_a = 0.75 * a - 0.25 * a
+    expected = torch.tensor([-0.75 * (a - mean_a), -0.25 * (-a - mean_a)])
+    assert torch.allclose(logits.grad[0], expected, atol=1e-6)
+
+
+def test_dense_loss_is_the_generalist_importance_weighted_expectation():
+    """sum_m pi_gen,m (pi_m / pi_gen,m) A_m = sum_m pi_m A_m: the IS form of Eq. 11 taken exactly."""
+    g = torch.Generator().manual_seed(1)
+    lp = torch.log_softmax(torch.randn(3, 6, generator=g), 1)
+    lp_gen = torch.log_softmax(torch.randn(3, 6, generator=g), 1)
+    r, c = torch.rand(3, 6, generator=g), torch.rand(3, 6, generator=g)
+    loss, _ = dense_loss(lp, r, c, 1.0, 0.5)
+    adv = advantages(r, c, 1.0, 0.5)
+    is_form = -(lp_gen.exp() * (lp.exp() / lp_gen.exp()) * adv).sum(1).mean()
+    assert torch.allclose(loss, is_form, atol=1e-6)
+    _, st = dense_loss(lp, torch.ones(3, 6), c, 1.0, 0.0)
+    assert st["zero_var_frac"] == 1.0
+
+
+def test_target_loss_hand_values():
+    """pi_gen uniform, A = (+a, -a), tau = a / ln 3: pi* ∝ 0.5 (3, 1/3) = (0.9, 0.1); grad = pi - pi*."""
+    logits = torch.zeros(1, 2, requires_grad=True)
+    logp = torch.log_softmax(logits, 1)
+    a = 0.5 / (1 / math.sqrt(2) + 1e-4)
+    loss, st = target_loss(logp, torch.log(torch.tensor([[0.5, 0.5]])), torch.tensor([[1.0, 0.0]]),
+                           torch.zeros(1, 2), w_reward=1.0, lam=0.0, tau=a / math.log(3))
+    assert abs(float(loss.detach()) - math.log(2)) < 1e-6
+    assert abs(st["target_reward"] - 0.9) < 1e-6 and abs(st["expected_reward"] - 0.5) < 1e-6
+    loss.backward()
+    assert torch.allclose(logits.grad[0], torch.tensor([0.5 - 0.9, 0.5 - 0.1]), atol=1e-6)

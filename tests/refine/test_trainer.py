@@ -7,7 +7,7 @@ import torch
 from r2se import pipeline
 from r2se.config import AdapterConfig, ModelConfig, PretrainConfig, RefineConfig
 from r2se.planner.imitation import load_planner, pretrain
-from r2se.refine.trainer import load_ensemble, refine
+from r2se.refine.trainer import imitation_weights, load_ensemble, refine
 
 PCFG = PretrainConfig(model=ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=2, n_detection_queries=4),
                       vocab_size=32, epochs=1, batch_size=32, warmup_steps=2, threads=1)
@@ -51,3 +51,30 @@ def test_refine_resume_equals_uninterrupted(setup, caplog):
     # it resumed at epoch 1 (a restart from scratch would give the same weights and prove nothing)
     assert "resuming refinement at epoch 1/2" in caplog.text
     assert all(torch.equal(full[k], resumed[k]) for k in full)
+
+
+def test_imitation_masks_hand_values():
+    near = np.array([0.9, 0.8, 0.5, 1.0])
+    hard = np.array([False, False, False, True])
+    cfg = RefineConfig(imitation_on_hard=False, imitation_min_pdms=0.8)
+    assert imitation_weights(near, hard, cfg).tolist() == [1.0, 0.0, 0.0, 0.0]  # <= 0.8 masked; hard masked
+    off = RefineConfig(imitation_on_hard=True, imitation_min_pdms=0.0)
+    assert imitation_weights(near, hard, off).tolist() == [1.0, 1.0, 1.0, 1.0]  # masks off
+
+
+def test_dense_objective_refines_and_logs_gradient_shares(setup):
+    out, fs, scores, rl = setup
+    path = out / "gen" / "model.safetensors"
+    cfg = RefineConfig(adapters=AdapterConfig(k=2, rank=4), epochs=2, batch_size=8, objective="dense",
+                       imitation_on_hard=False, imitation_min_pdms=0.8, threads=1)
+    refine(cfg, path, fs, rl, scores, out / "dense", progress=False, tensorboard=False, hard_index=rl[:2])
+    _, meta = load_ensemble(path, out / "dense" / "adapters.safetensors")
+    h = meta["history"][-1]
+    assert h["gradnorm_reward"] > 0 and h["gradnorm_cost"] > 0 and h["gradnorm_subscore_bce"] > 0
+    assert "expected_reward" in h and "is_mean" not in h  # no sampling, no ratio
+    # without reward and cost the RL terms carry no gradient
+    off = RefineConfig(adapters=AdapterConfig(k=2, rank=4), epochs=1, batch_size=8, objective="dense", w_reward=0.0,
+                       lam=0.0, threads=1)
+    refine(off, path, fs, rl, scores, out / "dense0", progress=False, tensorboard=False)
+    h0 = load_ensemble(path, out / "dense0" / "adapters.safetensors")[1]["history"][-1]
+    assert h0["gradnorm_reward"] == 0.0 and h0["gradnorm_cost"] == 0.0

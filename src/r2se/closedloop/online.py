@@ -10,6 +10,7 @@ paper's CARLA variant buffers hard cases with a rule-based fallback in the same 
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from typing import Callable
 
@@ -73,13 +74,19 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
 
 def calibrate_online(r, fs_all, n_train: int, n_online: int, out) -> dict:
     """The gate's tail model for the online-refined ensemble, fitted as the calibrate stage does,
-    on its hard cases: the offline hard set plus the online cases. Writes ``tail_<kind>.json``."""
+    on its hard cases (the held-out val hard cases with ``gate.fit_on = "val"``, else the offline
+    training hard set) plus the online cases. Writes ``tail_<kind>.json``."""
     from r2se.expansion.gpd import fit_tail
     from r2se.refine.trainer import load_ensemble
 
     ens = load_ensemble(r.generalist_path, out / "ID4" / "adapters.safetensors")[0]
-    hard = np.concatenate([np.asarray(r.manifest()["hard_index"]), n_train + np.arange(n_online)])
-    u = r.members_outputs(ens, fs_all.subset(hard))["uncertainty"]
+    u_on = r.members_outputs(ens, fs_all.subset(n_train + np.arange(n_online)))["uncertainty"]
+    if r.cfg.gate.fit_on == "val":
+        hard_val = np.asarray(json.loads((r.out / "calibrate" / "gate.json").read_text())["hard_val_index"])
+        u_off = r.members_outputs(ens, r.features("val").subset(hard_val))["uncertainty"]
+    else:
+        u_off = r.members_outputs(ens, fs_all.subset(np.asarray(r.manifest()["hard_index"])))["uncertainty"]
+    u = np.concatenate([u_off, u_on])
     tail = fit_tail(u, r.cfg.gate.tail, r.cfg.gate.u0)
     tail.save(out / f"tail_{r.cfg.gate.tail}.json")
     return {"kind": r.cfg.gate.tail, "n_hard": int(len(u)), "u_hard_mean": float(u.mean())}
@@ -127,7 +134,8 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
         fs_all = FeatureSet.concat([train, fs_on], key=f"{train.fingerprint}+{fs_on.key}")
         scores_all = np.concatenate([r.train_scores(), sc])
         rl = np.concatenate([np.asarray(r.manifest()["rl_index"]), len(train) + np.arange(len(scenes))])
-        refine(cfg.refine, r.generalist_path, fs_all, rl, scores_all, out / "ID4", progress=progress)
+        refine(cfg.refine, r.generalist_path, fs_all, rl, scores_all, out / "ID4", progress=progress,
+               hard_index=np.asarray(r.manifest()["hard_index"]))  # online cases keep imitating the fallback
         summary["tail"] = calibrate_online(r, fs_all, len(train), len(scenes), out)
     atomic_write_bytes(out / "online_cases.json", json.dumps(summary, indent=2).encode())
     return summary

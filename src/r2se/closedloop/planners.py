@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 
@@ -21,6 +22,9 @@ def run_planners(run_dir: str | Path) -> dict:
         raise ValueError(f"{run}: not a finished r2se run (no report/done.json); run `r2se run` first")
     cfg = json.loads((run / "evaluate" / "config.json").read_text())
     gate = from_dict(GateConfig, cfg["gate"])
+    chosen = run / "calibrate" / "gate.json"  # sigma as the calibrate stage chose it on the val split
+    if chosen.exists():
+        gate = replace(gate, sigma=float(json.loads(chosen.read_text())["sigma"]))
     gen = run / "pretrain" / "generalist" / "model.safetensors"
     out = {"ego_mlp": load_planner(run / "pretrain" / "ego_mlp" / "model.safetensors")[0],
            "generalist": load_planner(gen)[0]}

@@ -29,6 +29,23 @@ def decide(p_tail: np.ndarray, sigma: float, specialist_when: str = "cdf_above")
     raise ValueError(f"specialist_when = {specialist_when!r}: 'cdf_above' or 'cdf_below'")
 
 
+def sigma_sweep(p_tail: np.ndarray, pdms_specialist: np.ndarray, pdms_generalist: np.ndarray,
+                grid: tuple[float, ...], specialist_when: str = "cdf_above") -> list[dict]:
+    """Per sigma of ``grid``: the mean PDMS of the gated plan and the specialist's share (arrays [N])."""
+    out = []
+    for sigma in sorted(set(float(x) for x in grid)):
+        use = decide(p_tail, sigma, specialist_when)
+        out.append({"sigma": sigma, "PDMS": float(np.where(use, pdms_specialist, pdms_generalist).mean()),
+                    "specialist_share": float(use.mean())})
+    return out
+
+
+def choose_sigma(sweep: list[dict]) -> float:
+    """The sigma with the best PDMS; among ties the largest (the fewest specialist plans)."""
+    best = max(r["PDMS"] for r in sweep)
+    return max(r["sigma"] for r in sweep if r["PDMS"] >= best - 1e-12)
+
+
 class R2SEPlanner(Planner):
     """Generalist + K-member specialist + tail-calibrated gate (ID 0)."""
 

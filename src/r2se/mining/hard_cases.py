@@ -9,7 +9,8 @@
   beta_ent > 0 would make an uncertain plan look *easier*. The text motivates the term by failures
   "where ADS exhibits increasing planning uncertainty", so here more entropy = harder.
 
-D_hard is the top ``eps`` percent of F_X (the hardest cases). The RL set holds each hard case's
+D_hard is the top ``eps`` percent of F_X (the hardest cases), optionally among the *fixable* scenes
+only: those where some vocabulary candidate scores at least ``min_ceiling`` (best-of-M PDMS). The RL set holds each hard case's
 clip (the windows of the same episode within +- ``clip_halfwidth`` windows) plus ``L`` normal clips
 retrieved from the same log (episode) by default, or from anywhere in the training split.
 """
@@ -37,12 +38,22 @@ def case_difficulty(pdms: np.ndarray, perception_loss: np.ndarray, entropy: np.n
     return {"F": f, "F_plan": pdms, "F_per": f_per, "F_ent": f_ent}
 
 
-def select_hard(f: np.ndarray, eps_percent: float = 1.0) -> np.ndarray:
-    """Indices of the hardest ``eps_percent`` % of scenes (at least one), hardest first; ties by index."""
+def select_hard(f: np.ndarray, eps_percent: float = 1.0, eligible: np.ndarray | None = None) -> np.ndarray:
+    """Indices of the hardest ``eps_percent`` % of all N scenes (at least one), hardest first; ties by index.
+
+    ``eligible`` [N] bool restricts the choice (e.g. to fixable scenes: some candidate scores well);
+    the count stays eps % of N, or fewer when fewer scenes are eligible."""
     n = len(f)
     k = max(1, int(np.ceil(n * eps_percent / 100.0)))
     order = np.lexsort((np.arange(n), -np.asarray(f)))  # by F descending, then index
+    if eligible is not None:
+        order = order[np.asarray(eligible, dtype=bool)[order]]
     return order[:k]
+
+
+def ceiling(candidate_pdms: np.ndarray) -> np.ndarray:
+    """Best-of-M PDMS per scene, candidate_pdms [N, M] -> [N]: what choosing among the candidates can reach."""
+    return np.asarray(candidate_pdms).max(axis=1)
 
 
 def rl_set(hard: np.ndarray, episode: np.ndarray, frame: np.ndarray, family: np.ndarray, clip_halfwidth: int = 2,

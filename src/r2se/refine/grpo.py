@@ -8,6 +8,25 @@ IS_g = pi_new(y_g) / pi_old(y_g):
     A_g  = w_reward (R_g - mean_G R) / (std_G R + eps)   -  lam (C_g - mean_G C)
     L_RL = - mean_{scenes, g} IS_g A_g
 
+``dense_loss`` is the same objective with the group made of *all* M vocabulary candidates and the
+expectation taken exactly instead of by sampling (the paper: "GRPO enables dense optimization over
+all candidate policies"; AlgEngine's RL head also weights every vocabulary entry). With the
+importance weight taken against the frozen generalist pi_gen, as the paper writes it
+(IS = pi_{theta + Delta theta} / pi_theta), and candidates distributed as the generalist's policy,
+
+    E_{y ~ pi_gen}[ IS(y) A(y) ] = sum_m pi_gen,m (pi_m / pi_gen,m) A_m = sum_m pi_m A_m
+
+so the dense loss L_RL = - mean_scenes sum_m pi_m A_m needs no ratio and no clip, and its
+gradient is the exact policy gradient sum_m A_m grad pi_m. A_m is standardised over the M
+candidates of the scene (uniform weights); a scene whose candidates all score alike (e.g. every
+candidate is perfect) gives no gradient.
+
+``target_loss`` ("dense_target") is the same objective with the KL to the generalist kept
+(GRPO's beta term, here tau): its optimum pi* = pi_gen exp(A / tau) / Z is known in closed form
+over the M candidates, and the member is fitted to it by cross-entropy (as AWR / MPO do). Its
+gradient pi - pi* moves probability to good candidates that the generalist rates unlikely, which
+the exact policy gradient (proportional to pi) barely does.
+
 Group statistics as TRL's GRPO (unbiased std over the G rewards); a group whose rewards are all
 equal has zero reward advantage (and counts in the logged "zero-variance" fraction). The cost is
 centred within the group so that it acts as a constraint on the relative choice, not a uniform
@@ -37,11 +56,42 @@ def cost(subscores: Tensor) -> Tensor:
     return (1.0 - subscores).sum(dim=-1)
 
 
+def advantages(rewards: Tensor, costs: Tensor, w_reward: float, lam: float) -> Tensor:
+    """A = w_reward (R - mean R) / (std R + eps) - lam (C - mean C) over the group axis 1: [S, G] -> [S, G]."""
+    return w_reward * group_advantages(rewards) - lam * (costs - costs.mean(dim=1, keepdim=True))
+
+
+def dense_loss(log_probs: Tensor, rewards: Tensor, costs: Tensor, w_reward: float = 1.0,
+               lam: float = 0.5) -> tuple[Tensor, dict[str, float]]:
+    """L_RL = - mean_S sum_M pi A for a member's log-probs [S, M] and every candidate's rewards and costs [S, M]."""
+    p = log_probs.exp()
+    adv = advantages(rewards, costs, w_reward, lam).detach()
+    loss = -(p * adv).sum(dim=1).mean()
+    stats = {"expected_reward": float((p.detach() * rewards).sum(1).mean()),
+             "zero_var_frac": float((rewards.std(dim=1) < 1e-6).float().mean())}
+    return loss, stats
+
+
+def target_loss(log_probs: Tensor, log_probs_gen: Tensor, rewards: Tensor, costs: Tensor, w_reward: float = 1.0,
+                lam: float = 0.5, tau: float = 1.0) -> tuple[Tensor, dict[str, float]]:
+    """Cross-entropy of the member's log-probs [S, M] to the KL-regularised optimum
+    pi* = softmax(log pi_gen + A / tau) over all M candidates (the closed-form maximiser of
+    E_pi[A] - tau KL(pi || pi_gen)); gradient in the logits: pi - pi*."""
+    adv = advantages(rewards, costs, w_reward, lam).detach()
+    target = torch.softmax(log_probs_gen.detach() + adv / tau, dim=1)
+    loss = -(target * log_probs).sum(dim=1).mean()
+    p = log_probs.detach().exp()
+    stats = {"expected_reward": float((p * rewards).sum(1).mean()),
+             "target_reward": float((target * rewards).sum(1).mean()),
+             "zero_var_frac": float((rewards.std(dim=1) < 1e-6).float().mean())}
+    return loss, stats
+
+
 def grpo_loss(logp_new: Tensor, logp_old: Tensor, rewards: Tensor, costs: Tensor, w_reward: float = 1.0,
               lam: float = 0.5, is_clip: float = 5.0) -> tuple[Tensor, dict[str, float]]:
     """L_RL for log-probs [S, G] of the sampled candidates under the new and the old policy."""
     ratio = torch.exp(logp_new - logp_old.detach()).clamp(max=is_clip)  # IS [S, G]
-    adv = w_reward * group_advantages(rewards) - lam * (costs - costs.mean(dim=1, keepdim=True))
+    adv = advantages(rewards, costs, w_reward, lam)
     loss = -(ratio * adv.detach()).mean()
     stats = {"is_mean": float(ratio.detach().mean()), "is_max": float(ratio.detach().max()),
              "is_min": float(ratio.detach().min()),

@@ -1,13 +1,16 @@
 """Stage 3: reinforced refinement of the K adapter members on the RL set (Algorithm 1, step 4).
 
 Every step, each member k takes its own batch of S RL scenes (its own bootstrap resample and
-order), samples G candidates per scene from its current policy (``torch.Generator`` seeded by
-(seed, epoch, step)), reads rewards and costs of the candidates from the score cache, and takes
-``inner_steps`` gradient steps of
+order) and reads the rewards and costs of its candidates from the score cache: with
+``objective = "dense"`` all M vocabulary candidates, in the exact expectation under the member's
+policy (one gradient step per batch); with "sampled", G candidates drawn from its current policy
+(``torch.Generator`` seeded by (seed, epoch, step)) and ``inner_steps`` gradient steps of
 
-    L = L_RL (GRPO, :mod:`r2se.refine.grpo`) + alpha_pretrain * (KL(pi_exp || pi_k) + sub-score BCE)
+    L = L_RL (GRPO, :mod:`r2se.refine.grpo`) + alpha_pretrain * (m_imi KL(pi_exp || pi_k) + sub-score BCE)
 
-on its adapters only. The generalist (encoder, heads, base weights) is frozen; the perception
+on its adapters only. m_imi is AlgEngine's imitation mask (``imitation_weights``): off on the hard
+cases and where the imitation target itself fails. Once per epoch the gradient norm of each term
+(reward, cost, imitation KL, sub-score BCE) is logged, so the history shows what drives the update. The generalist (encoder, heads, base weights) is frozen; the perception
 loss has no gradient with respect to planning-head adapters and is therefore not recomputed.
 One batched head pass evaluates all members. Checkpoint after every epoch (resumable).
 """
@@ -31,7 +34,7 @@ from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import load_planner, observation
 from r2se.planner.losses import CACHE_TO_HEADS, kl_divergence, soft_target, subscore_loss
 from r2se.planner.model import Generalist
-from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, grpo_loss
+from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, grpo_loss, target_loss
 
 log = logging.getLogger("r2se.refine")
 
@@ -70,10 +73,36 @@ def _adapter_module(ens: AdapterEnsemble) -> torch.nn.Module:
     return _Adapters({n: p for n, p in ens.generalist.named_parameters() if n.endswith((".A", ".B"))})
 
 
+def imitation_weights(expert_nearest_pdms: np.ndarray, is_hard: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+    """Per-scene weight [N] of the imitation KL (AlgEngine's masks): 0 on hard cases unless
+    ``imitation_on_hard``, 0 where the imitation target (the vocabulary entry nearest the expert)
+    scores <= ``imitation_min_pdms`` (with the threshold 0 nothing is masked), else 1."""
+    w = np.ones(len(expert_nearest_pdms), dtype=np.float32)
+    if cfg.imitation_min_pdms > 0:
+        w[np.asarray(expert_nearest_pdms) <= cfg.imitation_min_pdms] = 0.0
+    if not cfg.imitation_on_hard:
+        w[np.asarray(is_hard, dtype=bool)] = 0.0
+    return w
+
+
+def gradient_shares(terms: dict[str, torch.Tensor], params: list[torch.Tensor]) -> dict[str, float]:
+    """The global gradient norm of each loss term over ``params`` (one backward per term; the graph is kept)."""
+    out = {}
+    for name, t in terms.items():
+        if not t.requires_grad:
+            out[f"gradnorm_{name}"] = 0.0
+            continue
+        gs = torch.autograd.grad(t, params, retain_graph=True, allow_unused=True)
+        out[f"gradnorm_{name}"] = float(torch.sqrt(sum((g.detach() ** 2).sum() for g in gs if g is not None)))
+    return out
+
+
 def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_index: np.ndarray, scores: np.ndarray,
            out_dir: str | Path, progress: bool = True, stop_after_epochs: int | None = None,
-           tensorboard: bool = True) -> AdapterEnsemble:
-    """Train the adapters; ``scores`` [N, M, 7] aligned with ``fs``; writes ``adapters.safetensors``."""
+           tensorboard: bool = True, hard_index: np.ndarray | None = None) -> AdapterEnsemble:
+    """Train the adapters; ``scores`` [N, M, 7] aligned with ``fs``; writes ``adapters.safetensors``.
+
+    ``hard_index``: which scenes are the mined hard cases (for ``imitation_on_hard``)."""
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -93,7 +122,9 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     # exact weights (a retrained generalist, e.g. on another CPU, invalidates the adapters), the RL set, the data
     key = to_json_dict({"refine": to_dict(cfg),
                         "generalist": hashlib.sha256(Path(generalist_path).read_bytes()).hexdigest()[:16],
-                        "rl": int(np.asarray(rl_index).sum()) * 1000003 % 2 ** 31 + len(rl_index), "data": fs.fingerprint})
+                        "rl": int(np.asarray(rl_index).sum()) * 1000003 % 2 ** 31 + len(rl_index), "data": fs.fingerprint,
+                        "hard": None if hard_index is None else hashlib.sha256(
+                            np.asarray(hard_index, dtype=np.int64).tobytes()).hexdigest()[:16]})
     last = out_dir / "last.safetensors"
     start, history = 0, []
     if last.exists():
@@ -117,13 +148,29 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     row_of = np.full(len(fs), -1, dtype=np.int64)
     row_of[uniq] = np.arange(len(uniq))
     pre_tokens, pre_ego, pre_q = precompute(generalist, fs, uniq)
+    pre_lp_gen = None
+    if cfg.objective == "dense_target":  # the generalist's own policy on the RL scenes (adapters still zero)
+        with torch.no_grad():
+            pre_lp_gen = torch.cat([generalist.plan_suffix(None if pre_q is None else pre_q[i:i + 256],
+                                                           pre_tokens[i:i + 256], pre_ego[i:i + 256])[0]
+                                    for i in range(0, len(uniq), 256)])
     w_sc = torch.tensor(pcfg.w_subscores)
+    # imitation masks: the PDMS of each scene's imitation target (the vocabulary entry nearest the expert)
+    near = ((vocab.numpy()[None] - fs.expert[:, None]) ** 2).sum(axis=(2, 3)).argmin(axis=1)  # [N]
+    is_hard = np.zeros(len(fs), dtype=bool)
+    if hard_index is not None:
+        is_hard[np.asarray(hard_index, dtype=np.int64)] = True
+    w_imi = imitation_weights(scores[np.arange(len(fs)), near, PDMS_COL], is_hard, cfg)  # [N]
+    rl_w = w_imi[np.asarray(rl_index)]
+    log.info("refine: %d RL scenes, imitation kept on %d (%.0f %%)", len(rl_index), int(rl_w.sum()), 100 * rl_w.mean())
+    inner_steps = 1 if cfg.objective != "sampled" else cfg.inner_steps  # no sampling: one step per batch
     bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=f"refine K={k}", unit="step", disable=not progress)
     for epoch in range(start, cfg.epochs):
         if stop_after_epochs is not None and epoch >= stop_after_epochs:
             break
         orders = member_orders(np.asarray(rl_index), k, epoch, cfg)  # [K, n_rl]
         sums: dict[str, float] = {}
+        shares_epoch: dict[str, float] = {}
         for step in range(steps):
             idx = orders[:, step * s_b:(step + 1) * s_b]  # [K, S]
             s = idx.shape[1]
@@ -137,25 +184,49 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
             expert = torch.from_numpy(fs.expert[flat])
             target = soft_target(vocab, expert, pcfg.sigma)  # [K S, M]
             sc_t = torch.from_numpy(scores[flat][..., list(CACHE_TO_HEADS)]).float()  # [K S, M, 5]
+            kl_w = torch.from_numpy(w_imi[flat])  # [K S] imitation mask
             cand = logp_old = None
-            for inner in range(cfg.inner_steps):
+            shares: dict[str, float] = {}
+            for inner in range(inner_steps):
                 with stacked(generalist):
                     lp, heads = generalist.plan_suffix(q, tokens, ego, members=1)  # [(K+1) S, M]
                 lp_m = lp[s:]  # [K S, M] member rows
-                if cand is None:
-                    cand = torch.multinomial(lp_m.detach().exp(), g_n, replacement=True, generator=gen)  # [K S, G]
-                    logp_old = torch.gather(lp_m, 1, cand).detach()
-                    sub = torch.from_numpy(np.take_along_axis(scores[flat], cand.numpy()[..., None], 1)).float()
-                    rewards = sub[..., PDMS_COL]  # [K S, G]
-                    costs = cost(sub[..., list(COST_COLS)])
-                logp_new = torch.gather(lp_m, 1, cand)
-                l_rl, st = grpo_loss(logp_new, logp_old, rewards, costs, cfg.w_reward, cfg.lam, cfg.is_clip)
+                if cfg.objective == "dense":  # every cached candidate, exact expectation under the member
+                    sub = torch.from_numpy(scores[flat]).float()  # [K S, M, 7]
+                    rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
+
+                    def rl_terms(w_r, lam_):
+                        return dense_loss(lp_m, rewards, costs, w_r, lam_)
+                elif cfg.objective == "dense_target":
+                    sub = torch.from_numpy(scores[flat]).float()  # [K S, M, 7]
+                    rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
+                    lp_gen = pre_lp_gen[rows]  # [K S, M]
+
+                    def rl_terms(w_r, lam_):
+                        return target_loss(lp_m, lp_gen, rewards, costs, w_r, lam_, cfg.tau)
+                else:
+                    if cand is None:
+                        cand = torch.multinomial(lp_m.detach().exp(), g_n, replacement=True, generator=gen)  # [K S, G]
+                        logp_old = torch.gather(lp_m, 1, cand).detach()
+                        sub = torch.from_numpy(np.take_along_axis(scores[flat], cand.numpy()[..., None], 1)).float()
+                        rewards = sub[..., PDMS_COL]  # [K S, G]
+                        costs = cost(sub[..., list(COST_COLS)])
+                    logp_new = torch.gather(lp_m, 1, cand)
+
+                    def rl_terms(w_r, lam_):
+                        return grpo_loss(logp_new, logp_old, rewards, costs, w_r, lam_, cfg.is_clip)
+                l_rl, st = rl_terms(cfg.w_reward, cfg.lam)
                 l_rl = l_rl * k  # mean over members' scenes -> sum over members (disjoint parameters)
                 imi = torch.log_softmax(heads["imi_logits"][s:], dim=1)
-                l_kl = kl_divergence(target, imi).mean()
+                l_kl = (kl_w * kl_divergence(target, imi)).mean()
                 l_sc = subscore_loss(heads["subscore_logits"][s:], sc_t, w_sc) if "subscore_logits" in heads \
                     else torch.zeros(())
                 loss = l_rl + cfg.alpha_pretrain * k * (l_kl + l_sc)
+                if step == 0 and inner == 0:  # each term's share of the adapters' gradient, once per epoch
+                    shares = gradient_shares({"reward": rl_terms(cfg.w_reward, 0.0)[0] * k,
+                                              "cost": rl_terms(0.0, cfg.lam)[0] * k,
+                                              "imitation_kl": cfg.alpha_pretrain * k * l_kl,
+                                              "subscore_bce": cfg.alpha_pretrain * k * l_sc}, params)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -165,12 +236,15 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                               zip(("NC", "DAC", "DDC", "TTC", "EP", "C"), range(6))}}
             for n, v in parts.items():
                 sums[n] = sums.get(n, 0.0) + v
+            if shares:
+                shares_epoch = shares
             if writer is not None:
                 for n, v in parts.items():
                     writer.add_scalar(f"refine/{n}", v, epoch * steps + step)
             bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, reward=f"{parts['reward_mean']:.3f}", IS=f"{parts['is_mean']:.2f}")
-        rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()}}
+            bar.set_postfix(epoch=epoch + 1, reward=f"{parts.get('expected_reward', parts['reward_mean']):.3f}")
+        rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()},
+               **{n: round(v, 5) for n, v in shares_epoch.items()}}
         history.append(rec)
         log.info("refine epoch %s", json.dumps(rec))
         save_checkpoint(last, view, {"key": key, "epoch": epoch + 1, "history": history,
