@@ -185,6 +185,15 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
             u["val_hard"], u["val_normal"] = uv[m], uv[~m]
     out["uncertainty"] = {k: {"mean": float(np.mean(v)), "median": float(np.median(v)), "n": int(len(v))}
                           for k, v in u.items() if len(v)}
+    from r2se.planner.checkpoint import read_checkpoint
+
+    grads = {}
+    for v in ("ID4", "ID2", "ID3"):
+        f = run.out / "refine" / v / "adapters.safetensors"
+        if f.exists():
+            last = read_checkpoint(f)[2]["history"][-1]
+            grads[v] = {k[len("gradnorm_"):]: last[k] for k in last if k.startswith("gradnorm_")}
+    out["gradient_norms_last_epoch"] = grads
     out["gate"] = {"auroc_specialist_better": auroc(u_test, s4 > g + 1e-9),
                    "auroc_generalist_fails": auroc(u_test, fail),
                    "specialist_share_on_failures": float(use[fail].mean()) if fail.any() else float("nan"),
@@ -285,6 +294,10 @@ def markdown(s: dict) -> str:
                   f"generalist fails' {gt['auroc_generalist_fails']:.2f}; the specialist plans "
                   f"{100 * gt['specialist_share_on_failures']:.0f}% of the failures and "
                   f"{100 * gt['specialist_share_elsewhere']:.0f}% of the other scenes."]
+        for v, gn in st.get("gradient_norms_last_epoch", {}).items():
+            if gn:
+                lines.append(f"- {v} gradient norms (last epoch's first step): " +
+                             ", ".join(f"{k} {val:.2f}" for k, val in gn.items()))
     lines += ["", f"Stage seconds: {s['stage_seconds']}", "", "![GPD fit](gpd_fit.png)", "",
               "![sigma sweep](sigma_sweep.png)", ""]
     return "\n".join(lines) + "\n"

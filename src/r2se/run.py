@@ -159,6 +159,7 @@ class Run:
         for split in ("train", "val", "test"):
             self.features(split)
         self.train_scores()
+        self.split_scores("val")  # the gate's sigma is chosen on val from every candidate's score
         return {"scenes": man["scenes"]}
 
     def stage_pretrain(self) -> dict:
@@ -173,7 +174,7 @@ class Run:
         return {}
 
     def split_scores(self, split: str) -> np.ndarray:
-        """The score cache [N, M, 7] of a split (train: built by the data stage; val: by calibrate)."""
+        """The score cache [N, M, 7] of a split (train and val are built by the data stage, once per benchmark)."""
         if split == "train":
             return self.train_scores()
         key = f"scores_{split}"
