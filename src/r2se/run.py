@@ -310,16 +310,16 @@ class Run:
             u = self.members_outputs(ens, self.features("train").subset(np.asarray(man["hard_index"])))["uncertainty"]
         np.save(out / "u_hard.npy", u)
         np.save(out / "u_val.npy", ov["uncertainty"])
-        fits = {}
+        fits, tails = {}, {}
         for kind in TAILS:
-            t = fit_tail(u, kind, gc.u0)
+            tails[kind] = t = fit_tail(u, kind, gc.u0)
             t.save(out / f"tail_{kind}.json")
             fits[kind] = t.params if kind not in ("percentile", "kde") else {"n": t.n}
         # sigma on the validation split: PDMS of the gated plan per grid value, read from the val score cache
         sv = self.split_scores("val")
         n = np.arange(len(val))
         g, sp = sv[n, ov["generalist_choice"], 6], sv[n, ov["specialist_choice"], 6]
-        p = fit_tail(u, gc.tail, gc.u0).cdf(ov["uncertainty"])
+        p = tails[gc.tail].cdf(ov["uncertainty"])  # the gate's tail, fitted above
         sweep = sigma_sweep(p, sp, g, tuple(gc.sigma_grid) + (gc.sigma,), gc.specialist_when)
         chosen = choose_sigma([r for r in sweep if r["sigma"] in gc.sigma_grid]) if gc.choose_sigma else gc.sigma
         gate = {"format": "r2se.gate/1", "sigma": chosen, "chosen_on": "val" if gc.choose_sigma else "config",
