@@ -45,8 +45,11 @@ def load_poses(path: str) -> np.ndarray:
             arr = np.asarray(obj, dtype=np.float64)
         else:
             raise BadInput(f"{path}: unknown extension {p.suffix!r}; give a .npy or .json array of shape [M, 8, 3]")
-    except (ValueError, TypeError, OSError) as exc:
-        raise BadInput(f"{path}: cannot read poses ({exc}); expected a numeric array of shape [M, 8, 3]") from None
+    except BadInput:
+        raise
+    except Exception as exc:  # json / npy header / dtype / overflow / nesting errors of a damaged file
+        raise BadInput(f"{path}: cannot read poses ({type(exc).__name__}: {str(exc)[:200]}); expected a numeric "
+                       "array of shape [M, 8, 3]") from None
     try:
         return check_plans(arr, source=str(path))
     except PlanError as exc:
@@ -59,7 +62,7 @@ def load_names(path: str, m: int) -> list[str]:
         return [""] * m
     try:
         obj = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return [""] * m
     if isinstance(obj, dict) and isinstance(obj.get("names"), list) and len(obj["names"]) == m:
         return [str(n) for n in obj["names"]]
@@ -284,7 +287,7 @@ def cmd_check(args: argparse.Namespace) -> int:
             planner = named[spec]()
         else:
             try:
-                planner, _ = load_planner(spec)
+                planner, _ = load_planner(spec, allow_nonfinite=True)  # the checker reports non-finite weights
             except ValueError as exc:
                 raise BadInput(f"{spec}: {exc} (or name a baseline: {', '.join(named)})") from None
         torch.manual_seed(0)
@@ -686,21 +689,73 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: stop at once, leave only complete files (every write is atomic)."""
+
+
+def _on_sigterm(signum, frame):  # noqa: ARG001
+    raise _Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command. Never a traceback: bad input is one line naming the file, the field and the fix
+    (exit 2); a failure of the machine (disk full, permissions) or of r2se itself is one line too
+    (exit 1; ``--verbose`` adds the traceback); Ctrl-C / SIGTERM exit 130 / 143 and a rerun resumes."""
+    import errno
+    import signal
+
+    from r2se.config import ConfigError
     from r2se.data.scene import SceneFormatError
+    from r2se.planner.checkpoint import CheckpointError
+    from r2se.sim.rollout import PlanError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (e.g. called from a test's worker thread)
+        previous = None
+    try:
         return int(args.func(args))
-    except (BadInput, SceneFormatError) as exc:
+    except (BadInput, SceneFormatError, ConfigError, PlanError, CheckpointError) as exc:
         print(f"r2se: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except _Terminated:
+        print("r2se: terminated (SIGTERM); every file written is complete, rerun the command to resume",
+              file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
-        print("r2se: interrupted", file=sys.stderr)
+        print("r2se: interrupted; every file written is complete, rerun the command to resume", file=sys.stderr)
         return 130
+    except OSError as exc:
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        fix = {errno.ENOSPC: "free disk space (or point --out elsewhere) and rerun; finished work is kept",
+               errno.EACCES: "choose a folder you can write to (--out) or fix its permissions",
+               errno.EROFS: "the file system is read-only: choose another --out",
+               errno.ENOENT: "check the path"}.get(exc.errno, "check the path and rerun")
+        print(f"r2se: error: {where}{exc.strerror or exc}; {fix}", file=sys.stderr)
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        return EXIT_BAD_INPUT if exc.errno in (errno.EACCES, errno.EROFS, errno.ENOENT, errno.EISDIR,
+                                               errno.ENOTDIR) else EXIT_ERROR
+    except MemoryError:
+        print("r2se: error: out of memory; use fewer --workers or a smaller batch", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as exc:  # a bug of r2se: one line, the traceback on request
+        print(f"r2se: internal error: {type(exc).__name__}: {str(exc)[:500]} (rerun with --verbose for the "
+              "traceback, and please report it)", file=sys.stderr)
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        return EXIT_ERROR
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

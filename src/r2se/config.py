@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,8 +108,53 @@ def to_json_dict(cfg: Any) -> dict:
     return json.loads(json.dumps(to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg))
 
 
-def from_dict(cls: type[T], data: dict, source: str = "config") -> T:
-    """Build ``cls`` from a (nested) dict; unknown keys are errors naming the source and the field."""
+def _type_name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+
+
+def check_value(value: Any, hint: Any, where: str) -> Any:
+    """``value`` checked against the field type ``hint`` (int, float, bool, str, X | None, tuple[...]);
+    returns it normalised (ints accepted for floats, lists become tuples). Raises ConfigError naming
+    ``where`` (the field) with what was expected."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return check_value(value, inner[0], where) if len(inner) == 1 else value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} = {value!r}: expected a list, e.g. [{'0.5, 0.9' if float in args else '...'}]")
+        elem = args[0] if args else Any
+        if len(args) == 2 and args[1] is Ellipsis or len(args) == 1:
+            return tuple(check_value(v, elem, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(check_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} = {value!r}: expected true or false")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} = {value!r}: expected an integer")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} = {value!r}: expected a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} = {value!r}: expected a finite number")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} = {value!r}: expected a string")
+        return value
+    return value
+
+
+def from_dict(cls: type[T], data: dict, source: str = "config", prefix: str = "") -> T:
+    """Build ``cls`` from a (nested) dict; unknown keys and values of the wrong type are errors naming
+    the source and the field."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping for {cls.__name__}, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
@@ -116,12 +162,22 @@ def from_dict(cls: type[T], data: dict, source: str = "config") -> T:
     kwargs = {}
     for k, v in data.items():
         if k not in names:
-            raise ConfigError(f"{source}: unknown field {k!r} of {cls.__name__}; known: {', '.join(sorted(names))}")
+            raise ConfigError(f"{source}: unknown field {prefix + k!r} of {cls.__name__}; known: "
+                              f"{', '.join(sorted(names))}")
         sub = hints[k]
-        if dataclasses.is_dataclass(sub) and isinstance(v, dict):
-            v = from_dict(sub, v, f"{source}: {k}")
-        elif isinstance(v, list):
-            v = tuple(v)
+        if dataclasses.is_dataclass(sub):
+            if isinstance(v, sub):
+                kwargs[k] = v
+                continue
+            if not isinstance(v, dict):
+                raise ConfigError(f"{source}: field {prefix + k!r} = {v!r}: expected a mapping of {sub.__name__} "
+                                  f"fields (in YAML `{k}: {{FIELD: VALUE}}`, or --set {prefix + k}.FIELD=VALUE)")
+            v = from_dict(sub, v, source, prefix=f"{prefix}{k}.")
+        else:
+            try:
+                v = check_value(v, sub, f"field {prefix + k!r}")
+            except ConfigError as exc:
+                raise ConfigError(f"{source}: {exc}") from None
         kwargs[k] = v
     try:
         return cls(**kwargs)
@@ -145,11 +201,18 @@ def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
             raise ConfigError(f"override {ov!r}: write KEY=VALUE, e.g. epochs=4 or model.d_model=128")
         key, val = ov.split("=", 1)
         parts = key.strip().split(".")
+        if not all(parts):
+            raise ConfigError(f"override {ov!r}: empty field name; write KEY=VALUE, e.g. refine.epochs=4")
         node = data
-        for p in parts[:-1]:
+        for i, p in enumerate(parts[:-1]):
+            if node.get(p) is not None and not isinstance(node.get(p), dict):
+                raise ConfigError(f"override {ov!r}: {'.'.join(parts[:i + 1])} is not a section")
             node[p] = dict(node.get(p) or {})
             node = node[p]
-        node[parts[-1]] = _parse_value(val)
+        try:
+            node[parts[-1]] = _parse_value(val)
+        except Exception as exc:  # yaml errors
+            raise ConfigError(f"override {ov!r}: the value is not valid YAML ({str(exc)[:120]})") from None
     return data
 
 
@@ -163,16 +226,22 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: Sequenc
     if path is not None:
         source = str(path)
         try:
-            loaded = yaml.safe_load(Path(path).read_text()) or {}
+            loaded = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
         except FileNotFoundError:
             raise ConfigError(f"{path}: config file not found") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{path}: is a folder; give a YAML file, e.g. configs/default.yaml") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read ({exc})") from None
+        except (yaml.YAMLError, RecursionError) as exc:
+            raise ConfigError(f"{path}: not valid YAML ({str(exc)[:200]})") from None
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: expected a mapping of field: value at the top level")
         data = _merge(data, loaded)
     data = apply_overrides(data, overrides)
-    return from_dict(cls, data, source if not overrides else f"{source} + overrides")
+    if overrides:
+        source = "--set overrides" if path is None else f"{path} + --set overrides"
+    return from_dict(cls, data, source)
 
 
 def _merge(a: dict, b: dict) -> dict:

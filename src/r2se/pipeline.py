@@ -6,6 +6,8 @@ Data-derived artifacts are shared by every run on the same benchmark and live un
 * ``vocab/m<M>-s<seed>.npz``            trajectory vocabulary (k-means++ over train expert futures)
 * ``features/<split>-s<seed>.npz``      sensor features + targets of a split (sensor seed)
 * ``score_cache/<vocab hash>/<split>/`` PDM sub-scores of every (scene, vocabulary entry) pair
+
+(``derived`` moves them elsewhere: ``r2se run`` does, for a benchmark it did not build.)
 """
 
 from __future__ import annotations
@@ -33,10 +35,14 @@ def shards(data: str | Path, split: str) -> list[Path]:
     return out
 
 
-def vocabulary(data: str | Path, m: int, seed: int = 0) -> Vocabulary:
+def _derived(data: str | Path, derived: str | Path | None) -> Path:
+    return Path(derived) if derived is not None else Path(data) / "derived"
+
+
+def vocabulary(data: str | Path, m: int, seed: int = 0, derived: str | Path | None = None) -> Vocabulary:
     from r2se.bench.build import iter_scenes
 
-    path = Path(data) / "derived" / "vocab" / f"m{m}-s{seed}.npz"
+    path = _derived(data, derived) / "vocab" / f"m{m}-s{seed}.npz"
     if path.exists():
         return Vocabulary.load(path)
     log.info("fitting a vocabulary of M = %d plans (k-means++, seed %d) on %s/train", m, seed, data)
@@ -50,15 +56,15 @@ def vocab_hash(poses: np.ndarray) -> str:
 
 
 def features(data: str | Path, split: str, seed: int = 0, workers: int | None = None,
-             progress: bool = True) -> FeatureSet:
-    return build_feature_set(shards(data, split), Path(data) / "derived" / "features" / f"{split}-s{seed}.npz",
+             progress: bool = True, derived: str | Path | None = None) -> FeatureSet:
+    return build_feature_set(shards(data, split), _derived(data, derived) / "features" / f"{split}-s{seed}.npz",
                              SensorConfig(), seed=seed, workers=workers, progress=progress)
 
 
 def score_cache(data: str | Path, voc: Vocabulary, split: str, tokens: np.ndarray, workers: int | None = None,
-                progress: bool = True) -> np.ndarray:
+                progress: bool = True, derived: str | Path | None = None) -> np.ndarray:
     """Scores [N, M, 7] aligned with ``tokens`` (built on first use, resumable)."""
-    out = Path(data) / "derived" / "score_cache" / vocab_hash(voc.poses)
+    out = _derived(data, derived) / "score_cache" / vocab_hash(voc.poses)
     build_score_cache(data, voc.poses, out, split=split, workers=workers, progress=progress)
     toks, scores = load_score_cache(out, split)
     pos = {t: i for i, t in enumerate(toks)}

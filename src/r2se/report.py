@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from r2se.data.io import atomic_write_bytes
+from r2se.data.io import atomic_savefig, atomic_write_bytes
 
 log = logging.getLogger("r2se.report")
 
@@ -55,7 +55,7 @@ def plot_gpd(u: np.ndarray, tail_path: Path, sigma: float, out: Path) -> None:
     ax.set_title("GPD fit on the hard cases; specialist where P_GPD(U) > sigma")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
+    atomic_savefig(fig, out)
     plt.close(fig)
 
 
@@ -221,7 +221,7 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
     ax2.set_ylabel("specialist share [%]")
     fig.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
-    fig.savefig(out / "sigma_sweep.png")
+    atomic_savefig(fig, out / "sigma_sweep.png")
     plt.close(fig)
     d0 = np.array([rows["ID0"][t]["PDMS"] for t in tokens]) - s1["PDMS"]
     order = np.argsort(d0, kind="stable")

@@ -30,18 +30,24 @@ import torch
 from r2se import pipeline
 from r2se.config import (ConfigError, GateConfig, MineConfig, PretrainConfig, RefineConfig, from_dict, load_config,
                          to_dict)
-from r2se.data.io import atomic_write_bytes
+from r2se.data.io import atomic_save_npy, atomic_write_bytes
 
 log = logging.getLogger("r2se.run")
 STAGES = ("data", "pretrain", "mine", "refine", "calibrate", "evaluate", "report")
 VARIANTS = {"ID4": {}, "ID2": {"w_reward": 0.0}, "ID3": {"alpha_pretrain": 0.0}}
+# stages recomputed from scratch when redone (pretrain and refine resume from their checkpoints instead)
+STATELESS_STAGES = ("mine", "calibrate", "evaluate", "report")
 
 
 @dataclass(frozen=True)
 class RunConfig:
     preset: str = "default"
     seed: int = 0
-    data: str = ""  # benchmark folder; default data/<preset>
+    # benchmark folder. Empty: data/<preset>, built (or completed) by the data stage with data_seed.
+    # A folder given here that already holds a benchmark is used as it is and never written to: its
+    # manifest is verified and recorded, and the derived caches go to <out>/derived.
+    data: str = ""
+    data_seed: int = 0  # seed of the benchmark the data stage builds itself
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     mine: MineConfig = field(default_factory=MineConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -58,6 +64,12 @@ class RunConfig:
         object.__setattr__(self, "sigma_sweep", tuple(float(s) for s in self.sigma_sweep))
         if self.preset not in ("smoke", "default", "large"):
             raise ConfigError(f"preset = {self.preset!r}: smoke, default or large")
+        if not all(0 <= s <= 1 for s in self.sigma_sweep):
+            raise ConfigError(f"sigma_sweep = {list(self.sigma_sweep)}: probabilities in [0, 1]")
+        if self.workers < 0:
+            raise ConfigError(f"workers = {self.workers}: 0 (one per core) or a positive number of processes")
+        if self.data_seed < 0:
+            raise ConfigError(f"data_seed = {self.data_seed}: a seed >= 0")
 
     @property
     def data_dir(self) -> Path:
@@ -79,7 +91,53 @@ def _write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, json.dumps(obj, indent=2, default=float).encode())
 
 
+def file_record(path: Path) -> dict:
+    """{sha256, size, mtime_ns} of a file (its content hash, and what tells cheaply that it changed)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    st = path.stat()
+    return {"sha256": h.hexdigest(), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def changed(path: Path, rec: dict) -> str:
+    """Why ``path`` no longer matches its record ("" if it does). Size and mtime unchanged: trusted;
+    otherwise the content hash decides (a copy or a touch with the same bytes is not a change)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return "missing"
+    if st.st_size != rec.get("size"):
+        return f"size {st.st_size} B, was {rec.get('size')} B (truncated or rewritten)"
+    if st.st_mtime_ns == rec.get("mtime_ns"):
+        return ""
+    return "" if file_record(path)["sha256"] == rec.get("sha256") else "content changed (sha256 differs)"
+
+
+# files of a stage folder that are not its artifact: its own bookkeeping, TensorBoard event files
+# (they carry wall-clock times) and temporary files of an interrupted write
+_NOT_ARTIFACTS = ("done.json", "config.json")
+
+
+def stage_artifacts(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.name not in _NOT_ARTIFACTS
+                  and "tensorboard" not in p.relative_to(folder).parts and not p.name.endswith(".tmp")
+                  and not p.name.startswith("."))
+
+
+class RunLocked(RuntimeError):
+    """Another r2se run holds the lock on this --out."""
+
+
 class Run:
+    """One run folder. Each stage's ``done.json`` records its key (its config and the content hashes of
+    the artifacts of every earlier stage, so a redone stage redoes what depends on it) and the hashes of
+    its own artifacts, which a rerun verifies (a truncated or changed artifact is redone, with a log
+    line saying why)."""
+
     def __init__(self, cfg: RunConfig, out: str | Path, progress: bool = True):
         self.cfg = cfg.seeded()
         self.out = Path(out)
@@ -87,42 +145,141 @@ class Run:
         self.workers = cfg.workers or None
         self.seconds: dict[str, float] = {}
         self._cache: dict = {}
+        self._lock_fh = None
 
     # ------------------------------------------------------------------ bookkeeping
-    def stage_key(self, stage: str) -> str:
+    def uses_foreign_data(self) -> bool:
+        """A ``data`` folder given in the config that held a benchmark before this run: it is used as it
+        is and never written to (decided once: a folder this run built stays its own)."""
+        if "foreign" not in self._cache:
+            m = self._marker("data")
+            if m is not None and "foreign_data" in m:
+                self._cache["foreign"] = bool(m["foreign_data"])
+            else:
+                self._cache["foreign"] = bool(self.cfg.data) and (self.cfg.data_dir / "manifest.json").exists()
+        return self._cache["foreign"]
+
+    @property
+    def derived_dir(self) -> Path:
+        """Where the data-derived caches (vocabulary, features, score caches) live: under the benchmark
+        when r2se built it, under the run folder for a benchmark it uses as it is."""
+        return self.out / "derived" if self.uses_foreign_data() else self.cfg.data_dir / "derived"
+
+    def _config_parts(self, stage: str) -> list:
         c = self.cfg
-        parts = {"data": [c.preset, c.data_dir.as_posix()], "pretrain": [to_dict(c.pretrain)],
+        parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [to_dict(c.pretrain)],
                  "mine": [to_dict(c.mine)], "refine": [to_dict(c.refine), c.ablations],
                  "calibrate": [to_dict(c.gate)], "evaluate": [to_dict(c.gate), c.sigma_sweep], "report": [1]}
-        upto = STAGES[: STAGES.index(stage) + 1]
-        return _key([parts[s] for s in upto])
+        return parts[stage]
+
+    def _marker(self, stage: str) -> dict | None:
+        try:
+            m = json.loads((self.out / stage / "done.json").read_text())
+            return m if isinstance(m, dict) else None
+        except (OSError, ValueError):
+            return None
+
+    def stage_key(self, stage: str) -> str | None:
+        """The stage's config and the output digests of every earlier stage; None if one is not done."""
+        i = STAGES.index(stage)
+        inputs = []
+        for s in STAGES[:i]:
+            m = self._marker(s)
+            if m is None or "outputs_digest" not in m:
+                return None
+            inputs.append(m["outputs_digest"])
+        return _key([self._config_parts(s) for s in STAGES[: i + 1]] + inputs)
+
+    def check_done(self, stage: str) -> tuple[bool, str]:
+        """(done, why not): the marker's key matches and every recorded artifact is unchanged."""
+        m = self._marker(stage)
+        if m is None:
+            return False, "not run yet" if not (self.out / stage).exists() else "no valid done.json"
+        key = self.stage_key(stage)
+        if m.get("key") != key:
+            return False, "its config or an earlier stage's output changed"
+        base = self.cfg.data_dir if stage == "data" else self.out / stage
+        for rel, rec in (m.get("outputs") or {}).items():
+            why = changed(base / rel, rec)
+            if why:
+                return False, f"{rel}: {why}"
+        return True, ""
 
     def done(self, stage: str) -> bool:
-        marker = self.out / stage / "done.json"
-        try:
-            return json.loads(marker.read_text())["key"] == self.stage_key(stage)
-        except (OSError, ValueError, KeyError):
-            return False
+        return self.check_done(stage)[0]
+
+    def _outputs(self, stage: str) -> dict[str, dict]:
+        if stage == "data":  # the benchmark's manifest and shards (not the shared derived caches)
+            d = self.cfg.data_dir
+            man = json.loads((d / "manifest.json").read_text())
+            rels = ["manifest.json"] + [sh["path"] for sh in man["shards"]]
+            return {rel: file_record(d / rel) for rel in rels}
+        folder = self.out / stage
+        return {p.relative_to(folder).as_posix(): file_record(p) for p in stage_artifacts(folder)}
 
     def finish(self, stage: str, seconds: float, extra: dict | None = None) -> None:
         _write_json(self.out / stage / "config.json", to_dict(self.cfg))
         from r2se.planner.checkpoint import compute_platform
 
+        outputs = self._outputs(stage)
+        digest = _key(sorted((k, v["sha256"]) for k, v in outputs.items()))
         _write_json(self.out / stage / "done.json", {"key": self.stage_key(stage), "seconds": round(seconds, 2),
-                                                     "platform": compute_platform(), **(extra or {})})
+                                                     "platform": compute_platform(), "outputs_digest": digest,
+                                                     "outputs": outputs, **(extra or {})})
+
+    def lock(self) -> None:
+        """An exclusive lock on ``<out>/run.lock`` for the whole run (released when the process ends, even
+        by kill -9). A second run on the same folder raises :class:`RunLocked` naming the holder."""
+        import fcntl
+        import os
+        import socket
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        fh = open(self.out / "run.lock", "a+")
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            fh.close()
+            raise RunLocked(f"{self.out}: another r2se run is using this folder ({holder}); wait for it to finish, "
+                            "or choose another --out") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        fh.flush()
+        self._lock_fh = fh
+
+    def unlock(self) -> None:
+        if self._lock_fh is not None:
+            self._lock_fh.close()  # closing releases the flock
+            self._lock_fh = None
 
     def run(self, force: tuple[str, ...] = ()) -> dict:
+        self.lock()
+        try:
+            return self._run(force)
+        finally:
+            self.unlock()
+
+    def _run(self, force: tuple[str, ...]) -> dict:
         from r2se.planner.checkpoint import compute_platform
 
         log.info("compute platform: %s (the same seed gives the same numbers only on the same kernels)",
                  compute_platform())
         first_forced = min((STAGES.index(f) for f in force), default=len(STAGES))
         for i, stage in enumerate(STAGES):
-            if i < first_forced and self.done(stage):
-                self.seconds[stage] = json.loads((self.out / stage / "done.json").read_text())["seconds"]
+            ok, why = self.check_done(stage) if i < first_forced else (False, "--force")
+            if ok:
+                self.seconds[stage] = float(self._marker(stage).get("seconds", 0.0))
                 log.info("stage %s: done (skipped)", stage)
                 continue
-            log.info("stage %s: running", stage)
+            log.info("stage %s: running (%s)", stage, why)
+            marker = self.out / stage / "done.json"
+            if marker.exists():
+                marker.unlink()  # from here on the stage is not done until it finishes again
+            if stage in STATELESS_STAGES:
+                self._clear(stage)
             t0 = time.perf_counter()
             extra = getattr(self, f"stage_{stage}")() or {}
             self.seconds[stage] = time.perf_counter() - t0
@@ -130,21 +287,31 @@ class Run:
             log.info("stage %s: finished in %.1f s", stage, self.seconds[stage])
         return json.loads((self.out / "report" / "summary.json").read_text())
 
+    def _clear(self, stage: str) -> None:
+        """Remove a recomputed stage's old artifacts (e.g. pictures of an earlier config)."""
+        import shutil
+
+        folder = self.out / stage
+        if folder.is_dir():
+            shutil.rmtree(folder)
+
     # ------------------------------------------------------------------ shared inputs
     def features(self, split: str):
         if split not in self._cache:
             self._cache[split] = pipeline.features(self.cfg.data_dir, split, self.cfg.pretrain.sensor_seed,
-                                                   workers=self.workers, progress=self.progress)
+                                                   workers=self.workers, progress=self.progress,
+                                                   derived=self.derived_dir)
         return self._cache[split]
 
     def vocab(self):
-        return pipeline.vocabulary(self.cfg.data_dir, self.cfg.pretrain.vocab_size, self.cfg.pretrain.vocab_seed)
+        return pipeline.vocabulary(self.cfg.data_dir, self.cfg.pretrain.vocab_size, self.cfg.pretrain.vocab_seed,
+                                   derived=self.derived_dir)
 
     def train_scores(self) -> np.ndarray:
         if "scores" not in self._cache:
             self._cache["scores"] = pipeline.score_cache(self.cfg.data_dir, self.vocab(), "train",
                                                          self.features("train").tokens, workers=self.workers,
-                                                         progress=self.progress)
+                                                         progress=self.progress, derived=self.derived_dir)
         return self._cache["scores"]
 
     @property
@@ -153,14 +320,34 @@ class Run:
 
     # ------------------------------------------------------------------ stages
     def stage_data(self) -> dict:
-        from r2se.bench.build import build
+        from r2se.bench.build import PRESETS, build, verify_benchmark
 
-        man = build(self.cfg.preset, self.cfg.data_dir, seed=0, workers=self.workers, progress=self.progress)
+        d = self.cfg.data_dir
+        if self.uses_foreign_data():  # the user's (or converted) benchmark: verified, recorded, never written
+            man = verify_benchmark(d)
+            log.info("data: using the benchmark in %s as it is (preset %s, seed %s, %s scenes); derived caches in %s",
+                     d, man.get("preset"), man.get("seed"), sum(man["scenes"].values()), self.derived_dir)
+        else:
+            mp = d / "manifest.json"
+            if mp.exists():
+                old = json.loads(mp.read_text())
+                if old.get("seed") != self.cfg.data_seed and old.get("preset") == self.cfg.preset:
+                    raise ConfigError(f"{mp}: this benchmark was built with seed {old.get('seed')}, the run asks for "
+                                      f"data_seed {self.cfg.data_seed}; use it with --set data_seed={old.get('seed')}, "
+                                      f"or build seed {self.cfg.data_seed} elsewhere with --set data=OTHER_FOLDER")
+            if self.cfg.preset not in PRESETS:
+                raise ConfigError(f"preset {self.cfg.preset!r}: unknown")
+            man = build(self.cfg.preset, d, seed=self.cfg.data_seed, workers=self.workers, progress=self.progress)
         for split in ("train", "val", "test"):
+            if man["scenes"].get(split, 0) < 1:
+                raise ConfigError(f"{d}/manifest.json: split {split!r} is empty; the pipeline needs scenes in train, "
+                                  "val and test (build a larger preset)")
             self.features(split)
         self.train_scores()
         self.split_scores("val")  # the gate's sigma is chosen on val from every candidate's score
-        return {"scenes": man["scenes"]}
+        return {"scenes": man["scenes"], "foreign_data": self.uses_foreign_data(),
+                "benchmark": {"preset": man.get("preset"), "seed": man.get("seed"),
+                              "config_hash": man.get("config_hash")}}
 
     def stage_pretrain(self) -> dict:
         from r2se.planner.imitation import pretrain
@@ -180,7 +367,8 @@ class Run:
         key = f"scores_{split}"
         if key not in self._cache:
             self._cache[key] = pipeline.score_cache(self.cfg.data_dir, self.vocab(), split, self.features(split).tokens,
-                                                    workers=self.workers, progress=self.progress)
+                                                    workers=self.workers, progress=self.progress,
+                                                    derived=self.derived_dir)
         return self._cache[key]
 
     def difficulty(self, split: str) -> dict[str, np.ndarray]:
@@ -213,6 +401,10 @@ class Run:
         mc = self.cfg.mine
         d = self.difficulty("train")
         hard, pdms = d["hard"], d["F_plan"]
+        if len(hard) == 0:
+            raise ConfigError(f"mine: no training scene is a hard case (eps {mc.eps_percent} % of {len(fs)} scenes with a "
+                              f"ceiling >= {mc.min_ceiling}); raise mine.eps_percent or lower mine.min_ceiling "
+                              "(e.g. --set mine.eps_percent=10), or use a larger preset")
         rl = rl_set(hard, fs.episode, fs.frame, fs.family, mc.clip_halfwidth, mc.n_normal_clips, mc.retrieval, mc.seed)
         role = dict(zip(rl["index"].tolist(), rl["role"].tolist()))
         rank = np.empty(len(fs), dtype=np.int64)
@@ -308,9 +500,16 @@ class Run:
         else:
             man = self.manifest()
             u = self.members_outputs(ens, self.features("train").subset(np.asarray(man["hard_index"])))["uncertainty"]
-        np.save(out / "u_hard.npy", u)
-        np.save(out / "u_val.npy", ov["uncertainty"])
+            if len(u) < 3:
+                raise ConfigError(f"calibrate: the tail fit needs >= 3 hard cases, mine found {len(u)}; raise "
+                                  "mine.eps_percent (e.g. --set mine.eps_percent=10), use gate.fit_on=val, or a larger "
+                                  "preset")
+        atomic_save_npy(out / "u_hard.npy", u)
+        atomic_save_npy(out / "u_val.npy", ov["uncertainty"])
         fits, tails = {}, {}
+        if len(u) < 3 or not np.isfinite(u).all():
+            raise ConfigError(f"calibrate: the tail fit needs >= 3 finite hard-case uncertainties, got {len(u)}; raise "
+                              "mine.eps_percent (e.g. --set mine.eps_percent=10) or use a larger preset")
         for kind in TAILS:
             tails[kind] = t = fit_tail(u, kind, gc.u0)
             t.save(out / f"tail_{kind}.json")
@@ -383,10 +582,38 @@ class Run:
         return {"PDMS_ID0": summary["ID0"]["test"]["PDMS"], "PDMS_ID1": summary["ID1"]["test"]["PDMS"]}
 
 
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"  # the repository's configs/ (preset defaults)
+
+
+def preset_config_path(preset: str) -> Path | None:
+    """``configs/<preset>.yaml``: the defaults of a preset (None when the file is not there)."""
+    p = CONFIG_DIR / f"{preset}.yaml"
+    return p if p.is_file() else None
+
+
 def load_run_config(path: str | None, overrides: list[str], preset: str | None, seed: int | None) -> RunConfig:
+    """Defaults <- ``configs/<preset>.yaml`` <- the ``--config`` file <- ``--set`` overrides <- --preset/--seed.
+
+    The preset is --preset, else ``preset`` of --set or of the config file, else ``default``; its
+    config file holds the settings that fit its size (e.g. smoke's eps and model widths)."""
+    import yaml
+
     over = list(overrides)
     if preset is not None:
         over.append(f"preset={preset}")
     if seed is not None:
         over.append(f"seed={seed}")
-    return load_config(RunConfig, path, over)
+    probe = load_config(RunConfig, path, over)  # validates the file and the overrides on their own
+    base = None
+    pp = preset_config_path(probe.preset)
+    if pp is not None and (path is None or Path(path).resolve() != pp.resolve()):
+        try:
+            base = yaml.safe_load(pp.read_text(encoding="utf-8")) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{pp}: cannot read the preset's config ({exc})") from None
+        if not isinstance(base, dict):
+            raise ConfigError(f"{pp}: expected a mapping of field: value at the top level")
+        log.debug("preset %s: defaults from %s", probe.preset, pp)
+    elif pp is None and probe.preset != "default":
+        log.warning("preset %s: no %s; using the built-in defaults", probe.preset, CONFIG_DIR / f"{probe.preset}.yaml")
+    return load_config(RunConfig, path, over, base=base)

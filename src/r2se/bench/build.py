@@ -190,6 +190,34 @@ def load_manifest(out: str | Path) -> dict:
     return json.loads(p.read_text())
 
 
+def verify_benchmark(out: str | Path) -> dict:
+    """The manifest of a benchmark folder, checked: its format, and every shard it lists present and a
+    readable shard. ValueError (a SceneFormatError) naming the file and the fix otherwise."""
+    from r2se.data.scene import SceneFormatError
+
+    p = Path(out) / "manifest.json"
+    try:
+        man = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SceneFormatError("<file>", f"no benchmark here; build one with `r2se data build --out {out}`",
+                               str(p)) from None
+    except (OSError, ValueError, RecursionError) as exc:
+        raise SceneFormatError("<file>", f"unreadable manifest ({exc})", str(p)) from None
+    if not isinstance(man, dict) or man.get("format") != "r2se.benchmark/1":
+        raise SceneFormatError("format", "expected 'r2se.benchmark/1' (write it with r2se data build)", str(p))
+    if not isinstance(man.get("shards"), list) or not isinstance(man.get("scenes"), dict):
+        raise SceneFormatError("shards", "expected a list of shards and a scenes count per split", str(p))
+    for i, sh in enumerate(man["shards"]):
+        if not isinstance(sh, dict) or not isinstance(sh.get("path"), str) or sh.get("split") not in SPLITS:
+            raise SceneFormatError(f"shards[{i}]", "expected {split, path, ...}", str(p))
+        f = (Path(out) / sh["path"]).resolve()
+        if Path(out).resolve() not in f.parents:
+            raise SceneFormatError(f"shards[{i}].path", f"{sh['path']!r} points outside the benchmark folder", str(p))
+        if not f.is_file():
+            raise SceneFormatError(f"shards[{i}].path", f"{sh['path']} is missing (an incomplete copy?)", str(p))
+    return man
+
+
 def iter_scenes(out: str | Path, split: str | None = None) -> Iterator:
     """Scenes of a built benchmark, shard by shard (optionally one split)."""
     man = load_manifest(out)

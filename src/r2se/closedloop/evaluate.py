@@ -57,6 +57,7 @@ def run_route(task: tuple[Route, str]) -> dict:
     except ImportError:  # pragma: no cover
         pass
     expert = expert_log(route)
+    failures, reason = 0, ""
     if name == "expert":
         log, replans = expert, 0
     else:
@@ -65,11 +66,12 @@ def run_route(task: tuple[Route, str]) -> dict:
         res = run_closed_loop(route.family, route.seed, planner, cfg, setup=setup_for(route), route_log=expert,
                               start=start_for(route))
         log, replans = res.log, res.replans
+        failures, reason = res.planner_failures, res.failure_reason
     on_map = RoadGeometry(log).on_map(log.ego[HISTORY_FRAMES:, :2])
     expert_on_map = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
     m = route_metrics(log, expert, HISTORY_FRAMES, on_map, collision_events(log, HISTORY_FRAMES), expert_on_map)
     return {"route": route.name, "ability": route.ability, "family": route.family, "seed": route.seed,
-            "planner": name, "replans": replans, **m}
+            "planner": name, "replans": replans, **m, "planner_failures": failures, "failure_reason": reason}
 
 
 PRESETS = {"smoke": {"per_ability": 1, "duration_s": 8.0},  # 5 routes: a quick look
@@ -159,7 +161,8 @@ def summarize(rows: list[dict]) -> dict:
 def write(rows: list[dict], summary: dict, out: str | Path) -> None:
     out = Path(out)
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    fields = list(dict.fromkeys(k for r in rows for k in r))  # rows journalled by older versions lack new columns
+    w = csv.DictWriter(buf, fieldnames=fields, restval="")
     w.writeheader()
     w.writerows(rows)
     atomic_write_bytes(out / "per_route.csv", buf.getvalue().encode())

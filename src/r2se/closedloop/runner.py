@@ -168,6 +168,26 @@ class ClosedLoopResult:
     off_map_frame: int | None  # frame at which the ego left the map (then it is stopped), else None
     log: EpisodeLog
     plans: list = field(default_factory=list)  # (frame, plan [9, 3] world rear-axle poses t = 0 ... 4 s) per replan
+    planner_failures: int = 0  # replans at which the planner raised or returned an unusable plan (the ego braked)
+    failure_reason: str = ""  # the first such failure
+
+
+def checked_plan(planner: Callable[[Scene], np.ndarray], scene: Scene) -> tuple[np.ndarray | None, str]:
+    """The planner's plan [8, 3] of ``scene``, or None and why it cannot be driven (an exception, a
+    wrong shape, a non-finite or implausible pose): the closed loop then brakes instead of crashing."""
+    from r2se.sim.rollout import PLAN_POSES, finite_mask, plausible_mask
+
+    try:
+        plan = np.asarray(planner(scene), dtype=np.float64)
+    except Exception as exc:  # the user's planner: its failure is the route's, not the evaluation's
+        return None, f"planner_error: {type(exc).__name__}: {str(exc)[:120]}"
+    if plan.shape != (PLAN_POSES, 3):
+        return None, f"bad_plan_shape {list(plan.shape)}"
+    if not finite_mask(plan[None])[0]:
+        return None, "non_finite_pose"
+    if not plausible_mask(plan[None])[0]:
+        return None, "implausible_pose"
+    return plan, ""
 
 
 def with_route_lanes(log: EpisodeLog, f0: int, route_log: EpisodeLog) -> EpisodeLog:
@@ -198,7 +218,8 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
     would (the open-loop scenes' routes are the expert's lanes likewise). Without it the route
     continues from the current lane through the map's first successors. ``start``: moves the ego
     to its start state after the reset (``r2se.closedloop.routes.start_for``)."""
-    state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0, "k": HISTORY_FRAMES, "plans": []}
+    state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0, "k": HISTORY_FRAMES, "plans": [],
+                   "failures": 0, "failure_reason": ""}
     route_xy = None if route_log is None else np.asarray(route_log.ego[:, :2])
     every = int(round(cfg.replan_s / DT))
 
@@ -224,7 +245,11 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
             except ValueError:  # no lane within the map radius: the ego has left the map; stop it
                 state["off_map"] = f
                 return {"acceleration": -cfg.max_brake, "steering": 0.0}
-            plan = np.asarray(planner(scene), dtype=np.float64)
+            plan, why = checked_plan(planner, scene)
+            if plan is None:  # brake to a stop: a plan that stays where the ego is
+                state["failures"] += 1
+                state["failure_reason"] = state["failure_reason"] or why
+                plan = np.zeros((len(PLAN_T_S) - 1, 3))
             world = relative_to_absolute(np.array([rear[0], rear[1], heading]), plan)
             rear_plan = np.vstack([[rear[0], rear[1], heading], world])
             state["plans"].append((f, rear_plan))
@@ -249,7 +274,8 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
                             off_road_frames=_off_road(log, closed),
                             distance_m=float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0,
                             replans=state["replans"], off_map_frame=state.get("off_map"), log=log,
-                            plans=state["plans"])
+                            plans=state["plans"], planner_failures=state["failures"],
+                            failure_reason=state["failure_reason"])
 
 
 def _off_road(log: EpisodeLog, closed: slice) -> int:

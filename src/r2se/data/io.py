@@ -209,6 +209,8 @@ def load_json(path: str | os.PathLike[str]) -> Any:
         return json.loads(text)
     except ValueError as exc:
         raise SceneFormatError("<json>", f"invalid JSON: {exc}", str(p)) from None
+    except RecursionError:
+        raise SceneFormatError("<json>", "nested too deeply to be a scene", str(p)) from None
 
 
 def load_scene(path: str | os.PathLike[str]) -> Scene:
@@ -234,6 +236,20 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_save_npy(path: str | os.PathLike[str], arr: np.ndarray) -> None:
+    """``np.save`` through :func:`atomic_write_bytes`."""
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr), allow_pickle=False)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def atomic_savefig(fig: Any, path: str | os.PathLike[str], **kwargs: Any) -> None:
+    """A matplotlib figure saved through :func:`atomic_write_bytes` (format from the suffix)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", **kwargs)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def save_scene(path: str | os.PathLike[str], scene: Scene, indent: int | None = None) -> None:
@@ -263,7 +279,11 @@ def pack_scenes(scenes: Iterable[Scene], extra: Mapping[str, Any] | None = None)
     """Columnar arrays of many scenes (the content of a ``.r2sb`` file)."""
     ego, agents, polys, lines, ref = _Packer(8), _Packer(6), _Packer(2), _Packer(2), _Packer(8)
     index: list[dict[str, Any]] = []
+    tokens: set[str] = set()
     for s in scenes:
+        if s.token in tokens:
+            raise SceneFormatError("token", f"duplicate token {s.token!r}: tokens must be unique within a shard")
+        tokens.add(s.token)
         ego.add(np.stack([getattr(s.ego, n) for n in EGO_FIELDS], axis=1))
         entry: dict[str, Any] = {
             "token": s.token,
@@ -299,13 +319,32 @@ def pack_scenes(scenes: Iterable[Scene], extra: Mapping[str, Any] | None = None)
     return out
 
 
+_WIDTHS = {"ego": 8, "agents": 6, "poly": 2, "line": 2, "ref": 8}
+
+
 class _Cursor:
-    def __init__(self, arrays: Mapping[str, np.ndarray], name: str):
-        self.data = arrays[f"{name}_data"]
-        self.off = arrays[f"{name}_off"]
+    """Reads the pieces of one flat table in order; the offsets are checked before the first read."""
+
+    def __init__(self, arrays: Mapping[str, np.ndarray], name: str, source: str | None):
+        for member in (f"{name}_data", f"{name}_off"):
+            if member not in arrays:
+                raise SceneFormatError(member, "missing member of the shard (re-export it with r2se scene convert)",
+                                       source)
+        self.data, self.off, self.name = arrays[f"{name}_data"], arrays[f"{name}_off"], name
+        w = _WIDTHS[name]
+        if self.data.ndim != 2 or self.data.shape[1] != w or self.data.dtype.kind not in "fiu":
+            raise SceneFormatError(f"{name}_data", f"expected a numeric table [N, {w}], got {self.data.dtype} "
+                                                   f"{list(self.data.shape)}", source)
+        off = self.off
+        if off.ndim != 1 or off.dtype.kind not in "iu" or len(off) < 1 or off[0] != 0 or off[-1] != len(self.data) \
+                or np.any(np.diff(off) < 0):
+            raise SceneFormatError(f"{name}_off", f"offsets must be integers rising from 0 to {len(self.data)} "
+                                                  "(the shard is corrupt: rebuild or re-export it)", source)
         self.i = 0
 
     def next(self) -> np.ndarray:
+        if self.i + 1 >= len(self.off):
+            raise SceneFormatError(f"{self.name}_off", "the index needs more pieces than the offsets hold")
         a, b = self.off[self.i], self.off[self.i + 1]
         self.i += 1
         return self.data[a:b]
@@ -315,12 +354,24 @@ def unpack_scenes(arrays: Mapping[str, np.ndarray], source: str | None = None) -
     """Inverse of :func:`pack_scenes`; every scene is validated again."""
     try:
         header = json.loads(bytes(np.asarray(arrays["index_json"], dtype=np.uint8)).decode("utf-8"))
-    except (KeyError, ValueError) as exc:
-        raise SceneFormatError("index_json", f"missing or unreadable bulk index ({exc})", source) from None
-    if header.get("format") != BULK_FORMAT:
-        raise SceneFormatError("format", f"expected {BULK_FORMAT!r}, got {header.get('format')!r}", source)
-    cur = {n: _Cursor(arrays, n) for n in ("ego", "agents", "poly", "line", "ref")}
-    for entry in header["scenes"]:
+    except (KeyError, ValueError, TypeError, RecursionError) as exc:
+        raise SceneFormatError("index_json", f"missing or unreadable bulk index ({type(exc).__name__}: {exc})",
+                               source) from None
+    if not isinstance(header, dict) or header.get("format") != BULK_FORMAT:
+        got = header.get("format") if isinstance(header, dict) else type(header).__name__
+        raise SceneFormatError("format", f"expected {BULK_FORMAT!r}, got {got!r}", source)
+    if not isinstance(header.get("scenes"), list):
+        raise SceneFormatError("index_json.scenes", "expected a list of scene entries", source)
+    cur = {n: _Cursor(arrays, n, source) for n in ("ego", "agents", "poly", "line", "ref")}
+    seen: set[str] = set()
+    for k, entry in enumerate(header["scenes"]):
+        if not isinstance(entry, dict):
+            raise SceneFormatError(f"index_json.scenes[{k}]", "expected an object", source)
+        token = entry.get("token")
+        if isinstance(token, str) and token in seen:
+            raise SceneFormatError(f"index_json.scenes[{k}].token", f"duplicate token {token!r}: tokens must be "
+                                                                    "unique within a shard", source)
+        seen.add(token if isinstance(token, str) else "")
         try:
             e = cur["ego"].next()
             ego = EgoTrack(**{n: e[:, i] for i, n in enumerate(EGO_FIELDS)})
@@ -361,6 +412,12 @@ def unpack_scenes(arrays: Mapping[str, np.ndarray], source: str | None = None) -
             )
         except SceneFormatError as err:
             raise SceneFormatError(f"scene {entry.get('token')!r}: {err.field}", err.problem, source) from None
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise SceneFormatError(f"index_json.scenes[{k}]", f"malformed entry ({type(exc).__name__}: {exc}); "
+                                   "the shard is corrupt: rebuild or re-export it", source) from None
+    for name, c in cur.items():
+        if c.i != len(c.off) - 1:
+            raise SceneFormatError(f"{name}_off", f"holds {len(c.off) - 1} pieces but the index uses {c.i}", source)
 
 
 def save_bulk(path: str | os.PathLike[str], scenes: Iterable[Scene], extra: Mapping[str, Any] | None = None) -> int:
@@ -389,20 +446,33 @@ def load_bulk(path: str | os.PathLike[str]) -> list[Scene]:
             arrays = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise SceneFormatError("<file>", "file not found", p) from None
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise SceneFormatError("<file>", f"not a readable {BULK_FORMAT} shard ({exc})", p) from None
+    except Exception as exc:  # zip, npy-header and member errors of a damaged or foreign file
+        raise SceneFormatError("<file>", f"not a readable {BULK_FORMAT} shard ({type(exc).__name__}: {exc})",
+                               p) from None
     return list(unpack_scenes(arrays, source=p))
 
 
 def json_dir_to_bulk(src_dir: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
     """Convert every ``*.json`` scene in ``src_dir`` (sorted by name) into one shard."""
     files = sorted(Path(src_dir).glob("*.json"))
-    return save_bulk(dst, (load_scene(f) for f in files))
+    scenes, seen = [], {}
+    for f in files:
+        s = load_scene(f)
+        if s.token in seen:
+            raise SceneFormatError("token", f"duplicate token {s.token!r} (also in {seen[s.token]}): tokens must be "
+                                            "unique within a shard", str(f))
+        seen[s.token] = f.name
+        scenes.append(s)
+    return save_bulk(dst, scenes)
 
 
 def bulk_to_json_dir(src: str | os.PathLike[str], dst_dir: str | os.PathLike[str]) -> int:
     """Write every scene of a shard as ``<token>.json`` into ``dst_dir``."""
-    scenes = load_bulk(src)
+    scenes = load_bulk(src)  # tokens are validated safe file names, unique within the shard
+    out = Path(dst_dir)
     for s in scenes:
-        save_scene(Path(dst_dir) / f"{s.token}.json", s)
+        path = out / f"{s.token}.json"
+        if path.resolve().parent != out.resolve():  # defence in depth: never write outside dst_dir
+            raise SceneFormatError("token", f"{s.token!r} would be written outside {out}", str(src))
+        save_scene(path, s)
     return len(scenes)

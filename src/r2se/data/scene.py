@@ -14,6 +14,7 @@ construction and raises :class:`SceneFormatError`, which names the file and the 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -29,6 +30,15 @@ EGO_FIELDS: tuple[str, ...] = ("t", "x", "y", "heading", "vx", "vy", "ax", "ay")
 AGENT_ARRAY_FIELDS: tuple[str, ...] = ("t", "x", "y", "heading", "vx", "vy")
 
 _T0_TOL_S = 1e-6  # [s] tolerance for "the ego has a sample at t = 0"
+# Magnitudes no physical scene has: a value beyond these is a unit or encoding error, rejected with
+# the field's name (a pose of 1e30 m would otherwise score 0 everywhere with no reason).
+POSITION_LIMIT_M = 1e6  # [m] |x|, |y| of poses, polygons and polylines
+LIMITS: dict[str, float] = {"t": 1e4, "x": POSITION_LIMIT_M, "y": POSITION_LIMIT_M, "heading": 1e3,  # [s] [m] [rad]
+                            "vx": 500.0, "vy": 500.0, "ax": 1e3, "ay": 1e3}  # [m/s] [m/s^2]
+SIZE_LIMIT_M = 1e3  # [m] box length / width
+DT_LIMIT_S = 10.0  # [s] sample interval
+# a token names files (<token>.json, caches, pictures): letters, digits, '_', '-', '.', not leading '.'
+TOKEN_PATTERN = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,199}")
 
 
 class SceneFormatError(ValueError):
@@ -49,17 +59,21 @@ class SceneFormatError(ValueError):
         return SceneFormatError(self.field, self.problem, source)
 
 
-def _array(value: Any, field_name: str, ndim: int = 1, width: int | None = None) -> np.ndarray:
-    """Convert ``value`` to a finite float64 array of the given rank, or raise naming the field."""
+def _array(value: Any, field_name: str, ndim: int = 1, width: int | None = None,
+           limit: float = POSITION_LIMIT_M) -> np.ndarray:
+    """Convert ``value`` to a finite float64 array of the given rank with |values| <= ``limit``, or
+    raise naming the field."""
     if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "fiub":
+            raise SceneFormatError(field_name, f"expected an array of numbers, got dtype {value.dtype}")
         arr = value.astype(np.float64, copy=False)
     else:
         if not isinstance(value, (list, tuple)):
             raise SceneFormatError(field_name, f"expected an array of numbers, got {type(value).__name__}")
         try:
             arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise SceneFormatError(field_name, f"expected an array of numbers ({exc})") from None
+        except (TypeError, ValueError, OverflowError, RecursionError) as exc:
+            raise SceneFormatError(field_name, f"expected an array of numbers ({type(exc).__name__}: {exc})") from None
     if ndim == 2 and arr.size == 0:
         arr = arr.reshape(0, width or 0)
     if arr.ndim != ndim or (width is not None and arr.shape[-1] != width):
@@ -71,18 +85,27 @@ def _array(value: Any, field_name: str, ndim: int = 1, width: int | None = None)
     if not math.isfinite(total) and not np.all(np.isfinite(arr)):
         bad = int(np.flatnonzero(~np.isfinite(arr.reshape(-1)))[0])
         raise SceneFormatError(field_name, f"non-finite number (NaN or inf) at flat index {bad}")
+    if arr.size and (arr.max() > limit or arr.min() < -limit):
+        bad = int(np.flatnonzero(np.abs(arr.reshape(-1)) > limit)[0])
+        raise SceneFormatError(field_name, f"|value| {abs(float(arr.reshape(-1)[bad])):.3g} at flat index {bad} exceeds "
+                                           f"{limit:g}: no physical scene has it (check the units)")
     arr.setflags(write=False)
     return arr
 
 
-def _number(value: Any, field_name: str, positive: bool = False) -> float:
+def _number(value: Any, field_name: str, positive: bool = False, limit: float = math.inf) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise SceneFormatError(field_name, f"expected a number, got {type(value).__name__}")
-    out = float(value)
+    try:
+        out = float(value)
+    except OverflowError:
+        raise SceneFormatError(field_name, "integer too large for a float64") from None
     if not np.isfinite(out):
         raise SceneFormatError(field_name, "non-finite number (NaN or inf)")
     if positive and out <= 0.0:
         raise SceneFormatError(field_name, f"must be > 0, got {out}")
+    if abs(out) > limit:
+        raise SceneFormatError(field_name, f"{out:g} exceeds {limit:g}: no physical scene has it (check the units)")
     return out
 
 
@@ -124,8 +147,8 @@ class VehicleParams:
 
     def __post_init__(self) -> None:
         for name in ("length", "width", "wheel_base"):
-            _number(getattr(self, name), f"vehicle.{name}", positive=True)
-        _number(self.rear_axle_to_center, "vehicle.rear_axle_to_center")
+            _number(getattr(self, name), f"vehicle.{name}", positive=True, limit=SIZE_LIMIT_M)
+        _number(self.rear_axle_to_center, "vehicle.rear_axle_to_center", limit=SIZE_LIMIT_M)
 
     @property
     def half_length(self) -> float:
@@ -150,7 +173,7 @@ class EgoTrack:
     ay: np.ndarray  # [m/s^2] ego frame
 
     def __post_init__(self) -> None:
-        arrays = {name: _array(getattr(self, name), f"ego.{name}") for name in EGO_FIELDS}
+        arrays = {name: _array(getattr(self, name), f"ego.{name}", limit=LIMITS[name]) for name in EGO_FIELDS}
         for name, arr in arrays.items():
             object.__setattr__(self, name, arr)
         _equal_lengths(arrays, "ego.")
@@ -190,9 +213,9 @@ class AgentTrack:
             raise SceneFormatError(
                 prefix + "type", f"unknown agent type {self.type!r}; use one of {', '.join(OBJECT_TYPES)}"
             )
-        object.__setattr__(self, "length", _number(self.length, prefix + "length", positive=True))
-        object.__setattr__(self, "width", _number(self.width, prefix + "width", positive=True))
-        arrays = {name: _array(getattr(self, name), prefix + name) for name in AGENT_ARRAY_FIELDS}
+        object.__setattr__(self, "length", _number(self.length, prefix + "length", positive=True, limit=SIZE_LIMIT_M))
+        object.__setattr__(self, "width", _number(self.width, prefix + "width", positive=True, limit=SIZE_LIMIT_M))
+        arrays = {name: _array(getattr(self, name), prefix + name, limit=LIMITS[name]) for name in AGENT_ARRAY_FIELDS}
         for name, arr in arrays.items():
             object.__setattr__(self, name, arr)
         _equal_lengths(arrays, prefix)
@@ -290,7 +313,7 @@ class ReferenceTrajectory:
     ay: np.ndarray
 
     def __post_init__(self) -> None:
-        arrays = {name: _array(getattr(self, name), f"reference.{name}") for name in EGO_FIELDS}
+        arrays = {name: _array(getattr(self, name), f"reference.{name}", limit=LIMITS[name]) for name in EGO_FIELDS}
         for name, arr in arrays.items():
             object.__setattr__(self, name, arr)
         _equal_lengths(arrays, "reference.")
@@ -317,7 +340,10 @@ class Scene:
 
     def __post_init__(self) -> None:
         _string(self.token, "token")
-        object.__setattr__(self, "dt", _number(self.dt, "dt", positive=True))
+        if not TOKEN_PATTERN.fullmatch(self.token):
+            raise SceneFormatError("token", f"{self.token[:80]!r} is not a safe file name: use 1-200 letters, digits, "
+                                            "'_', '-' or '.', not starting with '.' (tokens name files)")
+        object.__setattr__(self, "dt", _number(self.dt, "dt", positive=True, limit=DT_LIMIT_S))
         if self.log is not None:
             _string(self.log, "log")
         object.__setattr__(self, "agents", tuple(self.agents))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 from collections import defaultdict
 from pathlib import Path
 from typing import Callable, Iterable
@@ -22,21 +23,36 @@ from r2se.sim.pdms import SUBSCORES
 from r2se.sim.scorer import MetricCache
 
 TABLE_KEYS = ("NC", "DAC", "TTC", "C", "EP", "PDMS")
+log = logging.getLogger("r2se.eval")
+
+
+def _plan_or_reason(planner: Callable[[Scene], np.ndarray], scene: Scene) -> tuple[np.ndarray, str]:
+    """The planner's plan [8, 3] of ``scene``, or a NaN plan and the reason it failed (scored 0)."""
+    from r2se.sim.rollout import PLAN_POSES
+
+    try:
+        plan = np.asarray(planner(scene), dtype=np.float64)
+    except Exception as exc:  # the planner is the user's code: its failure is a score of 0, not an abort
+        return np.full((PLAN_POSES, 3), np.nan), f"planner_error: {type(exc).__name__}: {str(exc)[:120]}"
+    if plan.shape != (PLAN_POSES, 3):
+        return np.full((PLAN_POSES, 3), np.nan), f"bad_plan_shape {list(plan.shape)} (expected [{PLAN_POSES}, 3])"
+    return plan, ""
 
 
 def score_planners(scenes: Iterable[Scene], planners: dict[str, Callable[[Scene], np.ndarray]]) -> list[dict]:
-    """One row per (scene, planner): token, family, hard, planner and every sub-score."""
+    """One row per (scene, planner): token, family, hard, planner and every sub-score. A planner that
+    raises or returns a plan of the wrong shape scores 0 on that scene with the reason in ``reason``."""
     rows = []
     names = list(planners)
     for scene in scenes:
-        plans = np.stack([np.asarray(planners[n](scene), dtype=np.float64) for n in names])
-        table = MetricCache(scene).score(plans)
+        got = [_plan_or_reason(planners[n], scene) for n in names]
+        table = MetricCache(scene).score(np.stack([p for p, _ in got]))
         meta = scene.meta or {}
         for i, n in enumerate(names):
             row = {"token": scene.token, "family": meta.get("family", ""), "hard": bool(meta.get("hard", False)),
                    "planner": n}
             row.update({k: float(getattr(table, k)[i]) for k in SUBSCORES})
-            row["reason"] = table.reason[i]
+            row["reason"] = got[i][1] or table.reason[i]
             rows.append(row)
     return rows
 
@@ -112,6 +128,13 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
     _LEARNED = dict(learned or {})
     parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split}", progress=False)
     rows = [r for p in parts for r in p]
+    failed: dict = defaultdict(int)
+    for r in rows:
+        if r["reason"].startswith(("planner_error", "bad_plan_shape")):
+            failed[(r["planner"], r["reason"].split(":")[0].split(" [")[0])] += 1
+    for (planner, why), n in sorted(failed.items()):
+        log.warning("planner %s: %d of %d %s scenes scored 0 because of %s (see the reason column of per_scene.csv)",
+                    planner, n, sum(r["planner"] == planner for r in rows), split, why)
     rank = {n: k for k, n in enumerate(list(names) + list(_LEARNED))}
     rows.sort(key=lambda r: (r["token"], rank.get(r["planner"], 99)))
     return rows

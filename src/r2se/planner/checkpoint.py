@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
-import os
+import logging
 import platform
 import subprocess
 from pathlib import Path
@@ -15,10 +17,27 @@ from safetensors import safe_open
 from safetensors.torch import save
 
 FORMAT = "r2se.checkpoint/1"
+log = logging.getLogger("r2se.checkpoint")
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (missing, damaged, foreign, or not matching the planner)."""
+
+
+def tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    """One SHA-256 over every tensor's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        t = tensors[k].detach().contiguous().cpu()
+        h.update(f"{k}|{t.dtype}|{list(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
 def git_commit() -> str:
-    """HEAD of the repository holding this package (+"-dirty" with uncommitted changes), else "unknown"."""
+    """HEAD of the repository holding this package (+"-dirty" with uncommitted changes), else "unknown".
+    Asked once per process (``git status`` takes the index lock; a run saves many checkpoints)."""
     here = Path(__file__).resolve().parent
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10,
@@ -65,30 +84,47 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, meta: dict[str, An
             for k, v in st.items():
                 tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().clone().contiguous()
         meta = {**meta, "optim_param_groups": sd["param_groups"]}
-    data = save(tensors, metadata={"r2se": json.dumps({"format": FORMAT, **meta})})
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    from r2se.data.io import atomic_write_bytes
+
+    data = save(tensors, metadata={"r2se": json.dumps({"format": FORMAT, **meta}),
+                                   "sha256": tensors_sha256(tensors)})
+    atomic_write_bytes(path, data)
 
 
 def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], dict]:
-    """(model state, optimizer tensors, metadata) of a checkpoint; ValueError naming the file otherwise."""
+    """(model state, optimizer tensors, metadata) of a checkpoint, its checksum verified;
+    :class:`CheckpointError` naming the file otherwise."""
     try:
         with safe_open(str(path), framework="pt") as f:
-            meta = json.loads((f.metadata() or {}).get("r2se", "{}"))
+            raw = f.metadata() or {}
+            meta = json.loads(raw.get("r2se", "{}"))
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except FileNotFoundError:
-        raise ValueError(f"{path}: checkpoint not found") from None
+        raise CheckpointError(f"{path}: checkpoint not found") from None
     except Exception as exc:
-        raise ValueError(f"{path}: not a safetensors checkpoint ({exc})") from None
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r} "
-                         f"(write checkpoints with r2se pretrain)")
+        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({type(exc).__name__}: "
+                              f"{str(exc)[:200]}); the file is damaged or foreign: retrain or restore it") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else None
+        raise CheckpointError(f"{path}: metadata field 'format' is {got!r}, expected {FORMAT!r} "
+                              f"(write checkpoints with r2se pretrain)")
+    want = raw.get("sha256")
+    if want is None:
+        log.warning("%s: no checksum (written before checksums existed); its tensors are not verified", path)
+    elif tensors_sha256(tensors) != want:
+        raise CheckpointError(f"{path}: checksum mismatch: the tensors changed after the file was written (a damaged "
+                              "copy?); retrain or restore it")
     model = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
     optim = {k[len("optim."):]: v for k, v in tensors.items() if k.startswith("optim.")}
     return model, optim, meta
+
+
+def check_finite(state: dict[str, torch.Tensor], path: str | Path) -> None:
+    """CheckpointError if any floating tensor holds NaN or inf (a diverged training run)."""
+    for k, v in state.items():
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise CheckpointError(f"{path}: tensor {k!r} holds non-finite weights (NaN or inf): the training run "
+                                  "diverged; retrain (e.g. with a lower lr) before evaluating it")
 
 
 def optimizer_state(optim_tensors: dict[str, torch.Tensor], param_groups: list) -> dict:

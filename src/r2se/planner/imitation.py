@@ -131,8 +131,13 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
     total = steps_per_epoch * cfg.epochs
     start_epoch, history = 0, []
     last = out_dir / "last.safetensors"
+    meta = None
     if last.exists():
-        model_sd, optim_t, meta = read_checkpoint(last)
+        try:
+            model_sd, optim_t, meta = read_checkpoint(last)
+        except ValueError as exc:  # a damaged resume checkpoint: start over rather than stop
+            log.warning("cannot resume from %s (%s): starting from scratch", last, exc)
+    if meta is not None:
         if meta.get("config") == to_json_dict(cfg) and meta.get("data_fingerprint") == train.fingerprint \
                 and meta.get("kind") == kind:
             planner.load_state_dict(model_sd)
@@ -219,12 +224,28 @@ def validate(planner: Planner, fs: FeatureSet, cfg: PretrainConfig, batch: int =
     return {"val_kl": round(float(torch.cat(kls).mean()), 5), "val_l2_m": round(float(torch.cat(l2s).mean()), 4)}
 
 
-def load_planner(path: str | Path) -> tuple[Planner, dict]:
-    """A planner and its metadata from a ``r2se pretrain`` checkpoint (safetensors: runs no code)."""
+def load_planner(path: str | Path, allow_nonfinite: bool = False) -> tuple[Planner, dict]:
+    """A planner and its metadata from a ``r2se pretrain`` checkpoint (safetensors: runs no code).
+    Refuses (CheckpointError) a checkpoint without its config, with other shapes or missing tensors,
+    and, unless ``allow_nonfinite``, one with non-finite weights."""
+    from r2se.config import ConfigError
+    from r2se.planner.checkpoint import CheckpointError, check_finite
+
     model_sd, _, meta = read_checkpoint(path)
-    cfg = from_dict(PretrainConfig, meta["config"], f"{path}: metadata config")
-    planner = build_planner(meta["kind"], model_sd["vocabulary"].numpy(), cfg.model, cfg.seed)
-    planner.load_state_dict(model_sd)
+    for key in ("config", "kind"):
+        if key not in meta:
+            raise CheckpointError(f"{path}: metadata has no {key!r} (not written by r2se pretrain); retrain it")
+    if "vocabulary" not in model_sd:
+        raise CheckpointError(f"{path}: tensor 'model.vocabulary' missing; retrain it with r2se pretrain")
+    try:
+        cfg = from_dict(PretrainConfig, meta["config"], f"{path}: metadata config")
+        planner = build_planner(meta["kind"], model_sd["vocabulary"].numpy(), cfg.model, cfg.seed)
+        planner.load_state_dict(model_sd)
+    except (ConfigError, ValueError, KeyError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: does not match the planner it names ({type(exc).__name__}: "
+                              f"{str(exc)[:300]}); retrain it with this version of r2se") from None
+    if not allow_nonfinite:
+        check_finite(model_sd, path)
     planner.eval()
     return planner, meta
 

@@ -122,13 +122,18 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     # exact weights (a retrained generalist, e.g. on another CPU, invalidates the adapters), the RL set, the data
     key = to_json_dict({"refine": to_dict(cfg),
                         "generalist": hashlib.sha256(Path(generalist_path).read_bytes()).hexdigest()[:16],
-                        "rl": int(np.asarray(rl_index).sum()) * 1000003 % 2 ** 31 + len(rl_index), "data": fs.fingerprint,
+                        "rl": hashlib.sha256(np.asarray(rl_index, dtype=np.int64).tobytes()).hexdigest()[:16],
+                        "data": fs.fingerprint,
                         "hard": None if hard_index is None else hashlib.sha256(
                             np.asarray(hard_index, dtype=np.int64).tobytes()).hexdigest()[:16]})
     last = out_dir / "last.safetensors"
     start, history = 0, []
+    meta = {}
     if last.exists():
-        sd, optim_t, meta = read_checkpoint(last)
+        try:
+            sd, optim_t, meta = read_checkpoint(last)
+        except ValueError as exc:  # a damaged resume checkpoint: start over rather than stop
+            log.warning("cannot resume from %s (%s): starting from scratch", last, exc)
         if meta.get("key") == key:
             view.load_state_dict(sd)
             opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))

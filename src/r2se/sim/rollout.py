@@ -34,8 +34,8 @@ def check_plans(poses: np.ndarray, source: str = "poses") -> np.ndarray:
     """
     try:
         arr = np.asarray(poses, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise PlanError(f"{source}: expected numbers of shape [M, 8, 3] ({exc})") from None
+    except (TypeError, ValueError, OverflowError, RecursionError) as exc:
+        raise PlanError(f"{source}: expected numbers of shape [M, 8, 3] ({type(exc).__name__}: {exc})") from None
     if arr.ndim == 2:
         arr = arr[None]
     if arr.ndim != 3 or arr.shape[1:] != (PLAN_POSES, 3):
@@ -43,7 +43,19 @@ def check_plans(poses: np.ndarray, source: str = "poses") -> np.ndarray:
             f"{source}: expected shape [M, {PLAN_POSES}, 3] (x, y, heading at t = 0.5 ... 4.0 s in the ego "
             f"rear-axle frame), got {list(arr.shape)}"
         )
+    if len(arr) == 0:
+        raise PlanError(f"{source}: no candidates (shape [0, {PLAN_POSES}, 3]); give at least one plan")
     return arr
+
+
+PLAN_LIMIT_M = 1e3  # [m] |x|, |y| of a plan pose in 4 s (250 m/s): beyond it the plan is scored 0, "implausible_pose"
+PLAN_HEADING_LIMIT_RAD = 1e2  # [rad]
+
+
+def plausible_mask(poses: np.ndarray) -> np.ndarray:
+    """[M] True where a (finite) plan stays within :data:`PLAN_LIMIT_M` and :data:`PLAN_HEADING_LIMIT_RAD`."""
+    a = np.abs(poses)
+    return (a[..., :2].max(axis=(1, 2)) <= PLAN_LIMIT_M) & (a[..., 2].max(axis=1) <= PLAN_HEADING_LIMIT_RAD)
 
 
 def finite_mask(poses: np.ndarray) -> np.ndarray:

@@ -29,9 +29,13 @@ from r2se.sim.collision import find_hits
 from r2se.sim.map_layers import GridFrame, PolygonLayer
 from r2se.sim.observation import Observation, build_observation
 from r2se.sim.pdms import ScoreTable, aggregate, ep_against_reference, normalized_progress
-from r2se.sim.rollout import SIM_DT_S, check_plans, finite_mask, interpolate_plans, rollout, sample_reference
+from r2se.sim.rollout import (SIM_DT_S, check_plans, finite_mask, interpolate_plans, plausible_mask, rollout,
+                              sample_reference)
 from r2se.sim.subscores import ScorerConfig
 from r2se.sim.tracker import TrackerConfig
+
+SCORE_CHUNK = 4096  # candidates simulated at once (~16 MB of states each block): bounded memory for any M
+PRESIMULATED_MAX = 65536  # a presimulated set (the score cache's vocabulary) is matched up to this size
 
 
 def _bit_mask(indices: list[int], n: int) -> np.ndarray:
@@ -165,28 +169,40 @@ class MetricCache:
         )
 
     # ---------------------------------------------------------------- scoring
-    def score(self, poses: np.ndarray | Sequence) -> ScoreTable:
-        """PDMS and sub-scores of candidate plans [M, 8, 3] (ego rear-axle frame at t0)."""
+    def score(self, poses: np.ndarray | Sequence, chunk: int = SCORE_CHUNK) -> ScoreTable:
+        """PDMS and sub-scores of candidate plans [M, 8, 3] (ego rear-axle frame at t0).
+
+        Candidates are simulated and evaluated ``chunk`` at a time, so memory stays bounded for
+        any M (each candidate's sub-scores are independent of the others'; only the EP
+        normalisation looks across candidates, and it runs on the [M] columns at the end)."""
         poses = check_plans(poses)
         m = len(poses)
         reason = [""] * m
         ok = finite_mask(poses)
         for i in np.flatnonzero(~ok):
             reason[i] = "non_finite_pose"
+        with np.errstate(invalid="ignore"):
+            wild = ok & ~plausible_mask(poses)
+        for i in np.flatnonzero(wild):
+            reason[i] = "implausible_pose"
+        ok &= ~wild
         cols = {k: np.zeros(m) for k in ("NC", "DAC", "DDC", "TTC", "C", "raw")}
-        idx = np.flatnonzero(ok)
-        if len(idx):
-            key = poses[idx].tobytes()
+        idx_all = np.flatnonzero(ok)
+        key = poses[idx_all].tobytes() if self._presimulated and len(idx_all) <= PRESIMULATED_MAX else None
+        blocks = [idx_all] if key in self._presimulated else [idx_all[s:s + chunk] for s in range(0, len(idx_all), chunk)]
+        for idx in blocks:
+            if not len(idx):
+                continue
             with np.errstate(over="ignore", invalid="ignore"):
-                states = self._presimulated.get(key)
+                states = self._presimulated.get(key) if key is not None and len(blocks) == 1 else None
                 if states is None:
                     states = self.simulate(poses[idx])
             good = np.isfinite(states).all(axis=(1, 2))
             for i in idx[~good]:
                 reason[i] = "simulation_diverged"
+            ev = self._preevaluated.get(key) if (good.all() and key is not None and len(blocks) == 1) else None
             idx = idx[good]
             if len(idx):
-                ev = self._preevaluated.get(key) if good.all() else None
                 if ev is None:
                     ev = self._evaluate(states if good.all() else states[good])
                 cols["NC"][idx], cols["DAC"][idx], cols["DDC"][idx] = ev.nc, ev.dac, ev.ddc
