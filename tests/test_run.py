@@ -122,3 +122,125 @@ def test_carla_check_drives_a_run_planner_through_the_adapter(smoke_run, tmp_pat
     conf.write_text(f"run: {smoke_run}\nplanner: r2se_nope\n")
     assert main(["carla", "check", str(conf)]) == 2
     assert main(["carla", "agent"]) == 0 and capsys.readouterr().out.strip().endswith("agent.py")
+
+
+def _copy(smoke_run, tmp_path, name="copy"):
+    import shutil
+
+    dst = tmp_path / name
+    shutil.copytree(smoke_run, dst, ignore=shutil.ignore_patterns("run.lock", "closedloop", "refine_online"))
+    return dst
+
+
+def _rerun(out, smoke_data, *extra):
+    return main(["run", "--config", str(CONFIG), "--set", f"data={smoke_data}", "--out", str(out), "--no-progress",
+                 *extra])
+
+
+def _stamps(out):
+    return {st: (out / st / "done.json").stat().st_mtime_ns for st in STAGES}
+
+
+def test_a_changed_input_redoes_what_depends_on_it(smoke_run, smoke_data, tmp_path, caplog):
+    """Keys hold the content hashes of earlier stages' outputs: a new calibrate output redoes evaluate and
+    report, not the stages before it; a truncated artifact is noticed and its stage redone."""
+    out = _copy(smoke_run, tmp_path)
+    before = _stamps(out)
+    marker = json.loads((out / "calibrate" / "done.json").read_text())
+    marker["outputs_digest"] = "0" * 16  # as if calibrate had produced something else
+    (out / "calibrate" / "done.json").write_text(json.dumps(marker))
+    caplog.set_level("INFO", logger="r2se.run")
+    assert _rerun(out, smoke_data) == 0
+    after = _stamps(out)
+    assert [s for s in STAGES if after[s] != before[s]] == ["calibrate", "evaluate", "report"] or \
+        [s for s in STAGES if after[s] != before[s]] == ["evaluate", "report"]
+    assert "stage evaluate: running (its config or an earlier stage's output changed)" in caplog.text
+    # a truncated artifact: its stage is redone, with the reason in the log
+    csv = out / "evaluate" / "per_scene.csv"
+    csv.write_bytes(csv.read_bytes()[:100])
+    caplog.clear()
+    assert _rerun(out, smoke_data) == 0
+    assert "stage evaluate: running (per_scene.csv: size 100 B" in caplog.text
+    assert csv.stat().st_size > 100
+    # a truncated final checkpoint: pretrain is redone (it resumes from its last epoch's checkpoint)
+    model = out / "pretrain" / "generalist" / "model.safetensors"
+    model.write_bytes(model.read_bytes()[:1000])
+    caplog.clear()
+    assert _rerun(out, smoke_data) == 0
+    assert "stage pretrain: running (generalist/model.safetensors: size 1000 B" in caplog.text
+    assert json.loads((out / "report" / "summary.json").read_text())["ID0"] == \
+        json.loads((smoke_run / "report" / "summary.json").read_text())["ID0"]
+
+
+def test_stale_report_files_are_removed(smoke_run, smoke_data, tmp_path):
+    out = _copy(smoke_run, tmp_path)
+    (out / "report" / "scene_old_config.png").write_bytes(b"old")
+    assert _rerun(out, smoke_data, "--force", "report") == 0
+    assert not (out / "report" / "scene_old_config.png").exists()
+
+
+def test_a_second_run_on_the_same_out_is_refused(smoke_run, smoke_data, tmp_path, capsys):
+    from r2se.run import Run, load_run_config
+
+    out = _copy(smoke_run, tmp_path)
+    holder = Run(load_run_config(str(CONFIG), [f"data={smoke_data}"], None, None), out)
+    holder.lock()
+    try:
+        assert _rerun(out, smoke_data) == 2
+        err = capsys.readouterr().err
+        assert "another r2se run is using this folder" in err and f"pid {__import__('os').getpid()}" in err
+    finally:
+        holder.unlock()
+    assert _rerun(out, smoke_data) == 0  # released
+
+
+def test_a_given_benchmark_is_used_as_it_is(smoke_run, smoke_data):
+    """data=DIR with a benchmark in it: never rebuilt or written; its caches live in the run folder."""
+    marker = json.loads((smoke_run / "data" / "done.json").read_text())
+    assert marker["foreign_data"] is True and marker["benchmark"]["preset"] == "smoke"
+    assert (smoke_run / "derived" / "features").is_dir()
+    man = json.loads((smoke_data / "manifest.json").read_text())
+    assert set(marker["outputs"]) == {"manifest.json", *(sh["path"] for sh in man["shards"])}
+
+
+def test_the_data_seed_of_an_existing_default_benchmark_is_checked(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data" / "smoke").mkdir(parents=True)
+    (tmp_path / "data" / "smoke" / "manifest.json").write_text(json.dumps(
+        {"format": "r2se.benchmark/1", "preset": "smoke", "seed": 11, "scenes": {}, "shards": []}))
+    assert main(["run", "--preset", "smoke", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "built with seed 11" in err and "data_seed=11" in err
+    assert json.loads((tmp_path / "data" / "smoke" / "manifest.json").read_text())["seed"] == 11  # untouched
+
+
+def test_preset_uses_its_config_file():
+    from r2se.run import load_run_config
+
+    smoke = load_run_config(None, [], "smoke", None)
+    assert smoke.pretrain.vocab_size == 64 and smoke.mine.eps_percent == 10 and smoke.refine.adapters.k == 3
+    assert load_run_config(None, ["refine.epochs=5"], "smoke", None).refine.epochs == 5  # --set still wins
+    assert load_run_config(None, [], "default", None).pretrain.vocab_size == 256
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("seed=abc", "field 'seed' = 'abc': expected an integer"),
+    ("pretrain.epochs=2.5", "field 'pretrain.epochs' = 2.5: expected an integer"),
+    ("pretrain.lr=.inf", "field 'pretrain.lr' = inf: expected a finite number"),
+    ("pretrain=3", "field 'pretrain' = 3: expected a mapping"),
+    ("workers=-1", "workers = -1"),
+    ("sigma_sweep=[2.0]", "sigma_sweep = [2.0]"),
+    ("ablations=1", "field 'ablations' = 1: expected true or false"),
+    ("refine.imitation_on_hard=0", "expected true or false"),
+    ("refine.nope=1", "unknown field 'refine.nope'"),
+])
+def test_bad_values_are_named_before_any_work(override, needle, tmp_path, capsys):
+    assert main(["run", "--set", override, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1 and "overrides + overrides" not in err
+    assert not (tmp_path / "x").exists()  # nothing ran
+
+
+def test_config_folder_is_a_clean_error(tmp_path, capsys):
+    assert main(["run", "--config", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    assert "is a folder" in capsys.readouterr().err

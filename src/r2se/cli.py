@@ -302,7 +302,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from r2se.config import ConfigError
     from r2se.report import aggregate
-    from r2se.run import STAGES, Run, load_run_config
+    from r2se.run import STAGES, Run, RunLocked, load_run_config
 
     try:
         cfg = load_run_config(args.config, args.set or [], args.preset, args.seed)
@@ -318,7 +318,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     outs = []
     for seed in seeds:
         out = (base / f"{cfg.preset}-s{seed}") if (args.seeds or not args.out) else base
-        summary = Run(replace(cfg, seed=seed), out, progress=not args.no_progress).run(force=tuple(args.force or ()))
+        try:
+            summary = Run(replace(cfg, seed=seed), out, progress=not args.no_progress).run(force=tuple(args.force or ()))
+        except RunLocked as exc:
+            raise BadInput(str(exc)) from None
         outs.append(out)
         if len(seeds) == 1:
             print((out / "report" / "report.md").read_text())
@@ -720,7 +723,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (BadInput, SceneFormatError, ConfigError, PlanError, CheckpointError) as exc:
-        print(f"r2se: error: {exc}", file=sys.stderr)
+        print(f"r2se: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return EXIT_BAD_INPUT
     except _Terminated:
         print("r2se: terminated (SIGTERM); every file written is complete, rerun the command to resume",
@@ -735,7 +738,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                errno.EACCES: "choose a folder you can write to (--out) or fix its permissions",
                errno.EROFS: "the file system is read-only: choose another --out",
                errno.ENOENT: "check the path"}.get(exc.errno, "check the path and rerun")
-        print(f"r2se: error: {where}{exc.strerror or exc}; {fix}", file=sys.stderr)
+        print(f"r2se: error: {where}{' '.join(str(exc.strerror or exc).split())}; {fix}", file=sys.stderr)
         if args.verbose:
             import traceback
 
@@ -746,7 +749,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("r2se: error: out of memory; use fewer --workers or a smaller batch", file=sys.stderr)
         return EXIT_ERROR
     except Exception as exc:  # a bug of r2se: one line, the traceback on request
-        print(f"r2se: internal error: {type(exc).__name__}: {str(exc)[:500]} (rerun with --verbose for the "
+        print(f"r2se: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:500]} (rerun with --verbose for the "
               "traceback, and please report it)", file=sys.stderr)
         if args.verbose:
             import traceback

@@ -7,8 +7,14 @@ from typing import Callable, Iterable, Sequence
 
 
 def _init_worker() -> None:
+    import signal
+
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    # the parent handles Ctrl-C and SIGTERM (the CLI turns SIGTERM into a clean stop); a worker ignores
+    # Ctrl-C and dies at once on SIGTERM, which is how Pool.terminate() stops it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: str = "", progress: bool = True,

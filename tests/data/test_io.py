@@ -2,6 +2,7 @@
 
 import copy
 import json
+import re
 
 import numpy as np
 import pytest
@@ -141,3 +142,66 @@ def test_bulk_bad_file(tmp_path):
     np.savez(tmp_path / "x.npz", a=np.zeros(3))
     with pytest.raises(SceneFormatError, match="index_json"):
         load_bulk(tmp_path / "x.npz")
+
+
+@pytest.mark.parametrize("token", ["../../x", "/abs/path", "a/b", ".hidden", "", "x" * 201, "sp ace", "é"])
+def test_unsafe_tokens_are_rejected(token):
+    raw = raw_scene()
+    raw["token"] = token
+    with pytest.raises(SceneFormatError, match="token"):
+        scene_from_dict(raw)
+
+
+@pytest.mark.parametrize("mutate,needle", [
+    (lambda d: d["ego"]["x"].__setitem__(0, 1e30), "ego.x"),
+    (lambda d: d["agents"][0]["y"].__setitem__(0, -2e6), "agents[crossing_car].y"),
+    (lambda d: d["map"]["lanes"][0]["centerline"].__setitem__(0, [5e6, 0.0]), "centerline"),
+    (lambda d: d["ego"]["vx"].__setitem__(0, 1e4), "ego.vx"),
+    (lambda d: d["agents"][0].__setitem__("length", 1e5), "length"),
+    (lambda d: d.__setitem__("dt", 100.0), "dt"),
+    (lambda d: d["ego"]["x"].__setitem__(0, 10 ** 400), "ego.x"),
+])
+def test_values_no_physical_scene_has_are_rejected(mutate, needle):
+    raw = raw_scene()
+    mutate(raw)
+    with pytest.raises(SceneFormatError, match=re.escape(needle)):
+        scene_from_dict(raw)
+
+
+def test_convert_never_writes_outside_and_refuses_duplicates(tmp_path):
+    scene = scene_from_dict(raw_scene())
+    with pytest.raises(SceneFormatError, match="duplicate token"):
+        save_bulk(tmp_path / "dup.r2sb", [scene, scene])
+    src = tmp_path / "json"
+    save_scene(src / "a.json", scene)
+    save_scene(src / "b.json", scene)
+    with pytest.raises(SceneFormatError, match="duplicate token"):
+        json_dir_to_bulk(src, tmp_path / "x.r2sb")
+    assert not (tmp_path / "x.r2sb").exists()
+
+
+def test_damaged_shard_members_are_clean_errors(tmp_path):
+    import io as _io
+    import zipfile
+
+    save_bulk(tmp_path / "s.r2sb", [scene_from_dict(raw_scene())])
+    with np.load(tmp_path / "s.r2sb") as z:
+        arrays = {k: z[k] for k in z.files}
+
+    def write(arr_map):
+        buf = _io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as zf:
+            for k, v in arr_map.items():
+                m = _io.BytesIO()
+                np.lib.format.write_array(m, v)
+                zf.writestr(f"{k}.npy", m.getvalue())
+        (tmp_path / "bad.r2sb").write_bytes(buf.getvalue())
+
+    cases = [({k: v for k, v in arrays.items() if k != "agents_data"}, "agents_data"),
+             ({**arrays, "ego_off": arrays["ego_off"] + 5}, "ego_off"),
+             ({**arrays, "poly_off": arrays["poly_off"][:-1]}, "poly_off"),
+             ({**arrays, "line_data": arrays["line_data"][:, :1]}, "line_data")]
+    for arr_map, field in cases:
+        write(arr_map)
+        with pytest.raises(SceneFormatError, match=field):
+            load_bulk(tmp_path / "bad.r2sb")

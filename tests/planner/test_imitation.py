@@ -109,3 +109,50 @@ def test_resuming_on_another_platform_warns(smoke_train, tmp_path, caplog):
         pretrain(CFG, fs, voc.poses, tmp_path, kind="ego_mlp", progress=False, tensorboard=False)
     assert "resuming ego_mlp" in caplog.text and "another compute platform" in caplog.text
     assert (tmp_path / "model.safetensors").exists()  # it still resumes and finishes
+
+
+def test_checkpoint_checksum_and_refusals(smoke_train, smoke_data, tmp_path, capsys):
+    """A bit flipped in a tensor is caught by the checksum; NaN weights are refused by evaluate (and
+    reported by the checker); a checkpoint missing its config or a tensor is a clean error."""
+    from safetensors.torch import load_file, save_file
+
+    from r2se.cli import main
+    from r2se.planner.checkpoint import CheckpointError, read_checkpoint
+
+    voc, fs, scores = smoke_train
+    cfg = CFG.__class__(**{**CFG.__dict__, "epochs": 1})
+    pretrain(cfg, fs, voc.poses, tmp_path / "p", scores=scores, progress=False, tensorboard=False)
+    good = tmp_path / "p" / "model.safetensors"
+    data = bytearray(good.read_bytes())
+    data[-3] ^= 0x10  # a bit of the last tensor
+    flipped = tmp_path / "flipped.safetensors"
+    flipped.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        read_checkpoint(flipped)
+    with safe_open(str(good), framework="pt") as f:
+        meta = f.metadata()
+    tensors = load_file(str(good))
+    tensors["model.imi_head.0.weight"][0, 0] = float("nan")
+    from r2se.planner.checkpoint import tensors_sha256
+
+    nan = tmp_path / "nan.safetensors"
+    save_file(tensors, str(nan), metadata={**meta, "sha256": tensors_sha256(tensors)})
+    with pytest.raises(CheckpointError, match="non-finite weights"):
+        load_planner(nan)
+    assert load_planner(nan, allow_nonfinite=True)[0] is not None
+    no_cfg = tmp_path / "nocfg.safetensors"
+    m = json.loads(meta["r2se"])
+    m.pop("config")
+    save_file(load_file(str(good)), str(no_cfg), metadata={"r2se": json.dumps(m)})
+    with pytest.raises(CheckpointError, match="no 'config'"):
+        load_planner(no_cfg)
+    fewer = {k: v for k, v in load_file(str(good)).items() if "imi_head" not in k}
+    missing = tmp_path / "missing.safetensors"
+    save_file(fewer, str(missing), metadata={**meta, "sha256": tensors_sha256(fewer)})
+    with pytest.raises(CheckpointError, match="does not match the planner"):
+        load_planner(missing)
+    # the CLI: one clean line, exit 2
+    for bad in (flipped, nan, no_cfg, missing):
+        assert main(["evaluate", "--data", str(smoke_data), "--checkpoint", str(bad), "--out", str(tmp_path / "ev")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("r2se: error:") and err.count("\n") == 1

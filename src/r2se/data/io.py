@@ -352,10 +352,14 @@ class _Cursor:
 
 def unpack_scenes(arrays: Mapping[str, np.ndarray], source: str | None = None) -> Iterator[Scene]:
     """Inverse of :func:`pack_scenes`; every scene is validated again."""
+    raw = arrays.get("index_json") if isinstance(arrays, Mapping) else None
+    if raw is None or np.asarray(raw).dtype != np.uint8 or np.asarray(raw).ndim != 1:
+        raise SceneFormatError("index_json", "missing, or not the bytes of a JSON index (uint8 [N]); the shard is "
+                               "corrupt: rebuild or re-export it", source)
     try:
-        header = json.loads(bytes(np.asarray(arrays["index_json"], dtype=np.uint8)).decode("utf-8"))
-    except (KeyError, ValueError, TypeError, RecursionError) as exc:
-        raise SceneFormatError("index_json", f"missing or unreadable bulk index ({type(exc).__name__}: {exc})",
+        header = json.loads(bytes(np.asarray(raw)).decode("utf-8"))
+    except (ValueError, TypeError, RecursionError) as exc:
+        raise SceneFormatError("index_json", f"unreadable bulk index ({type(exc).__name__}: {exc})",
                                source) from None
     if not isinstance(header, dict) or header.get("format") != BULK_FORMAT:
         got = header.get("format") if isinstance(header, dict) else type(header).__name__

@@ -243,7 +243,7 @@ def load_planner(path: str | Path, allow_nonfinite: bool = False) -> tuple[Plann
         planner.load_state_dict(model_sd)
     except (ConfigError, ValueError, KeyError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: does not match the planner it names ({type(exc).__name__}: "
-                              f"{str(exc)[:300]}); retrain it with this version of r2se") from None
+                              f"{' '.join(str(exc).split())[:300]}); retrain it with this version of r2se") from None
     if not allow_nonfinite:
         check_finite(model_sd, path)
     planner.eval()
