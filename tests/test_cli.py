@@ -75,3 +75,30 @@ def test_scene_validate_and_convert(tmp_path):
     assert r2se("scene", "validate", tmp_path / "x.r2sb").returncode == 0
     assert r2se("scene", "convert", tmp_path / "x.r2sb", tmp_path / "back").returncode == 0
     assert (tmp_path / "back").glob("*.json")
+
+
+def test_sigterm_stops_cleanly_and_the_rerun_resumes(tmp_path):
+    """SIGTERM mid-build: exit 143 with one line, no temporary file left, and the rerun completes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "smoke"
+    cmd = [sys.executable, "-m", "r2se.cli", "data", "build", "--preset", "smoke", "--out", str(out), "--no-progress"]
+    p = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(out.rglob("*.r2sb")):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    assert "terminated (SIGTERM)" in err and "Traceback" not in err
+    built = list(out.rglob("*.r2sb"))
+    assert built and not (out / "manifest.json").exists()
+    assert not [f for f in out.rglob("*") if f.name.endswith(".tmp")]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert (out / "manifest.json").exists()
+    assert f"built now {sum(json.loads((out / 'manifest.json').read_text())['scenes'].values())}" not in done.stdout

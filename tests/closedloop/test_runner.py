@@ -138,3 +138,21 @@ def test_steering_limit_is_highway_envs():
     hard_left = np.stack([np.zeros(9), np.arange(9) * 3.0, np.full(9, np.pi / 2)], axis=1)  # 90 deg to the left
     steer = pure_pursuit(hard_left, np.zeros(2), 0.0, 3.0, 0.0, CFG, wheelbase_m=5.176)["steering"]
     assert 0.6 < steer <= np.pi / 3 + 1e-12
+
+
+def test_a_planner_that_fails_brakes_the_ego_and_is_counted():
+    """NaN plans, wrong shapes and exceptions do not stop the evaluation: the ego brakes, the route is
+    driven to its end and the failures are counted with the first reason."""
+    calls = {"n": 0}
+
+    def flaky(scene):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise ValueError("bad input")
+        return np.full((8, 3), np.nan) if calls["n"] % 3 == 1 else constant_velocity(scene)
+
+    r = run_closed_loop("highway", 7, flaky, ClosedLoopConfig(duration_s=4.0))
+    assert r.replans == 9 and r.planner_failures == 6 and r.failure_reason == "non_finite_pose"
+    assert np.isfinite(r.log.ego).all()
+    only_nan = run_closed_loop("highway", 7, lambda s: np.full((8, 3), np.nan), ClosedLoopConfig(duration_s=4.0))
+    assert only_nan.planner_failures == only_nan.replans and only_nan.log.ego[-1, 3] < only_nan.log.ego[20, 3]  # braking

@@ -54,3 +54,25 @@ def test_cli_evaluate_on_smoke(tmp_path_factory):
     bad = subprocess.run([sys.executable, "-m", "r2se.cli", "evaluate", "--data", str(data), "--planners", "nope"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "nope" in bad.stderr
+
+
+def test_a_failing_planner_scores_zero_with_its_reason_and_the_rest_goes_on():
+    scene = road_scene(v0=10.0)
+
+    def short(scene):
+        return constant_velocity(scene)[:5]  # 5 poses instead of 8
+
+    def raises(scene):
+        raise RuntimeError("model exploded")
+
+    def nan(scene):
+        return np.full((8, 3), np.nan)
+
+    rows = score_planners([scene, road_scene(v0=5.0)],
+                          {"cv": constant_velocity, "short": short, "raises": raises, "nan": nan})
+    by = {(r["planner"], i // 4): r for i, r in enumerate(rows)}
+    assert by[("cv", 0)]["PDMS"] == pytest.approx(1.0) and by[("cv", 1)]["PDMS"] == pytest.approx(1.0)
+    assert by[("short", 0)]["PDMS"] == 0.0 and by[("short", 0)]["reason"] == "bad_plan_shape [5, 3] (expected [8, 3])"
+    assert by[("raises", 1)]["PDMS"] == 0.0 and by[("raises", 1)]["reason"] == \
+        "planner_error: RuntimeError: model exploded"
+    assert by[("nan", 0)]["reason"] == "non_finite_pose"
