@@ -102,3 +102,38 @@ def test_sigterm_stops_cleanly_and_the_rerun_resumes(tmp_path):
     assert done.returncode == 0, done.stderr
     assert (out / "manifest.json").exists()
     assert f"built now {sum(json.loads((out / 'manifest.json').read_text())['scenes'].values())}" not in done.stdout
+
+
+def test_disk_full_and_read_only_are_one_line_and_leave_no_temporary_file(tmp_path, monkeypatch, capsys):
+    import errno
+    import os
+    import shutil
+
+    from r2se.cli import main
+
+    src = tmp_path / "json"
+    src.mkdir()
+    shutil.copy(SCENE, src / "a.json")
+    for code, rc, needle in ((errno.ENOSPC, 1, "free disk space"), (errno.EROFS, 2, "read-only")):
+        out = tmp_path / f"out{code}"
+        out.mkdir()
+
+        def full(fd, code=code):
+            raise OSError(code, os.strerror(code))
+
+        monkeypatch.setattr(os, "fsync", full)
+        assert main(["scene", "convert", str(src), str(out / "s.r2sb")]) == rc
+        monkeypatch.undo()
+        err = capsys.readouterr().err
+        assert err.startswith("r2se: error:") and needle in err and err.count("\n") == 1
+        assert list(out.iterdir()) == []  # no partial file, no temporary file
+
+
+def test_git_commit_is_asked_once_per_process():
+    from r2se.planner.checkpoint import git_commit
+
+    git_commit.cache_clear()
+    first = git_commit()
+    for _ in range(5):
+        assert git_commit() == first
+    assert git_commit.cache_info().misses == 1  # one `git status` per process, not one per checkpoint

@@ -267,6 +267,58 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _plans_of(d: Path, split: str, planner: str | None, checkpoint: str | None, workers: int | None) -> dict:
+    """{token: plan [8, 3]} of one baseline or one checkpoint on a benchmark split."""
+    from r2se.bench.build import iter_scenes
+    from r2se.eval.baselines import BASELINES
+
+    if (planner is None) == (checkpoint is None):
+        raise BadInput("give one of --planner NAME (a baseline) or --checkpoint PATH")
+    if checkpoint is not None:
+        return next(iter(_learned_plans(d, split, [checkpoint], workers).values()))
+    if planner not in BASELINES:
+        raise BadInput(f"--planner {planner}: unknown; baselines: {', '.join(BASELINES)} (or --checkpoint PATH)")
+    return {s.token: np.asarray(BASELINES[planner](s), dtype=np.float64) for s in iter_scenes(d, split)}
+
+
+def cmd_navsim(args: argparse.Namespace) -> int:
+    from r2se.navsim.submission import SubmissionError, pdm_rows, read_submission, write_pdm_csv, write_submission
+
+    d = _data_dir(args)
+    _require_benchmark(d)
+    try:
+        if args.navsim_command == "submission":
+            plans = _plans_of(d, args.split, args.planner, args.checkpoint, args.workers)
+            team = {"team_name": args.team_name, "authors": args.authors, "email": args.email,
+                    "institution": args.institution, "country / region": args.country}
+            n = write_submission(args.out, plans, team)
+            print(f"wrote {args.out}: {n} trajectories of the {args.split} split ({args.planner or args.checkpoint})")
+            return EXIT_OK
+        # score: a submission's trajectories scored on the benchmark split, as navsim's run_pdm_score would
+        from r2se.bench.build import iter_scenes
+        from r2se.eval.benchmark import evaluate_baselines
+
+        team, plans = read_submission(args.submission)
+        tokens = [s.token for s in iter_scenes(d, args.split)]
+        extra = sorted(set(plans) - set(tokens))
+        missing = [t for t in tokens if t not in plans]
+        if extra:
+            log.warning("%d tokens of the submission are not in %s/%s (e.g. %s): not scored", len(extra), d,
+                        args.split, extra[0])
+        if missing:
+            log.warning("%d tokens of %s/%s have no trajectory in the submission: valid = False", len(missing), d,
+                        args.split)
+        name = team.get("team_name") or "submission"
+        rows = evaluate_baselines(d, [], args.split, args.workers, learned={name: plans}, missing_ok=True)
+        out = Path(args.out or Path("runs") / "navsim" / f"{Path(args.submission).stem}.csv")
+        avg = write_pdm_csv(out, pdm_rows(rows, name))
+        print(f"{name}: PDMS {100 * avg['score']:.2f} on {sum(r['planner'] == name for r in rows)} scenes of "
+              f"{args.split} ({len(missing)} without a trajectory); wrote {out}")
+        return EXIT_OK
+    except SubmissionError as exc:
+        raise BadInput(str(exc)) from None
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     import torch
 
@@ -682,6 +734,29 @@ def build_parser() -> argparse.ArgumentParser:
     pch = csub.add_parser("check", help="load an agent config and dry-run its planner through the adapter")
     pch.add_argument("config", help="agent YAML: run + planner, or checkpoint (see docs/closedloop.md)")
     pc.set_defaults(func=cmd_carla)
+
+    pn = sub.add_parser("navsim", help="NAVSIM files: write a leaderboard submission pickle, score one",
+                        description="Files NAVSIM users submit and read, without navsim installed. `submission` writes "
+                                    "the leaderboard pickle (team fields + token -> Trajectory) of a planner on a "
+                                    "benchmark split; `score` reads a submission pickle (restricted: it runs no code) "
+                                    "and writes the per-token CSV that navsim's run_pdm_score writes.")
+    nsub = pn.add_subparsers(dest="navsim_command", metavar="NAVSIM_COMMAND")
+    nsub.required = True
+    ps_ = nsub.add_parser("submission", help="write a NAVSIM submission pickle of a planner on a split")
+    ps_.add_argument("--out", required=True, help="the .pkl to write")
+    ps_.add_argument("--planner", help="a baseline: constant_velocity, expert, pdm_closed")
+    ps_.add_argument("--checkpoint", metavar="[NAME=]PATH", help="a learned planner from r2se pretrain")
+    for flag, what in (("--team-name", "team name"), ("--authors", "authors"), ("--email", "contact e-mail"),
+                       ("--institution", "institution"), ("--country", "country / region")):
+        ps_.add_argument(flag, required=True, help=f"the submission's {what} (NAVSIM requires it)")
+    psc = nsub.add_parser("score", help="score a NAVSIM submission pickle; write navsim's per-token CSV")
+    psc.add_argument("submission", help="a submission .pkl (from navsim or r2se navsim submission)")
+    psc.add_argument("--out", help="the CSV to write (default runs/navsim/<name>.csv)")
+    for q in (ps_, psc):
+        q.add_argument("--data", help="benchmark folder (default data/default)")
+        q.add_argument("--split", default="test", choices=["train", "val", "test"], help="benchmark split (default test)")
+        q.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pn.set_defaults(func=cmd_navsim)
 
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
     pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")

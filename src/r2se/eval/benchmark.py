@@ -32,6 +32,8 @@ def _plan_or_reason(planner: Callable[[Scene], np.ndarray], scene: Scene) -> tup
 
     try:
         plan = np.asarray(planner(scene), dtype=np.float64)
+    except NoPlan:
+        return np.full((PLAN_POSES, 3), np.nan), "no_plan"
     except Exception as exc:  # the planner is the user's code: its failure is a score of 0, not an abort
         return np.full((PLAN_POSES, 3), np.nan), f"planner_error: {type(exc).__name__}: {str(exc)[:120]}"
     if plan.shape != (PLAN_POSES, 3):
@@ -109,14 +111,21 @@ def _score_shard(args) -> list[dict]:
     return score_planners(load_bulk(path), planners)
 
 
+
+
+class NoPlan(KeyError):
+    pass
+
+
 def _lookup(plans: dict[str, np.ndarray], token: str, name: str) -> np.ndarray:
     if token not in plans:
-        raise KeyError(f"planner {name}: no plan for scene {token} (features of another benchmark build?)")
+        raise NoPlan(f"planner {name}: no plan for scene {token} (features of another benchmark build?)")
     return plans[token]
 
 
 def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "test",
-                       workers: int | None = None, learned: dict[str, dict[str, np.ndarray]] | None = None) -> list[dict]:
+                       workers: int | None = None, learned: dict[str, dict[str, np.ndarray]] | None = None,
+                       missing_ok: bool = False) -> list[dict]:
     """Score the named baselines and the precomputed plans of ``learned`` planners
     ({name: {token: plan [8, 3]}}) on every scene of a built benchmark split, in parallel."""
     global _LEARNED
@@ -130,7 +139,7 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
     rows = [r for p in parts for r in p]
     failed: dict = defaultdict(int)
     for r in rows:
-        if r["reason"].startswith(("planner_error", "bad_plan_shape")):
+        if r["reason"].startswith(("planner_error", "bad_plan_shape")) or (r["reason"] == "no_plan" and not missing_ok):
             failed[(r["planner"], r["reason"].split(":")[0].split(" [")[0])] += 1
     for (planner, why), n in sorted(failed.items()):
         log.warning("planner %s: %d of %d %s scenes scored 0 because of %s (see the reason column of per_scene.csv)",
