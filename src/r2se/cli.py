@@ -93,6 +93,23 @@ def cmd_score(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     poses = load_poses(args.poses)
     cache = MetricCache(scene, ScorerConfig(ep_normalization=args.ep_normalization))
+    if args.metric == "epdms":
+        from r2se.sim.epdms import SUBSCORES_V2, EPDMSScorer
+
+        e = EPDMSScorer(cache).score(poses)
+        keys = [*SUBSCORES_V2, "EPDMS"]
+        rows = [{k: float(e[k][i]) for k in keys} for i in range(len(poses))]
+        for i, why in enumerate(e["reason"]):
+            if why:
+                log.warning("candidate %d scored 0: %s", i, why)
+        if args.json:
+            sys.stdout.write(json.dumps(rows) + "\n")
+        else:
+            print(f"scene {scene.token}: {len(rows)} candidates, EPDMS (NAVSIM v2; TLC = 1: no traffic lights)")
+            print(f"{'#':>5} " + " ".join(f"{k:>6}" for k in keys))
+            for i, r in enumerate(rows):
+                print(f"{i:>5} " + " ".join(f"{r[k]:6.3f}" for k in keys))
+        return EXIT_OK
     table = cache.score(poses)
     rows = table.records()
     for i, why in enumerate(table.reason):
@@ -581,6 +598,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="r2se.scene/1 JSON file")
     p.add_argument("poses", help=".npy or .json array of shape [M, 8, 3]")
     p.add_argument("--json", action="store_true", help="print exactly a JSON list of M objects (NC, DAC, DDC, TTC, EP, C, PDMS)")
+    p.add_argument("--metric", choices=["pdms", "epdms"], default="pdms",
+                   help="pdms: NAVSIM v1.1's PDM score (default); epdms: NAVSIM v2's extended score "
+                        "(adds DDC and TLC multipliers, lane keeping, history comfort, the human penalty filter)")
     p.add_argument("--ep-normalization", choices=["reference", "batch"], default="reference",
                    help="EP against the reference alone (NAVSIM pdm_score, default) or against the best candidate too")
     p.set_defaults(func=cmd_score)

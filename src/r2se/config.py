@@ -33,7 +33,7 @@ class ModelConfig:
     n_detection_queries: int = 16
     subscore_heads: bool = True  # Hydra-style NC, DAC, TTC, C, EP heads distilled from the score cache
     selection: str = "hydra"  # policy logits: "imi" (imitation head only) or "hydra" (weighted log-sum)
-    # Hydra-MDP / WorldEngine NAVSIM v1 selection weights (specs/anchors.md, section 1.6):
+    # Hydra-MDP / WorldEngine NAVSIM v1 selection weights (their public inference code):
     # w_imi log softmax(imi) + w_nc log s(NC) + w_dac log s(DAC) + w_bundle log(5 TTC + 2 C + 5 EP)
     w_imi: float = 0.05
     w_nc: float = 0.5

@@ -2,7 +2,7 @@
 
 The Generalized Pareto Distribution (Eq. 14): p(t) = (1/beta) (1 + xi (t - u0) / beta)^(-1/xi - 1),
 t >= u0, fitted with ``scipy.stats.genpareto.fit(u, floc=u0)`` (location fixed: a free location
-degenerates to the sample minimum, specs/ecosystem.md section 4). Alternatives for the ablation:
+degenerates to the sample minimum on this data). Alternatives for the ablation:
 ``power_law`` (Lomax / Pareto II, the GPD's xi > 0 family), ``lognormal``, ``percentile`` (the
 empirical CDF) and ``kde`` (Gaussian kernel density, Scott's bandwidth).
 """
