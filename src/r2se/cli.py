@@ -272,7 +272,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise BadInput(f"--planners: unknown {unknown}; available: {', '.join(BASELINES)} "
                        f"(learned planners: --checkpoint NAME=PATH)")
     learned = _learned_plans(d, args.split, args.checkpoint or [], args.workers)
-    rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers, learned=learned)
+    rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers, learned=learned,
+                              metric=args.metric)
     summary = summarize(rows)
     out = Path(args.out or Path("runs") / "eval" / args.split)
     write_results(rows, summary, out)
@@ -653,6 +654,8 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH",
                     help="a learned planner from r2se pretrain (repeatable), e.g. generalist=runs/pretrain/generalist-s0/model.safetensors")
     pv.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pv.add_argument("--metric", choices=["pdms", "epdms"], default="pdms",
+                    help="epdms adds NAVSIM v2's TLC, LK, HC and EPDMS columns (about twice the scoring time)")
     pv.set_defaults(func=cmd_evaluate)
 
     pp = sub.add_parser("pretrain", help="imitation-pretrain the generalist (or the ego-status MLP) on a benchmark",

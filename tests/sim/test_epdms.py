@@ -95,3 +95,19 @@ def test_cli_epdms_json(capsys):
     rows = json.loads(capsys.readouterr().out)
     assert rows and all(set(r) == {"NC", "DAC", "DDC", "TLC", "EP", "TTC", "LK", "HC", "EPDMS"} for r in rows)
     assert all(0 <= r["EPDMS"] <= 1 for r in rows)
+
+
+def test_evaluate_with_epdms_adds_its_columns(smoke_data, tmp_path):
+    import csv
+    import json
+
+    from r2se.cli import main
+
+    assert main(["evaluate", "--data", str(smoke_data), "--planners", "expert", "constant_velocity", "--metric", "epdms",
+                 "--out", str(tmp_path / "ev")]) == 0
+    s = json.loads((tmp_path / "ev" / "summary.json").read_text())
+    for p in ("expert", "constant_velocity"):
+        assert {"TLC", "LK", "HC", "EPDMS"} <= set(s[p]["all"]) and 0 <= s[p]["all"]["EPDMS"] <= 1
+    assert s["expert"]["all"]["TLC"] == 1.0
+    head = next(csv.reader(open(tmp_path / "ev" / "per_scene.csv")))
+    assert head[-5:] == ["TLC", "LK", "HC", "EPDMS", "reason"]

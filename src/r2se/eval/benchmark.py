@@ -23,6 +23,7 @@ from r2se.sim.pdms import SUBSCORES
 from r2se.sim.scorer import MetricCache
 
 TABLE_KEYS = ("NC", "DAC", "TTC", "C", "EP", "PDMS")
+EPDMS_KEYS = ("TLC", "LK", "HC", "EPDMS")  # added by metric="epdms" (NAVSIM v2, r2se.sim.epdms)
 log = logging.getLogger("r2se.eval")
 
 
@@ -41,19 +42,29 @@ def _plan_or_reason(planner: Callable[[Scene], np.ndarray], scene: Scene) -> tup
     return plan, ""
 
 
-def score_planners(scenes: Iterable[Scene], planners: dict[str, Callable[[Scene], np.ndarray]]) -> list[dict]:
+def score_planners(scenes: Iterable[Scene], planners: dict[str, Callable[[Scene], np.ndarray]],
+                   metric: str = "pdms") -> list[dict]:
     """One row per (scene, planner): token, family, hard, planner and every sub-score. A planner that
     raises or returns a plan of the wrong shape scores 0 on that scene with the reason in ``reason``."""
     rows = []
     names = list(planners)
     for scene in scenes:
         got = [_plan_or_reason(planners[n], scene) for n in names]
-        table = MetricCache(scene).score(np.stack([p for p, _ in got]))
+        plans = np.stack([p for p, _ in got])
+        cache = MetricCache(scene)
+        table = cache.score(plans)
+        v2 = None
+        if metric == "epdms":
+            from r2se.sim.epdms import EPDMSScorer
+
+            v2 = EPDMSScorer(cache).score(plans)
         meta = scene.meta or {}
         for i, n in enumerate(names):
             row = {"token": scene.token, "family": meta.get("family", ""), "hard": bool(meta.get("hard", False)),
                    "planner": n}
             row.update({k: float(getattr(table, k)[i]) for k in SUBSCORES})
+            if v2 is not None:
+                row.update({k: float(v2[k][i]) for k in EPDMS_KEYS})
             row["reason"] = got[i][1] or table.reason[i]
             rows.append(row)
     return rows
@@ -69,19 +80,23 @@ def summarize(rows: list[dict]) -> dict:
     for planner, subsets in groups.items():
         out[planner] = {}
         for subset, rs in sorted(subsets.items()):
-            d = {k: float(np.mean([r[k] for r in rs])) for k in SUBSCORES}
+            d = {k: float(np.mean([r[k] for r in rs])) for k in (*SUBSCORES, *EPDMS_KEYS) if k in rs[0]}
             d["scenes"] = len(rs)
             out[planner][subset] = d
     return out
 
 
 def format_table(summary: dict, subset: str = "all") -> str:
-    head = f"{'planner':<20}" + "".join(f"{k:>7}" for k in TABLE_KEYS) + f"{'scenes':>8}"
+    keys = list(TABLE_KEYS)
+    if any("EPDMS" in subsets.get(subset, {}) for subsets in summary.values()):
+        keys += ["DDC", *EPDMS_KEYS]
+    head = f"{'planner':<20}" + "".join(f"{k:>7}" for k in keys) + f"{'scenes':>8}"
     lines = [f"[{subset}]", head, "-" * len(head)]
     for planner, subsets in summary.items():
         if subset in subsets:
             d = subsets[subset]
-            lines.append(f"{planner:<20}" + "".join(f"{100 * d[k]:7.1f}" for k in TABLE_KEYS) + f"{d['scenes']:>8}")
+            lines.append(f"{planner:<20}" + "".join(f"{100 * d.get(k, float('nan')):7.1f}" for k in keys)
+                         + f"{d['scenes']:>8}")
     return "\n".join(lines)
 
 
@@ -89,7 +104,8 @@ def write_results(rows: list[dict], summary: dict, out: str | Path) -> None:
     """``per_scene.csv`` and ``summary.json`` in ``out`` (both written atomically)."""
     out = Path(out)
     buf = io.StringIO()
-    fields = ["token", "family", "hard", "planner", *SUBSCORES, "reason"]
+    extra = [k for k in EPDMS_KEYS if rows and k in rows[0]]
+    fields = ["token", "family", "hard", "planner", *SUBSCORES, *extra, "reason"]
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
     w.writerows(rows)
@@ -101,14 +117,14 @@ _LEARNED: dict[str, dict[str, np.ndarray]] = {}  # planner -> token -> plan [8, 
 
 
 def _score_shard(args) -> list[dict]:
-    path, names = args
+    path, names, metric = args
     from r2se.data.io import load_bulk
     from r2se.eval.baselines import BASELINES
 
     planners: dict[str, Callable[[Scene], np.ndarray]] = {n: BASELINES[n] for n in names if n in BASELINES}
     for n, plans in _LEARNED.items():
         planners[n] = lambda scene, plans=plans, n=n: _lookup(plans, scene.token, n)
-    return score_planners(load_bulk(path), planners)
+    return score_planners(load_bulk(path), planners, metric)
 
 
 
@@ -125,7 +141,7 @@ def _lookup(plans: dict[str, np.ndarray], token: str, name: str) -> np.ndarray:
 
 def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "test",
                        workers: int | None = None, learned: dict[str, dict[str, np.ndarray]] | None = None,
-                       missing_ok: bool = False) -> list[dict]:
+                       missing_ok: bool = False, metric: str = "pdms") -> list[dict]:
     """Score the named baselines and the precomputed plans of ``learned`` planners
     ({name: {token: plan [8, 3]}}) on every scene of a built benchmark split, in parallel."""
     global _LEARNED
@@ -133,7 +149,9 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
     from r2se.parallel import run_tasks
 
     man = load_manifest(benchmark)
-    jobs = [(str(Path(benchmark) / sh["path"]), names) for sh in man["shards"] if sh["split"] == split]
+    if metric not in ("pdms", "epdms"):
+        raise ValueError(f"metric {metric!r}: 'pdms' or 'epdms'")
+    jobs = [(str(Path(benchmark) / sh["path"]), names, metric) for sh in man["shards"] if sh["split"] == split]
     _LEARNED = dict(learned or {})
     parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split}", progress=False)
     rows = [r for p in parts for r in p]
