@@ -646,7 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
     pe.set_defaults(func=cmd_data_export)
 
     pv = sub.add_parser("evaluate", help="score planners on a benchmark split: per-scene CSV, summary.json, table")
-    pv.add_argument("--split", default="test", choices=["train", "val", "test"])
+    pv.add_argument("--split", default="test", choices=["train", "val", "test"], help="benchmark split (default test)")
     pv.add_argument("--data", help="benchmark folder (default data/default)")
     pv.add_argument("--out", help="results folder (default runs/eval/<split>)")
     pv.add_argument("--planners", nargs="*", default=["constant_velocity", "expert", "pdm_closed"],
@@ -667,11 +667,12 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--out", help="run folder (default runs/pretrain/<planner>-s<seed>)")
     pp.add_argument("--planner", default="generalist", choices=["generalist", "ego_mlp"])
     pp.add_argument("--seed", type=int, help="training seed (overrides the config)")
-    pp.add_argument("--config", help="YAML file of PretrainConfig fields (e.g. configs/pretrain.yaml)")
+    pp.add_argument("--config", help="YAML file of PretrainConfig fields (the `pretrain:` section of configs/default.yaml "
+                                     "lists them)")
     pp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field, e.g. epochs=4 or model.d_model=128")
     pp.add_argument("--workers", type=int, help="processes for features and the score cache (default: one per core)")
     pp.add_argument("--stop-after-epochs", type=int, help=argparse.SUPPRESS)
-    pp.add_argument("--no-progress", action="store_true")
+    pp.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     pp.set_defaults(func=cmd_pretrain)
 
     pr = sub.add_parser("run", help="the whole pipeline: data, pretrain, mine, refine, calibrate, evaluate, report",
@@ -687,7 +688,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a field, e.g. refine.epochs=4 or gate.sigma=0.5")
     pr.add_argument("--force", action="append", metavar="STAGE", help="redo STAGE and every later stage (repeatable)")
-    pr.add_argument("--no-progress", action="store_true")
+    pr.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     pr.set_defaults(func=cmd_run)
 
     prep = sub.add_parser("report", help="aggregate finished runs (seeds) into mean and std tables")
@@ -725,17 +726,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="image strips of these routes for every planner (names as in per_route.csv, e.g. merging_003)")
     pcl.add_argument("--picture-failures", metavar="PLANNER",
                      help="image strips of every route PLANNER did not succeed on (beside the expert's)")
-    pcl.add_argument("--no-progress", action="store_true")
+    pcl.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     pcl.set_defaults(func=cmd_closedloop)
 
     pon = sub.add_parser("refine", help="online hard cases: closed-loop failures on training routes -> refinement",
                          description="Drives the run's generalist in closed loop on training routes, buffers the "
                                      "windows before each failure (imitation target: the PDM-Closed fallback) and "
                                      "refines the ID4 specialist on the RL set plus these cases.")
-    pon.add_argument("--online", action="store_true", required=True)
+    pon.add_argument("--online", action="store_true", required=True,
+                     help="required: refine from closed-loop failures (the only refinement mode of this command)")
     pon.add_argument("--run", required=True, help="a finished r2se run folder")
     pon.add_argument("--routes-per-ability", type=int, default=4)
-    pon.add_argument("--no-progress", action="store_true")
+    pon.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     pon.set_defaults(func=cmd_refine)
 
     pc = sub.add_parser("carla", help="CARLA adapter: Bench2Drive route files, the leaderboard agent, a dry run",
@@ -784,8 +786,9 @@ def build_parser() -> argparse.ArgumentParser:
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
     pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")
     pk.add_argument("--data", help="benchmark folder (default data/default)")
-    pk.add_argument("--split", default="val", choices=["train", "val", "test"])
-    pk.add_argument("--batch", type=int, default=8)
+    pk.add_argument("--split", default="val", choices=["train", "val", "test"],
+                    help="split whose scenes feed the checker (default val)")
+    pk.add_argument("--batch", type=int, default=8, help="scenes in the checked batch (default 8)")
     pk.set_defaults(func=cmd_check)
     return parser
 
