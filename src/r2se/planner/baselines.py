@@ -49,6 +49,7 @@ class EgoStatusMLP(Planner):
     """MLP over ego status [B, 6] -> logits over the vocabulary [B, M] (AD-MLP's input, categorical head)."""
 
     name = "ego_mlp"
+    adapter_targets = ("net.2", "net.4")  # the last two linear layers (r2se.refine.generic)
 
     def __init__(self, vocabulary: Tensor, hidden: int = 256, ego_dim: int = 6):
         super().__init__()
