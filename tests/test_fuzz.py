@@ -185,7 +185,6 @@ def _shard_bytes() -> bytes:
         d = json.loads(Path(p).read_text())["scene"]
         d["token"] = f"scene_{i}"
         scenes.append(scene_from_dict(d))
-    buf = io.BytesIO()
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:

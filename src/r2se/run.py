@@ -320,7 +320,7 @@ class Run:
 
     # ------------------------------------------------------------------ stages
     def stage_data(self) -> dict:
-        from r2se.bench.build import PRESETS, build, verify_benchmark
+        from r2se.bench.build import build, verify_benchmark
 
         d = self.cfg.data_dir
         if self.uses_foreign_data():  # the user's (or converted) benchmark: verified, recorded, never written
@@ -335,8 +335,6 @@ class Run:
                     raise ConfigError(f"{mp}: this benchmark was built with seed {old.get('seed')}, the run asks for "
                                       f"data_seed {self.cfg.data_seed}; use it with --set data_seed={old.get('seed')}, "
                                       f"or build seed {self.cfg.data_seed} elsewhere with --set data=OTHER_FOLDER")
-            if self.cfg.preset not in PRESETS:
-                raise ConfigError(f"preset {self.cfg.preset!r}: unknown")
             man = build(self.cfg.preset, d, seed=self.cfg.data_seed, workers=self.workers, progress=self.progress)
         for split in ("train", "val", "test"):
             if man["scenes"].get(split, 0) < 1:

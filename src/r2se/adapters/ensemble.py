@@ -15,7 +15,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from r2se.adapters.lora import inject, lora_layers, stacked
+from r2se.adapters.lora import adapter_parameters, adapter_state, inject, load_adapter_state, stacked
 from r2se.config import AdapterConfig
 from r2se.planner.base import Observation, Planner, PlannerOutput
 from r2se.planner.model import Generalist
@@ -36,19 +36,13 @@ class AdapterEnsemble(nn.Module):
         return self.cfg.k
 
     def adapter_parameters(self) -> list[nn.Parameter]:
-        return [p for m in lora_layers(self.generalist) for p in (m.A, m.B)]
+        return adapter_parameters(self.generalist)
 
     def adapter_state(self) -> dict[str, Tensor]:
-        return {n: p.detach().clone() for n, p in self.generalist.named_parameters() if n.endswith((".A", ".B"))}
+        return adapter_state(self.generalist)
 
     def load_adapter_state(self, state: dict[str, Tensor]) -> None:
-        own = dict(self.generalist.named_parameters())
-        missing = [n for n in own if n.endswith((".A", ".B")) and n not in state]
-        if missing:
-            raise ValueError(f"adapter state lacks {missing[:3]} (other targets or K?)")
-        with torch.no_grad():
-            for n, v in state.items():
-                own[n].copy_(v)
+        load_adapter_state(self.generalist, state)
 
     def members(self, obs: Observation) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         """(log_probs [K + 1, B, M], head outputs [K + 1, B, ...], perception aux of the generalist)."""

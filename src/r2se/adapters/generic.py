@@ -13,10 +13,9 @@ frozen encoder runs once, not K + 1 times).
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor, nn
 
-from r2se.adapters.lora import inject, lora_layers, stacked
+from r2se.adapters.lora import adapter_parameters, adapter_state, inject, load_adapter_state, stacked
 from r2se.planner.base import Observation, Planner
 
 
@@ -42,19 +41,13 @@ class GenericEnsemble(nn.Module):
         self.targets = inject(planner, targets, k, rank, seed)
 
     def adapter_parameters(self) -> list[nn.Parameter]:
-        return [p for m in lora_layers(self.planner) for p in (m.A, m.B)]
+        return adapter_parameters(self.planner)
 
     def adapter_state(self) -> dict[str, Tensor]:
-        return {n: p.detach().clone() for n, p in self.planner.named_parameters() if n.endswith((".A", ".B"))}
+        return adapter_state(self.planner)
 
     def load_adapter_state(self, state: dict[str, Tensor]) -> None:
-        own = dict(self.planner.named_parameters())
-        missing = [n for n in own if n.endswith((".A", ".B")) and n not in state]
-        if missing:
-            raise ValueError(f"adapter state lacks {missing[:3]} (other targets or K?)")
-        with torch.no_grad():
-            for n, v in state.items():
-                own[n].copy_(v)
+        load_adapter_state(self.planner, state)
 
     def members(self, obs: Observation) -> tuple[Tensor, Tensor]:
         """(log_probs [K + 1, B, M], candidates [B, M, 8, 3]); row 0 is the frozen planner."""

@@ -83,3 +83,24 @@ class stacked:
         for m in self.layers:
             m.stacked = False
         return False
+
+
+def adapter_parameters(model: nn.Module) -> list[nn.Parameter]:
+    """The trainable A, B tensors of every LoRA ensemble layer of ``model``."""
+    return [p for m in lora_layers(model) for p in (m.A, m.B)]
+
+
+def adapter_state(model: nn.Module) -> dict[str, Tensor]:
+    """A copy of the adapter tensors of ``model`` by parameter name."""
+    return {n: p.detach().clone() for n, p in model.named_parameters() if n.endswith((".A", ".B"))}
+
+
+def load_adapter_state(model: nn.Module, state: dict[str, Tensor]) -> None:
+    """Copy ``state`` (from :func:`adapter_state`) into the adapters of ``model``; ValueError if one is missing."""
+    own = dict(model.named_parameters())
+    missing = [n for n in own if n.endswith((".A", ".B")) and n not in state]
+    if missing:
+        raise ValueError(f"adapter state lacks {missing[:3]} (other targets or K?)")
+    with torch.no_grad():
+        for n, v in state.items():
+            own[n].copy_(v)

@@ -18,6 +18,7 @@ from r2se.bench.episode import DT, EGO_REAR_AXLE_TO_CENTER, EpisodeLog, run_epis
 from r2se.bench.scenes import FUTURE_FRAMES, HISTORY_FRAMES, RoadGeometry, window_scene
 from r2se.data.geometry import relative_to_absolute
 from r2se.data.scene import Scene
+from r2se.sim.rollout import call_planner
 
 PLAN_T_S = np.arange(0, 9) * 0.5  # [s] the current pose and the 8 plan poses
 ROADS_MARGIN_M = 250.0  # [m] map sampled around the path driven so far ...
@@ -172,24 +173,6 @@ class ClosedLoopResult:
     failure_reason: str = ""  # the first such failure
 
 
-def checked_plan(planner: Callable[[Scene], np.ndarray], scene: Scene) -> tuple[np.ndarray | None, str]:
-    """The planner's plan [8, 3] of ``scene``, or None and why it cannot be driven (an exception, a
-    wrong shape, a non-finite or implausible pose): the closed loop then brakes instead of crashing."""
-    from r2se.sim.rollout import PLAN_POSES, finite_mask, plausible_mask
-
-    try:
-        plan = np.asarray(planner(scene), dtype=np.float64)
-    except Exception as exc:  # the user's planner: its failure is the route's, not the evaluation's
-        return None, f"planner_error: {type(exc).__name__}: {str(exc)[:120]}"
-    if plan.shape != (PLAN_POSES, 3):
-        return None, f"bad_plan_shape {list(plan.shape)}"
-    if not finite_mask(plan[None])[0]:
-        return None, "non_finite_pose"
-    if not plausible_mask(plan[None])[0]:
-        return None, "implausible_pose"
-    return plan, ""
-
-
 def with_route_lanes(log: EpisodeLog, f0: int, route_log: EpisodeLog) -> EpisodeLog:
     """``log`` whose ego lanes after frame ``f0`` are those ``route_log`` takes from the ego's
     progress along it at ``f0`` on (a window cut at ``f0`` then has the route's lanes as its route)."""
@@ -245,7 +228,7 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
             except ValueError:  # no lane within the map radius: the ego has left the map; stop it
                 state["off_map"] = f
                 return {"acceleration": -cfg.max_brake, "steering": 0.0}
-            plan, why = checked_plan(planner, scene)
+            plan, why = call_planner(planner, scene)
             if plan is None:  # brake to a stop: a plan that stays where the ego is
                 state["failures"] += 1
                 state["failure_reason"] = state["failure_reason"] or why

@@ -28,18 +28,14 @@ log = logging.getLogger("r2se.eval")
 
 
 def _plan_or_reason(planner: Callable[[Scene], np.ndarray], scene: Scene) -> tuple[np.ndarray, str]:
-    """The planner's plan [8, 3] of ``scene``, or a NaN plan and the reason it failed (scored 0)."""
-    from r2se.sim.rollout import PLAN_POSES
+    """The planner's plan [8, 3] of ``scene``, or a NaN plan (scored 0) and the reason it failed."""
+    from r2se.sim.rollout import PLAN_POSES, call_planner
 
     try:
-        plan = np.asarray(planner(scene), dtype=np.float64)
+        plan, why = call_planner(planner, scene, passthrough=(NoPlan,))
     except NoPlan:
         return np.full((PLAN_POSES, 3), np.nan), "no_plan"
-    except Exception as exc:  # the planner is the user's code: its failure is a score of 0, not an abort
-        return np.full((PLAN_POSES, 3), np.nan), f"planner_error: {type(exc).__name__}: {str(exc)[:120]}"
-    if plan.shape != (PLAN_POSES, 3):
-        return np.full((PLAN_POSES, 3), np.nan), f"bad_plan_shape {list(plan.shape)} (expected [{PLAN_POSES}, 3])"
-    return plan, ""
+    return (plan, "") if plan is not None else (np.full((PLAN_POSES, 3), np.nan), why)
 
 
 def score_planners(scenes: Iterable[Scene], planners: dict[str, Callable[[Scene], np.ndarray]],

@@ -94,28 +94,26 @@ def load(path: str | Path) -> Any:
 @contextlib.contextmanager
 def _as_navsim_classes() -> Iterator[None]:
     """While inside, the stand-ins are importable under NAVSIM's module paths, so that pickle writes
-    them as NAVSIM's classes. Modules that exist (a real navsim) are left alone; the added ones are
-    removed on exit."""
-    added = []
+    them as NAVSIM's classes. A module that is already loaded (a real navsim) is left alone; the
+    modules added are removed, and the stand-ins' names restored, on exit."""
+    added, renamed = [], []
     try:
         for (module, name), cls in _STAND_INS.items():
+            if module in sys.modules:
+                continue
             parts = module.split(".")
             for i in range(1, len(parts) + 1):
                 mod_name = ".".join(parts[:i])
                 if mod_name not in sys.modules:
                     sys.modules[mod_name] = types.ModuleType(mod_name)
                     added.append(mod_name)
-            mod = sys.modules[module]
-            if mod_name in added:
-                setattr(mod, name, cls)
-        saved = {cls: (cls.__module__, cls.__qualname__) for cls in _STAND_INS.values()}
-        for (module, name), cls in _STAND_INS.items():
-            if module in added:
-                cls.__module__, cls.__qualname__ = module, name
+            setattr(sys.modules[module], name, cls)
+            renamed.append((cls, cls.__module__, cls.__qualname__))
+            cls.__module__, cls.__qualname__ = module, name
         yield
     finally:
-        for cls, (m, q) in locals().get("saved", {}).items():
-            cls.__module__, cls.__qualname__ = m, q
+        for cls, module, qualname in renamed:
+            cls.__module__, cls.__qualname__ = module, qualname
         for mod_name in reversed(added):
             sys.modules.pop(mod_name, None)
 

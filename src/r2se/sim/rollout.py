@@ -58,6 +58,27 @@ def plausible_mask(poses: np.ndarray) -> np.ndarray:
     return (a[..., :2].max(axis=(1, 2)) <= PLAN_LIMIT_M) & (a[..., 2].max(axis=1) <= PLAN_HEADING_LIMIT_RAD)
 
 
+def call_planner(planner, scene, passthrough: tuple[type[BaseException], ...] = ()) -> tuple[np.ndarray | None, str]:
+    """``planner(scene)`` as a plan [8, 3], or None and why it is unusable: it raised
+    (``planner_error: ...``), has the wrong shape (``bad_plan_shape [...]``), holds NaN / inf
+    (``non_finite_pose``) or leaves :data:`PLAN_LIMIT_M` (``implausible_pose``). A user's planner
+    failing is a score of 0 for that scene, not the end of an evaluation. Exceptions of the types in
+    ``passthrough`` are raised, not caught."""
+    try:
+        plan = np.asarray(planner(scene), dtype=np.float64)
+    except passthrough:
+        raise
+    except Exception as exc:
+        return None, f"planner_error: {type(exc).__name__}: {str(exc)[:120]}"
+    if plan.shape != (PLAN_POSES, 3):
+        return None, f"bad_plan_shape {list(plan.shape)} (expected [{PLAN_POSES}, 3])"
+    if not finite_mask(plan[None])[0]:
+        return None, "non_finite_pose"
+    if not plausible_mask(plan[None])[0]:
+        return None, "implausible_pose"
+    return plan, ""
+
+
 def finite_mask(poses: np.ndarray) -> np.ndarray:
     """[M] True where a plan's 24 numbers are all finite."""
     return np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1)

@@ -189,18 +189,17 @@ class MetricCache:
         cols = {k: np.zeros(m) for k in ("NC", "DAC", "DDC", "TTC", "C", "raw")}
         idx_all = np.flatnonzero(ok)
         key = poses[idx_all].tobytes() if self._presimulated and len(idx_all) <= PRESIMULATED_MAX else None
-        blocks = [idx_all] if key in self._presimulated else [idx_all[s:s + chunk] for s in range(0, len(idx_all), chunk)]
+        pre = key is not None and key in self._presimulated  # the score cache's vocabulary: simulated already
+        blocks = [idx_all] if pre else [idx_all[s:s + chunk] for s in range(0, len(idx_all), chunk)]
         for idx in blocks:
             if not len(idx):
                 continue
             with np.errstate(over="ignore", invalid="ignore"):
-                states = self._presimulated.get(key) if key is not None and len(blocks) == 1 else None
-                if states is None:
-                    states = self.simulate(poses[idx])
+                states = self._presimulated[key] if pre else self.simulate(poses[idx])
             good = np.isfinite(states).all(axis=(1, 2))
             for i in idx[~good]:
                 reason[i] = "simulation_diverged"
-            ev = self._preevaluated.get(key) if (good.all() and key is not None and len(blocks) == 1) else None
+            ev = self._preevaluated.get(key) if pre and good.all() else None
             idx = idx[good]
             if len(idx):
                 if ev is None:
