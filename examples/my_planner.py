@@ -5,6 +5,10 @@ trajectory vocabulary with an MLP: a categorical planner of r2se's contract
 (``r2se.planner.base.Planner``). ``adapter_targets`` names the nn.Linear modules that the LoRA
 members adapt.
 
+    # the whole pipeline (pretrain, mine, refine, calibrate, evaluate, report), from the repository root:
+    r2se run --set planner=examples.my_planner:PooledBevPlanner --out runs/pooled-s0
+
+    # or by hand, from Python:
     from examples.my_planner import PooledBevPlanner
     planner = PooledBevPlanner(vocabulary)           # vocabulary [M, 8, 3]
     # imitation-train it (any loop), then refine it:
@@ -33,7 +37,15 @@ class PooledBevPlanner(Planner):
         self.head = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, m))
 
     def forward(self, obs: Observation) -> PlannerOutput:
+        return self.forward_from_prefix(self.frozen_prefix(obs))
+
+    # optional, for speed: the split where the first adapted layer (head.*) begins. Refinement computes
+    # the prefix once per scene and runs only the head per LoRA member (r2se.adapters.generic).
+    def frozen_prefix(self, obs: Observation) -> torch.Tensor:
         pooled = F.adaptive_avg_pool2d(obs.bev, 4).flatten(1)  # [B, C * 16]
-        logits = self.head(self.trunk(torch.cat([pooled, obs.ego_status], dim=1)))  # [B, M]
-        cand = self.vocabulary.expand(obs.batch_size, -1, -1, -1)  # [B, M, 8, 3]
+        return self.trunk(torch.cat([pooled, obs.ego_status], dim=1))  # [B, hidden]
+
+    def forward_from_prefix(self, prefix: torch.Tensor) -> PlannerOutput:
+        logits = self.head(prefix)  # [B, M]
+        cand = self.vocabulary.expand(prefix.shape[0], -1, -1, -1)  # [B, M, 8, 3]
         return PlannerOutput(cand, F.log_softmax(logits, dim=1), {"imi_logits": logits})

@@ -244,3 +244,40 @@ def test_bad_values_are_named_before_any_work(override, needle, tmp_path, capsys
 def test_config_folder_is_a_clean_error(tmp_path, capsys):
     assert main(["run", "--config", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_a_users_planner_class_runs_every_stage(smoke_run, smoke_data, tmp_path):
+    """planner: module:Class (here a file path) is pretrained, mined, refined by the generic LoRA path,
+    calibrated, evaluated and reported; the data stage and its caches are reused from the smoke run."""
+    import shutil
+
+    from r2se.planner.checkpoint import read_checkpoint
+
+    out = tmp_path / "pooled"
+    for part in ("data", "derived"):
+        shutil.copytree(smoke_run / part, out / part)
+    spec = f"{Path(__file__).resolve().parents[1] / 'examples' / 'my_planner.py'}:PooledBevPlanner"
+    assert main(["run", "--config", str(CONFIG), "--set", f"data={smoke_data}", "--set", f"planner={spec}",
+                 "--set", "ablations=false", "--out", str(out), "--no-progress"]) == 0
+    meta = read_checkpoint(out / "pretrain" / "planner" / "model.safetensors")[2]
+    assert meta["kind"] == spec
+    ad = read_checkpoint(out / "refine" / "ID4" / "adapters.safetensors")[2]
+    assert ad["adapter_format"] == "r2se.generic_adapters/1" and ad["targets"] == ["head.0", "head.2"]
+    s = json.loads((out / "report" / "summary.json").read_text())
+    assert s["planner"] == spec and set(s) >= {"ID0", "ID1", "ID4"}
+    assert f"Refined planner: `{spec}`" in (out / "report" / "report.md").read_text()
+    assert json.loads((out / "data" / "done.json").read_text())["seconds"] == \
+        json.loads((smoke_run / "data" / "done.json").read_text())["seconds"]  # skipped, not rebuilt
+
+
+@pytest.mark.parametrize("spec, needle", [
+    ("nosuchmodule_xyz:Planner", "cannot import nosuchmodule_xyz"),
+    (f"{Path(__file__).resolve().parents[1] / 'examples' / 'my_planner.py'}:Nope", "has no 'Nope'"),
+    (f"{Path(__file__).resolve().parents[1] / 'examples' / 'my_planner.py'}:torch", "is not a subclass of r2se.planner"),
+    ("just_a_name", "module:Class"),
+])
+def test_a_bad_planner_spec_is_named(spec, needle, tmp_path, capsys):
+    rc = main(["run", "--config", str(CONFIG), "--set", f"planner={spec}", "--out", str(tmp_path / "x"),
+               "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err, err

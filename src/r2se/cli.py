@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import sys
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -302,6 +303,8 @@ def _plans_of(d: Path, split: str, planner: str | None, checkpoint: str | None, 
 def cmd_navsim(args: argparse.Namespace) -> int:
     from r2se.navsim.submission import SubmissionError, pdm_rows, read_submission, write_pdm_csv, write_submission
 
+    if args.navsim_command == "convert":
+        return _navsim_convert(args)
     d = _data_dir(args)
     _require_benchmark(d)
     try:
@@ -335,6 +338,31 @@ def cmd_navsim(args: argparse.Namespace) -> int:
         return EXIT_OK
     except SubmissionError as exc:
         raise BadInput(str(exc)) from None
+
+
+def _navsim_convert(args: argparse.Namespace) -> int:
+    from r2se.navsim.logs import NavsimFormatError, SceneFilter, convert_logs, load_scene_filter
+    from r2se.navsim.maps import MapFormatError
+    from r2se.navsim.pickles import ForeignPickleError
+
+    if args.scene_filter:
+        filt = load_scene_filter(args.scene_filter)
+    else:
+        filt = SceneFilter(num_history_frames=args.history, num_future_frames=args.future,
+                           frame_interval=args.frame_interval, max_scenes=args.max_scenes)
+    if args.split is None and not (args.out.endswith(".r2sb") or not Path(args.out).suffix):
+        raise BadInput(f"--out {args.out}: with no --split, a .r2sb shard or a folder for JSON scenes")
+    t0 = time.perf_counter()
+    try:
+        res = convert_logs(args.logs, args.maps, args.out, args.split, filt, args.radius, progress=not args.no_progress)
+    except (NavsimFormatError, MapFormatError, ForeignPickleError) as exc:
+        raise BadInput(str(exc)) from None
+    dt = time.perf_counter() - t0
+    skipped = ", ".join(f"{n} {why}" for why, n in res.skipped.items()) or "none"
+    where = f"{args.out} (split {args.split})" if args.split else args.out
+    print(f"converted {res.scenes} scenes from {res.logs} logs into {where} in {dt:.1f} s "
+          f"({res.scenes / max(dt, 1e-9):.1f} scenes/s); skipped: {skipped}")
+    return EXIT_OK
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -374,8 +402,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from r2se.report import aggregate
     from r2se.run import STAGES, Run, RunLocked, load_run_config
 
+    from r2se.planner.registry import is_builtin, planner_class
+
     try:
         cfg = load_run_config(args.config, args.set or [], args.preset, args.seed)
+        if not is_builtin(cfg.planner):
+            planner_class(cfg.planner)  # a user's planner must import before any work starts
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
     bad = [f for f in args.force or [] if f not in STAGES]
@@ -760,7 +792,7 @@ def build_parser() -> argparse.ArgumentParser:
     pch.add_argument("config", help="agent YAML: run + planner, or checkpoint (see docs/closedloop.md)")
     pc.set_defaults(func=cmd_carla)
 
-    pn = sub.add_parser("navsim", help="NAVSIM files: write a leaderboard submission pickle, score one",
+    pn = sub.add_parser("navsim", help="NAVSIM files: convert logs and maps, write a submission pickle, score one",
                         description="Files NAVSIM users submit and read, without navsim installed. `submission` writes "
                                     "the leaderboard pickle (team fields + token -> Trajectory) of a planner on a "
                                     "benchmark split; `score` reads a submission pickle (restricted: it runs no code) "
@@ -774,6 +806,24 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, what in (("--team-name", "team name"), ("--authors", "authors"), ("--email", "contact e-mail"),
                        ("--institution", "institution"), ("--country", "country / region")):
         ps_.add_argument(flag, required=True, help=f"the submission's {what} (NAVSIM requires it)")
+    pcv = nsub.add_parser("convert", help="NAVSIM log pickles + nuPlan maps -> r2se scenes (a benchmark split)",
+                          description="Reads navsim_logs/<split>/*.pkl (restricted unpickler: runs no code) and the "
+                                      "nuPlan map GeoPackages, cuts scenes as navsim's SceneFilter does and writes "
+                                      "r2se.scene/1: into a benchmark folder's split (--split; then r2se evaluate "
+                                      "--data OUT and r2se run --set data=OUT read it), or one .r2sb shard, or a "
+                                      "folder of JSON scenes. See docs/navsim.md.")
+    pcv.add_argument("--logs", required=True, help="a folder of NAVSIM log pickles (navsim_logs/<split>)")
+    pcv.add_argument("--maps", required=True, help="the nuPlan maps folder (NUPLAN_MAPS_ROOT/nuplan-maps-v1.0)")
+    pcv.add_argument("--out", required=True, help="benchmark folder (with --split), OUT.r2sb, or a folder for JSON")
+    pcv.add_argument("--split", choices=["train", "val", "test"], help="write this split of the benchmark folder --out")
+    pcv.add_argument("--scene-filter", metavar="YAML", help="a navsim scene-filter YAML (navtest.yaml, navtrain.yaml: "
+                                                             "frames, log names, tokens); overrides the next four")
+    pcv.add_argument("--history", type=int, default=4, help="history frames incl. the current one (default 4)")
+    pcv.add_argument("--future", type=int, default=10, help="future frames at 0.5 s (default 10: 5 s, as navsim)")
+    pcv.add_argument("--frame-interval", type=int, help="frames between scene starts (default: history + future)")
+    pcv.add_argument("--max-scenes", type=int, help="stop after this many scenes")
+    pcv.add_argument("--radius", type=float, default=100.0, help="map crop radius around the ego path [m] (default 100)")
+    pcv.add_argument("--no-progress", action="store_true", help="no progress bar")
     psc = nsub.add_parser("score", help="score a NAVSIM submission pickle; write navsim's per-token CSV")
     psc.add_argument("submission", help="a submission .pkl (from navsim or r2se navsim submission)")
     psc.add_argument("--out", help="the CSV to write (default runs/navsim/<name>.csv)")

@@ -135,6 +135,7 @@ def write_report(run) -> dict:
     summary["gate"] = {"sigma": sigma, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
                        "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
     summary["seed"] = run.cfg.seed
+    summary["planner"] = run.cfg.planner
     summary["story"] = story(run, tokens, rows, u, use)
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
     _plots(run, out, summary, tokens, rows, s1, s4)
@@ -253,7 +254,9 @@ def _fmt(v) -> str:
 
 
 def markdown(s: dict) -> str:
+    planner = s.get("planner", "generalist")
     lines = [f"# R2SE run report (seed {s.get('seed')})", "",
+             f"Refined planner: `{planner}` (ID1: it as pretrained; 'generalist' below means this planner).", "",
              "Roadmap (x100): ID1 IL | ID2 IL + GRPO-cost | ID3 GRPO-cost + RL, no IL | ID4 IL + cost + RL | "
              "ID0 ID4 + expansion", "", "**test**", ""]
     lines += _table({k: s[k]["test"] for k in IDS if k in s})

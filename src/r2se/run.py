@@ -31,6 +31,7 @@ from r2se import pipeline
 from r2se.config import (ConfigError, GateConfig, MineConfig, PretrainConfig, RefineConfig, from_dict, load_config,
                          to_dict)
 from r2se.data.io import atomic_save_npy, atomic_write_bytes
+from r2se.planner.registry import check_spec
 
 log = logging.getLogger("r2se.run")
 STAGES = ("data", "pretrain", "mine", "refine", "calibrate", "evaluate", "report")
@@ -48,6 +49,9 @@ class RunConfig:
     # manifest is verified and recorded, and the derived caches go to <out>/derived.
     data: str = ""
     data_seed: int = 0  # seed of the benchmark the data stage builds itself
+    # the planner that is pretrained, mined, refined and gated: generalist, ego_mlp, or a user's class as
+    # module:Class (e.g. examples.my_planner:PooledBevPlanner; see r2se.planner.registry)
+    planner: str = "generalist"
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     mine: MineConfig = field(default_factory=MineConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -62,6 +66,7 @@ class RunConfig:
             if isinstance(getattr(self, name), dict):
                 object.__setattr__(self, name, from_dict(cls, getattr(self, name), name))
         object.__setattr__(self, "sigma_sweep", tuple(float(s) for s in self.sigma_sweep))
+        check_spec(self.planner, "planner")
         if self.preset not in ("smoke", "default", "large"):
             raise ConfigError(f"preset = {self.preset!r}: smoke, default or large")
         if not all(0 <= s <= 1 for s in self.sigma_sweep):
@@ -167,7 +172,7 @@ class Run:
 
     def _config_parts(self, stage: str) -> list:
         c = self.cfg
-        parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [to_dict(c.pretrain)],
+        parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [to_dict(c.pretrain), c.planner],
                  "mine": [to_dict(c.mine)], "refine": [to_dict(c.refine), c.ablations],
                  "calibrate": [to_dict(c.gate)], "evaluate": [to_dict(c.gate), c.sigma_sweep], "report": [1]}
         return parts[stage]
@@ -315,8 +320,15 @@ class Run:
         return self._cache["scores"]
 
     @property
+    def planner_folder(self) -> str:
+        """``pretrain/<folder>``: ``generalist``, ``ego_mlp``, or ``planner`` for a user's ``module:Class``."""
+        return self.cfg.planner if self.cfg.planner in ("generalist", "ego_mlp") else "planner"
+
+    @property
     def generalist_path(self) -> Path:
-        return self.out / "pretrain" / "generalist" / "model.safetensors"
+        """The checkpoint of the planner that is mined, refined and gated (``cfg.planner``: r2se's
+        generalist by default; the ID1 row of the roadmap)."""
+        return self.out / "pretrain" / self.planner_folder / "model.safetensors"
 
     # ------------------------------------------------------------------ stages
     def stage_data(self) -> dict:
@@ -352,11 +364,14 @@ class Run:
 
         voc = self.vocab()
         train, val = self.features("train"), self.features("val")
-        for kind in ("generalist", "ego_mlp"):
+        # the planner to refine, and the ego-status MLP (a baseline row of every report)
+        kinds = [self.cfg.planner] + (["ego_mlp"] if self.cfg.planner != "ego_mlp" else [])
+        for kind in kinds:
             scores = self.train_scores() if kind == "generalist" and self.cfg.pretrain.model.subscore_heads else None
-            pretrain(self.cfg.pretrain, train, voc.poses, self.out / "pretrain" / kind, kind=kind, scores=scores,
+            folder = self.planner_folder if kind == self.cfg.planner else kind
+            pretrain(self.cfg.pretrain, train, voc.poses, self.out / "pretrain" / folder, kind=kind, scores=scores,
                      val=val, progress=self.progress)
-        return {}
+        return {"planner": self.cfg.planner}
 
     def split_scores(self, split: str) -> np.ndarray:
         """The score cache [N, M, 7] of a split (train and val are built by the data stage, once per benchmark)."""
@@ -464,7 +479,7 @@ class Run:
         with torch.no_grad():
             for s in range(0, len(fs), 128):
                 idx = np.arange(s, min(s + 128, len(fs)))
-                lp, _, _ = ens.members(observation(fs, idx))
+                lp = ens.members(observation(fs, idx))[0]  # [K + 1, B, M]
                 gen.append(lp[0].argmax(1).numpy())
                 spec.append(ensemble_mean(lp[1:]).argmax(1).numpy())
                 u.append(ensemble_uncertainty(lp[1:].exp()).double().numpy())
@@ -550,7 +565,7 @@ class Run:
         learned["ego_mlp"] = dict(zip(tokens, plan_all(ego, fs)))
         variants = list(VARIANTS) if self.cfg.ablations else ["ID4"]
         for v in variants:
-            o = self.members_outputs(self.ensemble(v), fs)
+            o = self.members_outputs(self.ensemble(v), fs)  # row 0: the refined planner itself (ID1)
             per_scene[v] = o
             learned[v] = dict(zip(tokens, voc[o["specialist_choice"]]))
         o4 = per_scene["ID4"]

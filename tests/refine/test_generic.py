@@ -96,3 +96,34 @@ def test_candidates_other_than_the_vocabulary_and_missing_targets_are_clear_erro
 
     with pytest.raises(ValueError, match="no adapter targets"):
         refine_any(cfg, NoTargets(torch.as_tensor(voc)), fs, np.arange(8), scores, voc)
+
+
+def test_generic_refinement_resumes_to_the_same_adapters(smoke_rl, tmp_path):
+    """With out_dir: a run stopped after one epoch and resumed ends with the adapters of an uninterrupted run,
+    and load_generic_ensemble reads them back; the prefix split of the example planner matches forward."""
+    from r2se.refine.generic import load_generic_ensemble
+
+    voc, fs, scores = smoke_rl
+    cfg = RefineConfig(epochs=2, batch_size=16, adapters=AdapterConfig(k=2, rank=4), threads=1)
+    rl = np.arange(len(fs))
+    torch.manual_seed(0)
+    base = user_planner_class()(voc)
+    state = {k: v.clone() for k, v in base.state_dict().items()}
+
+    def fresh():
+        p = user_planner_class()(voc)
+        p.load_state_dict(state)
+        return p
+
+    ens_a, _ = refine_any(cfg, fresh(), fs, rl, scores, voc, out_dir=tmp_path / "a")
+    refine_any(cfg, fresh(), fs, rl, scores, voc, out_dir=tmp_path / "b", stop_after_epochs=1)
+    assert not (tmp_path / "b" / "adapters.safetensors").exists()
+    ens_b, hist_b = refine_any(cfg, fresh(), fs, rl, scores, voc, out_dir=tmp_path / "b")
+    assert len(hist_b) == 2
+    for k, v in ens_a.adapter_state().items():
+        torch.testing.assert_close(ens_b.adapter_state()[k], v, msg=k)
+    loaded, meta = load_generic_ensemble(fresh(), tmp_path / "a" / "adapters.safetensors")
+    obs = observation(fs, rl[:8])
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.members(obs)[0], ens_a.members(obs)[0])
+    assert meta["targets"] == ["head.0", "head.2"] and "gradnorm_reward" in meta["history"][-1]

@@ -104,3 +104,15 @@ def load_adapter_state(model: nn.Module, state: dict[str, Tensor]) -> None:
     with torch.no_grad():
         for n, v in state.items():
             own[n].copy_(v)
+
+
+def adapter_view(model: nn.Module) -> nn.Module:
+    """A module holding just the adapter tensors of ``model`` (shared, not copied), for checkpoints:
+    its ``state_dict`` is the adapters, ``load_state_dict`` writes into ``model``'s adapters."""
+
+    class _Adapters(nn.Module):
+        def __init__(self, params: dict[str, nn.Parameter]):
+            super().__init__()
+            self.p = nn.ParameterDict({n.replace(".", "__"): p for n, p in params.items()})
+
+    return _Adapters({n: p for n, p in model.named_parameters() if n.endswith((".A", ".B"))})

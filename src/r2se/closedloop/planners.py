@@ -8,7 +8,8 @@ from pathlib import Path
 
 
 def run_planners(run_dir: str | Path) -> dict:
-    """{name: planner module} for a finished run: ``ego_mlp``, ``generalist``, ``r2se`` (ID0: the
+    """{name: planner module} for a finished run: ``ego_mlp``, ``generalist`` (the refined planner,
+    whatever its class), ``r2se`` (ID0: the
     ID4 ensemble gated by the calibrated tail) and, once ``r2se refine --online`` has run,
     ``r2se_online``. Raises ValueError naming the folder when it is not a finished run."""
     from r2se.config import GateConfig, from_dict
@@ -25,7 +26,8 @@ def run_planners(run_dir: str | Path) -> dict:
     chosen = run / "calibrate" / "gate.json"  # sigma as the calibrate stage chose it on the val split
     if chosen.exists():
         gate = replace(gate, sigma=float(json.loads(chosen.read_text())["sigma"]))
-    gen = run / "pretrain" / "generalist" / "model.safetensors"
+    planner = cfg.get("planner", "generalist")  # the refined planner (a user's module:Class under pretrain/planner)
+    gen = run / "pretrain" / (planner if planner in ("generalist", "ego_mlp") else "planner") / "model.safetensors"
     out = {"ego_mlp": load_planner(run / "pretrain" / "ego_mlp" / "model.safetensors")[0],
            "generalist": load_planner(gen)[0]}
     ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")

@@ -47,7 +47,8 @@ def choose_sigma(sweep: list[dict]) -> float:
 
 
 class R2SEPlanner(Planner):
-    """Generalist + K-member specialist + tail-calibrated gate (ID 0)."""
+    """Generalist + K-member specialist + tail-calibrated gate (ID 0); ``ensemble`` is an
+    :class:`AdapterEnsemble` or, for any other planner, a :class:`r2se.adapters.generic.GenericEnsemble`."""
 
     name = "r2se"
 
@@ -56,12 +57,13 @@ class R2SEPlanner(Planner):
         self.ensemble, self.tail, self.cfg = ensemble, tail, cfg
 
     def forward(self, obs: Observation) -> PlannerOutput:
-        lp, _, _ = self.ensemble.members(obs)  # [K + 1, B, M]
+        lp = self.ensemble.members(obs)[0]  # [K + 1, B, M]
         spec = ensemble_mean(lp[1:])
         u = ensemble_uncertainty(lp[1:].exp())  # [B]
         p = self.tail.cdf(u.detach().double().numpy())
         use = torch.from_numpy(decide(p, self.cfg.sigma, self.cfg.specialist_when))
         log_probs = torch.where(use[:, None], spec, lp[0])
-        cand = self.ensemble.generalist.vocabulary.expand(obs.batch_size, -1, -1, -1)
+        base = self.ensemble.generalist if hasattr(self.ensemble, "generalist") else self.ensemble.planner
+        cand = base.vocabulary.expand(obs.batch_size, -1, -1, -1)
         return PlannerOutput(cand, log_probs, {"uncertainty": u, "p_tail": torch.from_numpy(p).float(),
                                                "use_specialist": use.float()})

@@ -16,29 +16,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from r2se.config import ModelConfig, PretrainConfig, from_dict, to_dict, to_json_dict
+from r2se.config import PretrainConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.base import Observation, Planner
-from r2se.planner.baselines import EgoStatusMLP
 from r2se.planner.checkpoint import (compute_platform, git_commit, optimizer_state, read_checkpoint, same_kernels,
                                      save_checkpoint)
 from r2se.planner.features import FeatureSet
 from r2se.planner.losses import (CACHE_TO_HEADS, detection_loss, kl_divergence, segmentation_loss, soft_target,
                                  subscore_loss)
-from r2se.planner.model import Generalist
+from r2se.planner.registry import BUILTIN, build_planner  # noqa: F401 (build_planner: re-exported)
 
 log = logging.getLogger("r2se.pretrain")
-KINDS = ("generalist", "ego_mlp")
-
-
-def build_planner(kind: str, vocabulary: np.ndarray, cfg: ModelConfig = ModelConfig(), seed: int = 0) -> Planner:
-    """A fresh planner of ``kind`` over ``vocabulary`` [M, 8, 3], initialised from ``seed``."""
-    torch.manual_seed(seed)
-    voc = torch.as_tensor(np.asarray(vocabulary), dtype=torch.float32)
-    if kind == "generalist":
-        return Generalist(voc, cfg)
-    if kind == "ego_mlp":
-        return EgoStatusMLP(voc)
-    raise ValueError(f"unknown planner kind {kind!r}; known: {', '.join(KINDS)}")
+KINDS = BUILTIN  # r2se's own planners; a user's is named module:Class (r2se.planner.registry)
 
 
 def observation(fs: FeatureSet, idx: np.ndarray, privileged: bool = False) -> Observation:
@@ -225,7 +213,8 @@ def validate(planner: Planner, fs: FeatureSet, cfg: PretrainConfig, batch: int =
 
 
 def load_planner(path: str | Path, allow_nonfinite: bool = False) -> tuple[Planner, dict]:
-    """A planner and its metadata from a ``r2se pretrain`` checkpoint (safetensors: runs no code).
+    """A planner and its metadata from a ``r2se pretrain`` checkpoint (safetensors: the file runs no code;
+    a user's planner, kind ``module:Class``, imports that module as a config naming it would).
     Refuses (CheckpointError) a checkpoint without its config, with other shapes or missing tensors,
     and, unless ``allow_nonfinite``, one with non-finite weights."""
     from r2se.config import ConfigError
@@ -237,6 +226,14 @@ def load_planner(path: str | Path, allow_nonfinite: bool = False) -> tuple[Plann
             raise CheckpointError(f"{path}: metadata has no {key!r} (not written by r2se pretrain); retrain it")
     if "vocabulary" not in model_sd:
         raise CheckpointError(f"{path}: tensor 'model.vocabulary' missing; retrain it with r2se pretrain")
+    if meta["kind"] not in BUILTIN:  # a user's planner: its module must import (errors name the module)
+        from r2se.planner.registry import planner_class
+
+        try:
+            planner_class(meta["kind"])
+        except ConfigError as exc:
+            raise CheckpointError(f"{path}: written for the planner {meta['kind']!r}, which does not load here "
+                                  f"({exc}); run from the folder it was trained in, or fix the module") from None
     try:
         cfg = from_dict(PretrainConfig, meta["config"], f"{path}: metadata config")
         planner = build_planner(meta["kind"], model_sd["vocabulary"].numpy(), cfg.model, cfg.seed)

@@ -6,35 +6,51 @@ scene, L = L_RL(pi_k; rewards and costs of every candidate) + alpha k KL(pi_expe
 rewards are read from the vocabulary score cache, so the planner's candidates must be the
 vocabulary the cache was built for (any categorical planner over that vocabulary: checked on the
 first batch); planners that generate their own candidates need online scoring (not built yet).
+
+With ``out_dir`` it is a pipeline stage like :func:`r2se.refine.trainer.refine`: a checkpoint
+after every epoch (resumed when its key matches: config, planner weights, RL set, data), the
+gradient norm of each term once per epoch, ``adapters.safetensors`` at the end.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from r2se.adapters.generic import GenericEnsemble
-from r2se.adapters.lora import stacked
-from r2se.config import RefineConfig
+from r2se.adapters.lora import adapter_view, stacked
+from r2se.config import RefineConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.base import Planner
+from r2se.planner.checkpoint import compute_platform, optimizer_state, read_checkpoint, save_checkpoint
 from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import observation
 from r2se.planner.losses import kl_divergence, soft_target
 from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss
-from r2se.refine.trainer import imitation_weights, member_orders
+from r2se.refine.trainer import gradient_shares, imitation_weights, member_orders
 
 log = logging.getLogger("r2se.refine")
+FORMAT = "r2se.generic_adapters/1"
+
+
+def _digest(a) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()[:16]
 
 
 def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np.ndarray, scores: np.ndarray,
                vocabulary: np.ndarray, hard_index: np.ndarray | None = None, sigma: float = 0.5,
-               progress: bool = False) -> tuple[GenericEnsemble, list[dict]]:
+               progress: bool = False, out_dir: str | Path | None = None, planner_path: str | Path | None = None,
+               stop_after_epochs: int | None = None) -> tuple[GenericEnsemble, list[dict]]:
     """K = cfg.adapters.k LoRA members on ``planner`` (its ``adapter_targets``), trained on the RL set.
 
     ``scores`` [N, M, 7] is the score cache of ``fs`` over ``vocabulary`` [M, 8, 3]; ``sigma`` the
-    soft imitation target's temperature (as in pretraining). Returns the ensemble and the history."""
+    soft imitation target's temperature (as in pretraining). ``out_dir``: checkpoint and resume
+    there and write ``adapters.safetensors`` (``planner_path`` is recorded in it). Returns the
+    ensemble and the history."""
     from tqdm import tqdm
 
     if cfg.objective != "dense":
@@ -45,54 +61,130 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
     params = ens.adapter_parameters()
     torch.manual_seed(cfg.seed)
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
+    view = adapter_view(ens.planner)
     voc = torch.as_tensor(np.asarray(vocabulary), dtype=torch.float32)
     near = ((np.asarray(vocabulary)[None] - fs.expert[:, None]) ** 2).sum(axis=(2, 3)).argmin(axis=1)
     is_hard = np.zeros(len(fs), dtype=bool)
     if hard_index is not None:
         is_hard[np.asarray(hard_index, dtype=np.int64)] = True
     w_imi = imitation_weights(scores[np.arange(len(fs)), near, PDMS_COL], is_hard, cfg)
-    rl_index = np.asarray(rl_index)
+    rl_index = np.asarray(rl_index, dtype=np.int64)
     s_b = cfg.batch_size
     steps = int(np.ceil(len(rl_index) / s_b))
-    history: list[dict] = []
-    checked = False
-    bar = tqdm(total=cfg.epochs * steps, desc=f"refine {type(planner).__name__} K={k}", disable=not progress)
-    for epoch in range(cfg.epochs):
+    name = type(planner).__name__
+
+    # the candidates must be the score cache's vocabulary (rewards are read from it)
+    probe = rl_index[: min(8, len(rl_index))]
+    with torch.no_grad():
+        cand = ens.planner(observation(fs, probe)).candidates[0]
+    if cand.shape != voc.shape or not torch.allclose(cand, voc):
+        raise ValueError(f"{name}: its candidates are not the score cache's vocabulary ({list(cand.shape)} vs "
+                         f"{list(voc.shape)}); the generic path reads rewards from the cache (online scoring is not "
+                         "built yet)")
+    # the frozen prefix of every RL scene, once (when the planner offers the split)
+    pre, row_of = None, None
+    if ens.has_prefix:
+        ens.check_prefix(observation(fs, probe))
+        uniq = np.unique(rl_index)
+        row_of = np.full(len(fs), -1, dtype=np.int64)
+        row_of[uniq] = np.arange(len(uniq))
+        pre = torch.cat([ens.prefix(observation(fs, uniq[i:i + 256])) for i in range(0, len(uniq), 256)])
+        log.info("refine %s: frozen prefix %s precomputed for %d RL scenes", name, list(pre.shape[1:]), len(uniq))
+
+    start, history = 0, []
+    key = None
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        weights = hashlib.sha256(b"".join(v.detach().numpy().tobytes() for v in planner.state_dict().values()
+                                          if isinstance(v, torch.Tensor))).hexdigest()[:16]
+        key = to_json_dict({"refine": to_dict(cfg), "planner": weights, "targets": ens.targets,
+                            "rl": _digest(rl_index), "data": fs.fingerprint, "sigma": sigma,
+                            "hard": None if hard_index is None else _digest(np.asarray(hard_index, dtype=np.int64))})
+        last = out_dir / "last.safetensors"
+        if last.exists():
+            meta = {}
+            try:
+                sd, optim_t, meta = read_checkpoint(last)
+            except ValueError as exc:
+                log.warning("cannot resume from %s (%s): starting from scratch", last, exc)
+            if meta.get("key") == key:
+                view.load_state_dict(sd)
+                opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
+                start, history = int(meta["epoch"]), list(meta["history"])
+                log.info("resuming refinement of %s at epoch %d/%d", name, start, cfg.epochs)
+    rl_w = w_imi[rl_index]
+    log.info("refine %s: %d RL scenes, imitation kept on %d (%.0f %%), adapters on %s", name, len(rl_index),
+             int(rl_w.sum()), 100 * rl_w.mean(), ens.targets)
+    bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=f"refine {name} K={k}", unit="step",
+               disable=not progress)
+    for epoch in range(start, cfg.epochs):
+        if stop_after_epochs is not None and epoch >= stop_after_epochs:
+            break
         orders = member_orders(rl_index, k, epoch, cfg)  # [K, n_rl]
         sums: dict[str, float] = {}
+        shares: dict[str, float] = {}
         for step in range(steps):
             idx = orders[:, step * s_b:(step + 1) * s_b]  # [K, S]
             s = idx.shape[1]
             flat = idx.reshape(-1)
             # K + 1 blocks of S rows (the LoRA layers' member-major layout): block k >= 1 holds member k's
             # own S scenes; block 0 (the frozen planner, no adapter) repeats member 1's, for the layout only
-            obs = observation(fs, np.concatenate([idx[0], flat]))
-            with stacked(ens.planner):
-                out = ens.planner(obs)
-            if not checked:
-                cand = out.candidates[0]
-                if cand.shape != voc.shape or not torch.allclose(cand, voc):
-                    raise ValueError(f"{type(planner).__name__}: its candidates are not the score cache's vocabulary "
-                                     f"({list(cand.shape)} vs {list(voc.shape)}); the generic path reads rewards "
-                                     "from the cache (online scoring is not built yet)")
-                checked = True
+            rows = np.concatenate([idx[0], flat])
+            if pre is not None:
+                with stacked(ens.planner):
+                    out = ens.planner.forward_from_prefix(pre[torch.from_numpy(row_of[rows])])
+            else:
+                with stacked(ens.planner):
+                    out = ens.planner(observation(fs, rows))
             lp_m = out.log_probs[s:]  # [K S, M] member rows
             sub = torch.from_numpy(scores[flat]).float()  # [K S, M, 7]
-            l_rl, st = dense_loss(lp_m, sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)]), cfg.w_reward, cfg.lam)
+            rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])
+            l_rl, st = dense_loss(lp_m, rewards, costs, cfg.w_reward, cfg.lam)
             target = soft_target(voc, torch.from_numpy(fs.expert[flat]), sigma)  # [K S, M]
             l_kl = (torch.from_numpy(w_imi[flat]) * kl_divergence(target, lp_m)).mean()
             loss = k * (l_rl + cfg.alpha_pretrain * l_kl)
+            if step == 0:  # each term's share of the adapters' gradient, once per epoch
+                shares = gradient_shares({"reward": k * dense_loss(lp_m, rewards, costs, cfg.w_reward, 0.0)[0],
+                                          "cost": k * dense_loss(lp_m, rewards, costs, 0.0, cfg.lam)[0],
+                                          "imitation_kl": k * cfg.alpha_pretrain * l_kl}, params)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             for n, v in {"loss": float(loss.detach()), "rl": float(l_rl.detach()), "kl": float(l_kl.detach()),
-                         **st}.items():
+                         "reward_mean": float(rewards.mean()), **st}.items():
                 sums[n] = sums.get(n, 0.0) + v
             bar.update(1)
-        rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()}}
+            bar.set_postfix(epoch=epoch + 1, reward=f"{st.get('expected_reward', float(rewards.mean())):.3f}")
+        rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()},
+               **{n: round(v, 5) for n, v in shares.items()}}
         history.append(rec)
-        log.info("refine (generic) epoch %s", rec)
+        log.info("refine (generic) epoch %s", json.dumps(rec))
+        if out_dir is not None:
+            save_checkpoint(out_dir / "last.safetensors", view, {"key": key, "epoch": epoch + 1, "history": history,
+                                                                  "platform": compute_platform()}, opt)
     bar.close()
+    if out_dir is not None and len(history) == cfg.epochs:
+        save_checkpoint(out_dir / "adapters.safetensors", view,
+                        {"adapter_format": FORMAT, "key": key, "epoch": cfg.epochs, "history": history, "refine": to_dict(cfg),
+                         "targets": list(ens.targets), "planner": str(planner_path or ""),
+                         "platform": compute_platform()})
     ens.planner.eval()
     return ens, history
 
+
+def load_generic_ensemble(planner: Planner, adapters_path: str | Path) -> tuple[GenericEnsemble, dict]:
+    """The refined ensemble of a planner from an ``adapters.safetensors`` written by :func:`refine_any`."""
+    from r2se.planner.checkpoint import CheckpointError
+
+    sd, _, meta = read_checkpoint(adapters_path)
+    if meta.get("adapter_format") != FORMAT:
+        raise CheckpointError(f"{adapters_path}: not a generic-planner adapter file (adapter_format {meta.get('adapter_format')!r})")
+    cfg = from_dict(RefineConfig, meta["refine"], f"{adapters_path}: metadata refine")
+    ens = GenericEnsemble(planner, cfg.adapters.k, cfg.adapters.rank, cfg.adapters.seed, tuple(meta["targets"]))
+    try:
+        adapter_view(ens.planner).load_state_dict(sd)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{adapters_path}: adapters do not fit this planner ({' '.join(str(exc).split())[:200]})") \
+            from None
+    return ens.eval(), meta

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from r2se.adapters.ensemble import AdapterEnsemble
-from r2se.adapters.lora import stacked
+from r2se.adapters.lora import adapter_view, stacked
 from r2se.config import PretrainConfig, RefineConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.checkpoint import compute_platform, optimizer_state, read_checkpoint, same_kernels, save_checkpoint
 from r2se.planner.features import FeatureSet
@@ -65,12 +65,7 @@ def precompute(generalist: Generalist, fs: FeatureSet, idx: np.ndarray, batch: i
 
 
 def _adapter_module(ens: AdapterEnsemble) -> torch.nn.Module:
-    class _Adapters(torch.nn.Module):  # a view of just the adapter tensors, for checkpoints
-        def __init__(self, params):
-            super().__init__()
-            self.p = torch.nn.ParameterDict({n.replace(".", "__"): p for n, p in params.items()})
-
-    return _Adapters({n: p for n, p in ens.generalist.named_parameters() if n.endswith((".A", ".B"))})
+    return adapter_view(ens.generalist)
 
 
 def imitation_weights(expert_nearest_pdms: np.ndarray, is_hard: np.ndarray, cfg: RefineConfig) -> np.ndarray:
@@ -102,16 +97,21 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
            tensorboard: bool = True, hard_index: np.ndarray | None = None) -> AdapterEnsemble:
     """Train the adapters; ``scores`` [N, M, 7] aligned with ``fs``; writes ``adapters.safetensors``.
 
-    ``hard_index``: which scenes are the mined hard cases (for ``imitation_on_hard``)."""
+    ``hard_index``: which scenes are the mined hard cases (for ``imitation_on_hard``). A checkpoint of
+    any other planner (``ego_mlp``, ``module:Class``) is refined by the generic path."""
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     generalist, gmeta = load_planner(generalist_path)
-    if not isinstance(generalist, Generalist):
-        raise ValueError(f"{generalist_path}: refinement needs a generalist checkpoint, got {gmeta['kind']}")
     pcfg = from_dict(PretrainConfig, gmeta["config"])
+    if not isinstance(generalist, Generalist):  # any other planner: the generic path (r2se.refine.generic)
+        from r2se.refine.generic import refine_any
+
+        return refine_any(cfg, generalist, fs, rl_index, scores, generalist.vocabulary.numpy(), hard_index, pcfg.sigma,
+                          progress, out_dir=out_dir, planner_path=generalist_path,
+                          stop_after_epochs=stop_after_epochs)[0]
     ens = AdapterEnsemble(generalist, cfg.adapters)
     params = ens.adapter_parameters()
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
@@ -264,9 +264,15 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     return ens
 
 
-def load_ensemble(generalist_path: str | Path, adapters_path: str | Path) -> tuple[AdapterEnsemble, dict]:
-    """The refined ensemble from a generalist checkpoint and an ``adapters.safetensors``."""
+def load_ensemble(generalist_path: str | Path, adapters_path: str | Path):
+    """The refined ensemble from a planner checkpoint and an ``adapters.safetensors``: an
+    :class:`AdapterEnsemble` for r2se's generalist, a :class:`r2se.adapters.generic.GenericEnsemble`
+    for any other planner. Both have ``members(obs)`` whose first item is log_probs [K + 1, B, M]."""
     sd, _, meta = read_checkpoint(adapters_path)
+    if meta.get("adapter_format") == "r2se.generic_adapters/1":
+        from r2se.refine.generic import load_generic_ensemble
+
+        return load_generic_ensemble(load_planner(generalist_path)[0], adapters_path)
     cfg = from_dict(RefineConfig, meta["refine"], f"{adapters_path}: metadata refine")
     generalist, _ = load_planner(generalist_path)
     ens = AdapterEnsemble(generalist, cfg.adapters)
