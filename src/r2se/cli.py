@@ -341,9 +341,13 @@ def cmd_navsim(args: argparse.Namespace) -> int:
 
 
 def _navsim_convert(args: argparse.Namespace) -> int:
-    from r2se.navsim.logs import NavsimFormatError, SceneFilter, convert_logs, load_scene_filter
+    from r2se.navsim.logs import NavsimFormatError, SceneFilter, convert_logs, convert_metric_cache, load_scene_filter
     from r2se.navsim.maps import MapFormatError
+    from r2se.navsim.metric_cache import CacheFormatError
     from r2se.navsim.pickles import ForeignPickleError
+
+    if bool(args.logs) == bool(args.metric_cache) or (args.logs and not args.maps):
+        raise BadInput("give --logs DIR with --maps DIR (NAVSIM logs), or --metric-cache DIR (a NAVSIM metric cache)")
 
     if args.scene_filter:
         filt = load_scene_filter(args.scene_filter)
@@ -354,13 +358,18 @@ def _navsim_convert(args: argparse.Namespace) -> int:
         raise BadInput(f"--out {args.out}: with no --split, a .r2sb shard or a folder for JSON scenes")
     t0 = time.perf_counter()
     try:
-        res = convert_logs(args.logs, args.maps, args.out, args.split, filt, args.radius, progress=not args.no_progress)
-    except (NavsimFormatError, MapFormatError, ForeignPickleError) as exc:
+        if args.metric_cache:
+            res = convert_metric_cache(args.metric_cache, args.out, args.split, progress=not args.no_progress)
+        else:
+            res = convert_logs(args.logs, args.maps, args.out, args.split, filt, args.radius,
+                               progress=not args.no_progress)
+    except (NavsimFormatError, MapFormatError, ForeignPickleError, CacheFormatError) as exc:
         raise BadInput(str(exc)) from None
     dt = time.perf_counter() - t0
     skipped = ", ".join(f"{n} {why}" for why, n in res.skipped.items()) or "none"
     where = f"{args.out} (split {args.split})" if args.split else args.out
-    print(f"converted {res.scenes} scenes from {res.logs} logs into {where} in {dt:.1f} s "
+    what = "metric caches of" if args.metric_cache else "scenes from"
+    print(f"converted {res.scenes} {what} {res.logs} logs into {where} in {dt:.1f} s "
           f"({res.scenes / max(dt, 1e-9):.1f} scenes/s); skipped: {skipped}")
     return EXIT_OK
 
@@ -812,8 +821,11 @@ def build_parser() -> argparse.ArgumentParser:
                                       "r2se.scene/1: into a benchmark folder's split (--split; then r2se evaluate "
                                       "--data OUT and r2se run --set data=OUT read it), or one .r2sb shard, or a "
                                       "folder of JSON scenes. See docs/navsim.md.")
-    pcv.add_argument("--logs", required=True, help="a folder of NAVSIM log pickles (navsim_logs/<split>)")
-    pcv.add_argument("--maps", required=True, help="the nuPlan maps folder (NUPLAN_MAPS_ROOT/nuplan-maps-v1.0)")
+    pcv.add_argument("--logs", help="a folder of NAVSIM log pickles (navsim_logs/<split>)")
+    pcv.add_argument("--maps", help="the nuPlan maps folder (NUPLAN_MAPS_ROOT/nuplan-maps-v1.0), with --logs")
+    pcv.add_argument("--metric-cache", metavar="DIR", help="instead of --logs/--maps: a NAVSIM v1.1 metric cache "
+                                                            "(<log>/<type>/<token>/metric_cache.pkl; read without "
+                                                            "running code)")
     pcv.add_argument("--out", required=True, help="benchmark folder (with --split), OUT.r2sb, or a folder for JSON")
     pcv.add_argument("--split", choices=["train", "val", "test"], help="write this split of the benchmark folder --out")
     pcv.add_argument("--scene-filter", metavar="YAML", help="a navsim scene-filter YAML (navtest.yaml, navtrain.yaml: "

@@ -5,8 +5,6 @@ import dataclasses
 import math
 import pickle
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -193,21 +191,21 @@ def test_bad_files_name_the_file_and_field(tmp_path):
         list(iter_log_scenes(LOGS, tmp_path))
 
 
-def test_cli_convert_into_a_benchmark_split(tmp_path):
+def test_cli_convert_into_a_benchmark_split(tmp_path, capsys):
+    from r2se.cli import main
+
     out = tmp_path / "bench"
-    cmd = [sys.executable, "-m", "r2se.cli", "navsim", "convert", "--logs", str(LOGS), "--maps", str(MAPS),
-           "--out", str(out), "--split", "test", "--no-progress"]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    assert "converted 1 scenes from 1 logs" in r.stdout
+    args = ["navsim", "convert", "--logs", str(LOGS), "--maps", str(MAPS), "--out", str(out), "--split", "test",
+            "--no-progress"]
+    assert main(args) == 0
+    assert "converted 1 scenes from 1 logs" in capsys.readouterr().out
     man = load_json(out / "manifest.json")
     assert man["scenes"] == {"test": 1} and man["shards"][0]["path"] == "test/navsim_0000.r2sb"
     # a failing conversion leaves the split as it was
-    bad = cmd[:8] + [str(tmp_path)] + cmd[9:]  # --maps: a folder without the map
-    r = subprocess.run(bad, capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 2 and "r2se: error:" in r.stderr and "no <version>/map.gpkg" in r.stderr
+    bad = args[:5] + [str(tmp_path)] + args[6:]  # --maps: a folder without the map
+    assert main(bad) == 2
+    err = capsys.readouterr().err
+    assert "r2se: error:" in err and "no <version>/map.gpkg" in err
     assert (out / "test" / "navsim_0000.r2sb").exists()
-    r = subprocess.run([sys.executable, "-m", "r2se.cli", "evaluate", "--data", str(out), "--split", "test",
-                        "--planners", "constant_velocity", "--out", str(tmp_path / "eval")],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
+    assert main(["evaluate", "--data", str(out), "--split", "test", "--planners", "constant_velocity", "--out",
+                 str(tmp_path / "eval"), "--workers", "1"]) == 0

@@ -371,17 +371,51 @@ def iter_log_scenes(logs_dir: str | Path, maps_root: str | Path, filt: SceneFilt
 def convert_logs(logs_dir: str | Path, maps_root: str | Path, out: str | Path, split: str | None = None,
                  filt: SceneFilter = SceneFilter(), radius_m: float = 100.0, shard_size: int = 500,
                  progress: bool = False) -> ConvertResult:
-    """Convert every scene of ``logs_dir`` and write it to ``out``: a benchmark folder's ``split``
-    (``<out>/<split>/navsim_<k>.r2sb`` and ``<out>/manifest.json``, merged with the other splits
-    already there; what ``r2se evaluate --data`` and ``r2se run --set data=`` read) or, without a
-    split, one ``.r2sb`` shard (``out`` ends in .r2sb) or a folder of ``r2se.scene/1`` JSON files."""
-    import json
+    """Convert every scene of ``logs_dir`` and write it to ``out`` (see :func:`write_scenes`)."""
+    res = ConvertResult()
+    source = {"logs": str(logs_dir), "maps": str(maps_root), "radius_m": radius_m,
+              "filter": {k: getattr(filt, k) for k in ("num_history_frames", "num_future_frames", "frame_interval",
+                                                        "has_route", "max_scenes")}}
+    write_scenes(iter_log_scenes(logs_dir, maps_root, filt, radius_m, res, progress), out, split, res, source,
+                 shard_size)
+    return res
 
+
+def convert_metric_cache(cache_dir: str | Path, out: str | Path, split: str | None = None, shard_size: int = 500,
+                         progress: bool = False) -> ConvertResult:
+    """Every ``metric_cache.pkl`` of a NAVSIM metric cache as r2se scenes, written to ``out``."""
+    from tqdm import tqdm
+
+    from r2se.navsim.metric_cache import cache_files, cache_to_scene, load_metric_cache
+
+    res = ConvertResult()
+    files = cache_files(cache_dir)
+
+    def scenes() -> Iterator[Scene]:
+        for f in tqdm(files, desc="metric caches", unit="scene", disable=not progress):
+            sc = cache_to_scene(load_metric_cache(f), token=f.parent.name, log=f.parents[2].name)
+            res.scenes += 1
+            res.tokens.append(sc.token)
+            yield sc
+
+    res.logs = len({f.parents[2].name for f in files})
+    write_scenes(scenes(), out, split, res, {"metric_cache": str(cache_dir)}, shard_size)
+    return res
+
+
+def write_scenes(scenes: Iterator[Scene], out: str | Path, split: str | None, res: ConvertResult, source: dict,
+                 shard_size: int = 500) -> None:
+    """Write converted scenes to ``out``: a benchmark folder's ``split`` (``<out>/<split>/navsim_<k>.r2sb``
+    and ``<out>/manifest.json``, merged with the other splits already there; what ``r2se evaluate --data``
+    and ``r2se run --set data=`` read) or, without a split, one ``.r2sb`` shard (``out`` ends in .r2sb)
+    or a folder of ``r2se.scene/1`` JSON files. A split is replaced only once all of it is written."""
+    import json
+    import shutil
+
+    from r2se.bench.build import SPLITS
     from r2se.data.io import atomic_write_bytes, save_bulk, save_scene
 
     out = Path(out)
-    res = ConvertResult()
-    scenes = iter_log_scenes(logs_dir, maps_root, filt, radius_m, res, progress)
     if split is None:
         if out.suffix == ".r2sb":
             save_bulk(out, scenes)
@@ -389,9 +423,7 @@ def convert_logs(logs_dir: str | Path, maps_root: str | Path, out: str | Path, s
             out.mkdir(parents=True, exist_ok=True)
             for sc in scenes:
                 save_scene(out / f"{sc.token}.json", sc)
-        return res
-    from r2se.bench.build import SPLITS
-
+        return
     if split not in SPLITS:
         raise ValueError(f"split {split!r}: one of {', '.join(SPLITS)}")
     man_path = out / "manifest.json"
@@ -399,8 +431,6 @@ def convert_logs(logs_dir: str | Path, maps_root: str | Path, out: str | Path, s
         "format": "r2se.benchmark/1", "preset": "navsim", "seed": None, "config_hash": None, "scenes": {}, "shards": []}
     if man.get("format") != "r2se.benchmark/1":
         raise ValueError(f"{man_path}: not an r2se benchmark manifest")
-    import shutil
-
     stage = out / f".{split}.converting"  # new shards are staged; the old split is replaced only on success
     shutil.rmtree(stage, ignore_errors=True)
     new: list[dict] = []
@@ -415,13 +445,15 @@ def convert_logs(logs_dir: str | Path, maps_root: str | Path, out: str | Path, s
             batch = []
 
     try:
+        n = 0
         for sc in scenes:
             batch.append(sc)
+            n += 1
             if len(batch) >= shard_size:
                 flush()
         flush()
-        if res.scenes == 0:
-            raise NavsimFormatError(f"{logs_dir}: no scene passed the filter ({res.logs} logs; skipped: "
+        if n == 0:
+            raise NavsimFormatError(f"{source}: no scene passed the filter ({res.logs} logs; skipped: "
                                     f"{res.skipped or 'none'})")
         for sh in man["shards"]:
             if sh["split"] == split:
@@ -431,14 +463,7 @@ def convert_logs(logs_dir: str | Path, maps_root: str | Path, out: str | Path, s
             (stage / Path(sh["path"]).name).replace(out / sh["path"])
     finally:
         shutil.rmtree(stage, ignore_errors=True)
-    shards = [sh for sh in man["shards"] if sh["split"] != split] + new
-    man["shards"] = shards
-    man["scenes"] = {**man.get("scenes", {}), split: res.scenes}
-    man.setdefault("sources", {})[split] = {"logs": str(logs_dir), "maps": str(maps_root), "logs_read": res.logs,
-                                            "skipped": res.skipped, "filter": {
-                                                k_: getattr(filt, k_) for k_ in ("num_history_frames", "num_future_frames",
-                                                                                 "frame_interval", "has_route",
-                                                                                 "max_scenes")},
-                                            "radius_m": radius_m}
+    man["shards"] = [sh for sh in man["shards"] if sh["split"] != split] + new
+    man["scenes"] = {**man.get("scenes", {}), split: n}
+    man.setdefault("sources", {})[split] = {**source, "logs_read": res.logs, "skipped": res.skipped}
     atomic_write_bytes(man_path, json.dumps(man, indent=2).encode())
-    return res

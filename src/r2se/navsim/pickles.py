@@ -92,14 +92,14 @@ def load(path: str | Path) -> Any:
 
 
 @contextlib.contextmanager
-def _as_navsim_classes() -> Iterator[None]:
-    """While inside, the stand-ins are importable under NAVSIM's module paths, so that pickle writes
-    them as NAVSIM's classes. A module that is already loaded (a real navsim) is left alone; the
+def as_classes(stand_ins: dict[tuple[str, str], type]) -> Iterator[None]:
+    """While inside, each stand-in is importable as ``module.name`` of its key, so that pickle writes
+    it as that class. A module that is already loaded (a real navsim or nuPlan) is left alone; the
     modules added are removed, and the stand-ins' names restored, on exit."""
     added, renamed = [], []
     try:
-        for (module, name), cls in _STAND_INS.items():
-            if module in sys.modules:
+        for (module, name), cls in stand_ins.items():
+            if module in sys.modules and module not in added:
                 continue
             parts = module.split(".")
             for i in range(1, len(parts) + 1):
@@ -120,5 +120,5 @@ def _as_navsim_classes() -> Iterator[None]:
 
 def dumps(obj: Any) -> bytes:
     """Pickle ``obj`` with the stand-ins written as NAVSIM's classes (protocol 4, as navsim's default)."""
-    with _as_navsim_classes():
+    with as_classes(_STAND_INS):
         return pickle.dumps(obj, protocol=4)
