@@ -111,3 +111,50 @@ def test_evaluate_with_epdms_adds_its_columns(smoke_data, tmp_path):
     assert s["expert"]["all"]["TLC"] == 1.0
     head = next(csv.reader(open(tmp_path / "ev" / "per_scene.csv")))
     assert head[-5:] == ["TLC", "LK", "HC", "EPDMS", "reason"]
+
+
+def test_traffic_light_compliance_by_hand():
+    import shapely
+
+    from r2se.sim.epdms import traffic_light_compliance
+
+    red = [shapely.box(10.0, -2.0, 12.0, 2.0)]  # a red lane connector 10 .. 12 m ahead
+    # two plans, two steps each, a 2 m x 1 m box: plan 0 stops with its front at 9.5 m, plan 1 reaches 10.5 m
+    def box(x):
+        return [[x + 1, 0.5], [x - 1, 0.5], [x - 1, -0.5], [x + 1, -0.5]]
+    corners = np.array([[box(5.0), box(8.5)], [box(5.0), box(9.5)]])
+    np.testing.assert_array_equal(traffic_light_compliance(corners, red), [1.0, 0.0])
+    np.testing.assert_array_equal(traffic_light_compliance(corners, []), [1.0, 1.0])
+
+
+def test_red_light_of_a_converted_navsim_scene_sets_tlc(tmp_path):
+    """A NAVSIM scene whose route has a red lane connector ahead: the plan that drives into it gets TLC 0."""
+    import dataclasses
+
+    from r2se.data.scene import Lane, MapData
+    from r2se.navsim.logs import iter_log_scenes
+    from r2se.sim.epdms import red_light_lanes
+
+    fix = PARITY_FILES[0].parents[1] / "navsim"
+    sc = next(iter_log_scenes(fix / "navsim_logs" / "mini", fix / "maps"))
+    x0, y0, h = sc.ego.state_at_t0()[:3]
+    c, s = np.cos(h), np.sin(h)
+    ahead = np.array([[x0 + c * a - s * b, y0 + s * a + c * b] for a, b in ((14, 2), (14, -2), (18, -2), (18, 2))])
+    light = Lane(id="red_1", polygon=ahead, centerline=ahead[[0, 3]])
+    meta = {**sc.meta, "navsim": {**sc.meta["navsim"], "traffic_lights": [["red_1", True], ["x", False]]}}
+    sc = dataclasses.replace(sc, map=MapData(sc.map.drivable_areas, sc.map.intersections, sc.map.lanes + (light,)),
+                             route=dataclasses.replace(sc.route, lane_ids=sc.route.lane_ids + ("red_1",)), meta=meta)
+    assert red_light_lanes(sc) == ["red_1"]
+    t = np.arange(1, 9) * 0.5
+    stop = np.stack([np.minimum(2.0 * t, 5.0), 0 * t, 0 * t], axis=1)  # stops at 5 m
+    go = np.stack([6.0 * t, 0 * t, 0 * t], axis=1)  # 24 m in 4 s: through the light
+    from r2se.sim.epdms import EPDMSConfig
+
+    cache = MetricCache(sc)
+    out = EPDMSScorer(cache, EPDMSConfig(human_penalty_filter=False)).score(np.stack([stop, go]))
+    np.testing.assert_array_equal(out["TLC"], [1.0, 0.0])
+    assert out["EPDMS"][1] == 0.0
+    # the logged human drives through this (made-up) light too, so navsim's human filter lifts TLC to 1
+    filtered = EPDMSScorer(cache)
+    assert filtered.human["TLC"] == 0.0
+    np.testing.assert_array_equal(filtered.score(np.stack([stop, go]))["TLC"], [1.0, 1.0])

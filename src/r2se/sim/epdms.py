@@ -8,8 +8,11 @@
   intersection are skipped (they neither count nor reset the run, as navsim's ``continue``).
 * HC (history comfort, {0, 1}): NAVSIM v1's six comfort checks over the logged ego history at 10 Hz
   (the 1.5 s of NAVSIM's 4 history frames, t0 excluded) followed by the simulated states.
-* TLC (traffic-light compliance): the embedded benchmark has no traffic lights, so TLC = 1 always;
-  scenes converted from NAVSIM logs would need their light states (not read yet).
+* TLC (traffic-light compliance, {0, 1}): 0 when the ego box intersects the polygon of a route lane
+  connector whose light is red, at any simulated step. Scenes converted from NAVSIM logs carry the
+  current frame's light states (``meta.navsim.traffic_lights``); r2se holds them for the whole
+  horizon (navsim v2 reads each future frame's states). The embedded benchmark has no traffic
+  lights: TLC = 1 there.
 * EP is normalised as in v1, but against the reference masked by all four multipliers.
 * The human penalty filter: the logged expert future is scored the same way on its own; every
   sub-score on which the human gets 0 is set to 1 for the agent, then EPDMS is recomputed.
@@ -64,6 +67,31 @@ def history_comfort(history_states: np.ndarray | None, states: np.ndarray, dt: f
     return S.comfort(padded, dt)
 
 
+def red_light_lanes(scene) -> list[str]:
+    """Lane connectors on the route whose light is red at t0 (``meta.navsim.traffic_lights``, as
+    :mod:`r2se.navsim.logs` keeps it: [lane_connector_id, is_red]); [] for scenes without lights."""
+    lights = ((scene.meta or {}).get("navsim") or {}).get("traffic_lights") or []
+    route = set(scene.route.lane_ids)
+    return [str(i) for i, red in lights if red and str(i) in route]
+
+
+def traffic_light_compliance(corners: np.ndarray, red_polygons: list) -> np.ndarray:
+    """TLC [M]: 0 where the ego box (corners [M, T, 4, 2]) intersects a red-light polygon at any step,
+    else 1 (navsim v2 ``_calculate_traffic_light_compliance``: the red lane connectors are objects of
+    the observation, matched by the ``intersects`` predicate)."""
+    import shapely
+
+    m = corners.shape[0]
+    out = np.ones(m)
+    if not red_polygons:
+        return out
+    boxes = shapely.polygons(corners.reshape(-1, 4, 2))  # [M T]
+    tree = shapely.STRtree(red_polygons)
+    hit, _ = tree.query(boxes, predicate="intersects")
+    out[np.unique(hit // corners.shape[1])] = 0.0
+    return out
+
+
 def aggregate_epdms(sub: dict[str, np.ndarray]) -> np.ndarray:
     """EPDMS [M] = prod(NC, DAC, DDC, TLC) * (5 EP + 5 TTC + 2 LK + 2 HC) / 14."""
     mult = np.prod([sub[k] for k in MULTIPLIERS], axis=0)
@@ -98,8 +126,12 @@ class EPDMSScorer:
     def __init__(self, cache, cfg: EPDMSConfig = EPDMSConfig()):
         from shapely import LineString
 
+        import shapely
+
         self.cache, self.cfg = cache, cfg
         self.line = LineString(cache.centerline)
+        red = set(red_light_lanes(cache.scene))
+        self.red_polygons = [shapely.Polygon(lane.polygon) for lane in cache.scene.map.lanes if lane.id in red]
         self.history = _history_states(cache.scene, cfg.history_s)
         self.steps = int(math.ceil(cfg.lane_keeping_horizon_s / SIM_DT_S - 1e-9))
         ref = self._subscores(cache.reference_states)
@@ -121,11 +153,11 @@ class EPDMSScorer:
 
         c = self.cache
         ev = c._evaluate(states)
-        center, _ = c._geometry(states)
+        center, corners = c._geometry(states)
         dev = shapely.distance(shapely.points(center.reshape(-1, 2)), self.line).reshape(center.shape[:2])
         bits = c.layers.drivable.bits(center[..., 0].reshape(-1), center[..., 1].reshape(-1))
         inter = np.any((bits & c.layers.intersection_mask) != 0, axis=1).reshape(center.shape[:2])
-        return {"NC": ev.nc, "DAC": ev.dac, "DDC": ev.ddc, "TLC": np.ones(len(states)), "TTC": ev.ttc,
+        return {"NC": ev.nc, "DAC": ev.dac, "DDC": ev.ddc, "TLC": traffic_light_compliance(corners, self.red_polygons), "TTC": ev.ttc,
                 "LK": lane_keeping(dev, inter, self.cfg.lane_keeping_deviation_limit_m, self.steps),
                 "HC": history_comfort(self.history, states), "raw": ev.progress}
 
