@@ -281,3 +281,31 @@ def test_a_bad_planner_spec_is_named(spec, needle, tmp_path, capsys):
                "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2 and needle in err, err
+
+
+def test_experiments_rows_and_resume(smoke_run, tmp_path):
+    """r2se experiments on a finished run: R2SE, the four refinement baselines and one ablation row, each kept
+    as it finishes (a rerun skips it), and experiments.md with the tables, the claims and the plot."""
+    import shutil
+
+    from r2se.experiments import Experiments
+
+    run = tmp_path / "run"
+    shutil.copytree(smoke_run, run)
+    ex = Experiments(run, progress=False)
+    res = ex.run_all(baselines=True, ablations=False)
+    rows = {r["name"]: r for v in res.values() if isinstance(v, list) for r in v}
+    assert {"generalist (ID1)", "R2SE ID4", "R2SE ID0", "full FT, imitation", "full FT, RL objective",
+            "EWC (lambda 1)"} <= set(rows) and any(n.startswith("dynamic network") for n in rows)
+    assert rows["generalist (ID1)"]["forget_rate"] == 0.0 and rows["generalist (ID1)"]["trainable_params"] == 0
+    for r in rows.values():
+        assert 0.0 <= r["PDMS"] <= 1.0 and 0.0 <= r["forget_rate"] <= 1.0
+    assert rows["full FT, imitation"]["trainable_params"] > rows["R2SE ID4"]["trainable_params"] > 0
+    k_row = ex.ablation_rows("k", 1)
+    assert k_row[0]["name"] == "k = 1 ID4" and k_row[0]["value"] == 1.0
+    stamp = (run / "experiments" / "baseline_ewc" / "result.json").stat().st_mtime_ns
+    ex.run_all(baselines=True, ablations=False)
+    assert (run / "experiments" / "baseline_ewc" / "result.json").stat().st_mtime_ns == stamp  # skipped
+    md = (run / "experiments" / "experiments.md").read_text()
+    assert "## Refinement methods" in md and "## The paper's claims, here" in md and "R2SE improves the generalist" in md
+    assert (run / "experiments" / "experiments.png").stat().st_size > 1000

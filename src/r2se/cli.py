@@ -374,6 +374,21 @@ def _navsim_convert(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_experiments(args: argparse.Namespace) -> int:
+    from r2se.config import ConfigError
+    from r2se.experiments import run_experiments
+    from r2se.run import RunLocked
+
+    try:
+        agg = run_experiments(args.preset, args.seeds, args.runs, args.set or [], baselines=args.only != "ablations",
+                              ablations=args.only != "baselines", progress=not args.no_progress)
+    except (ConfigError, RunLocked) as exc:
+        raise BadInput(str(exc)) from None
+    print((agg / "experiments.md").read_text())
+    print(f"wrote {agg / 'experiments.md'} (per seed: {args.runs}/{args.preset}-s<seed>/experiments/)")
+    return EXIT_OK
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     import torch
 
@@ -844,6 +859,22 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--split", default="test", choices=["train", "val", "test"], help="benchmark split (default test)")
         q.add_argument("--workers", type=int, help="processes (default: one per core)")
     pn.set_defaults(func=cmd_navsim)
+
+    px = sub.add_parser("experiments", help="the paper's comparison and ablations over seeds (resumable)",
+                        description="For each seed: r2se run (stages that are done are skipped), then the refinement "
+                                    "baselines (full fine-tuning with imitation and with RL, EWC, a dynamic network) "
+                                    "and the ablations (eps, adapter rank, K; sigma from the run's report) on the "
+                                    "run's RL set, scored on test from the score cache. Writes "
+                                    "RUNS/<preset>-s<seed>/experiments/ and RUNS/experiments/experiments.md "
+                                    "(mean +- std over seeds). Every finished row is kept: a rerun resumes.")
+    px.add_argument("--preset", default="default", choices=["smoke", "default", "large"],
+                    help="benchmark preset (default: default)")
+    px.add_argument("--seeds", type=int, nargs="+", default=[0], help="run seeds (default: 0)")
+    px.add_argument("--runs", default="runs", help="folder of the runs (default runs/)")
+    px.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a run config field (repeatable)")
+    px.add_argument("--only", choices=["baselines", "ablations"], help="only one half")
+    px.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+    px.set_defaults(func=cmd_experiments)
 
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
     pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")
