@@ -243,6 +243,24 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _is_class_spec(spec: str) -> bool:
+    """``module:Class`` or ``path/file.py:Class`` (not NAME=PATH, not a checkpoint file)."""
+    head, sep, cls = spec.rpartition(":")
+    return bool(sep) and "=" not in spec and cls.isidentifier() and not spec.endswith(".safetensors") and bool(head)
+
+
+def _user_planner(d: Path, spec: str):
+    """A user's planner class built as ``Class(vocabulary)`` over the benchmark's default vocabulary."""
+    from r2se import pipeline
+    from r2se.config import ConfigError
+    from r2se.planner.registry import build_planner
+
+    try:
+        return build_planner(spec, pipeline.vocabulary(d, 256, 0).poses).eval()
+    except ConfigError as exc:
+        raise BadInput(str(exc)) from None
+
+
 def _learned_plans(d: Path, split: str, checkpoints: list[str], workers: int | None) -> dict:
     from r2se import pipeline
     from r2se.planner.imitation import load_planner, plan_all
@@ -250,6 +268,11 @@ def _learned_plans(d: Path, split: str, checkpoints: list[str], workers: int | N
     out = {}
     fs = None
     for spec in checkpoints:
+        if _is_class_spec(spec):  # a user's planner class by name (evaluated as built: Class(vocabulary))
+            planner = _user_planner(d, spec)
+            fs = fs or pipeline.features(d, split, 0, workers=workers)
+            out[spec] = {str(t): p for t, p in zip(fs.tokens, plan_all(planner, fs))}
+            continue
         name, _, path = spec.rpartition("=")
         try:
             planner, meta = load_planner(path)
@@ -268,11 +291,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     d = _data_dir(args)
     _require_benchmark(d)
-    unknown = [p for p in args.planners if p not in BASELINES]
+    unknown = [p for p in args.planners if p not in BASELINES and not _is_class_spec(p)]
     if unknown:
-        raise BadInput(f"--planners: unknown {unknown}; available: {', '.join(BASELINES)} "
-                       f"(learned planners: --checkpoint NAME=PATH)")
-    learned = _learned_plans(d, args.split, args.checkpoint or [], args.workers)
+        raise BadInput(f"--planners: unknown {unknown}; available: {', '.join(BASELINES)}, or a planner class as "
+                       "module:Class (learned planners: --checkpoint NAME=PATH)")
+    classes = [p for p in args.planners if _is_class_spec(p)]
+    learned = _learned_plans(d, args.split, classes + list(args.checkpoint or []), args.workers)
+    args.planners = [p for p in args.planners if p in BASELINES]
     rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers, learned=learned,
                               metric=args.metric)
     summary = summarize(rows)
@@ -407,6 +432,8 @@ def cmd_check(args: argparse.Namespace) -> int:
                  "pdm_closed": lambda: LogReplay("reference")}
         if spec in named:
             planner = named[spec]()
+        elif _is_class_spec(spec):
+            planner = _user_planner(d, spec)
         else:
             try:
                 planner, _ = load_planner(spec, allow_nonfinite=True)  # the checker reports non-finite weights
@@ -486,8 +513,11 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     raw: dict = {}  # name -> torch planner, plain function, or None (the built-in expert)
     rule_based = {"constant_velocity": constant_velocity, "expert": None, "oracle": None, "pdm_closed": pdm_closed}
     for name in args.planners:
+        if _is_class_spec(name):  # a user's planner class, built as Class(vocabulary of data/default)
+            raw[name] = _user_planner(Path(getattr(args, "data", None) or "data/default"), name)
+            continue
         if name not in rule_based:
-            raise BadInput(f"--planners: unknown {name!r}; baselines: {', '.join(rule_based)} "
+            raise BadInput(f"--planners: unknown {name!r}; baselines: {', '.join(rule_based)}, or module:Class "
                            f"(learned planners: --checkpoint NAME=PATH or --run DIR)")
         raw[name] = rule_based[name]
     for spec in args.checkpoint or []:
@@ -706,7 +736,8 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--data", help="benchmark folder (default data/default)")
     pv.add_argument("--out", help="results folder (default runs/eval/<split>)")
     pv.add_argument("--planners", nargs="*", default=["constant_velocity", "expert", "pdm_closed"],
-                    help="baselines to evaluate: constant_velocity, expert, pdm_closed")
+                    help="baselines to evaluate: constant_velocity, expert, pdm_closed, or a planner class as "
+                         "module:Class / path/file.py:Class (built as Class(vocabulary), untrained)")
     pv.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH",
                     help="a learned planner from r2se pretrain (repeatable), e.g. generalist=runs/pretrain/generalist-s0/model.safetensors")
     pv.add_argument("--workers", type=int, help="processes (default: one per core)")
@@ -760,7 +791,8 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--planners", nargs="*", default=["constant_velocity", "expert", "oracle"],
                      help="rule-based planners: constant_velocity, expert (IDM/MOBIL, drives itself), oracle (the "
                           "expert's own next 4 s replanned at 2 Hz through the tracker: what the loop costs), "
-                          "pdm_closed (through the same tracker as the learned ones)")
+                          "pdm_closed (through the same tracker as the learned ones), or a planner class as "
+                          "module:Class (built as Class(vocabulary of data/default), untrained)")
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
                                    "and r2se_online once r2se refine --online has run")
     pcl.add_argument("--run-planners", nargs="+", metavar="NAME",
@@ -877,7 +909,8 @@ def build_parser() -> argparse.ArgumentParser:
     px.set_defaults(func=cmd_experiments)
 
     pk = sub.add_parser("check", help="run the planner contract checker on baselines or checkpoints")
-    pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors")
+    pk.add_argument("planners", nargs="+", help="constant_velocity | expert | pdm_closed | PATH.safetensors | "
+                                                "module:Class (a planner class, built as Class(vocabulary))")
     pk.add_argument("--data", help="benchmark folder (default data/default)")
     pk.add_argument("--split", default="val", choices=["train", "val", "test"],
                     help="split whose scenes feed the checker (default val)")

@@ -136,6 +136,9 @@ def write_report(run) -> dict:
                        "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
     summary["seed"] = run.cfg.seed
     summary["planner"] = run.cfg.planner
+    from r2se.planner.checkpoint import git_commit
+
+    summary["git_commit"] = git_commit()
     summary["story"] = story(run, tokens, rows, u, use)
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
     _plots(run, out, summary, tokens, rows, s1, s4)
@@ -253,9 +256,47 @@ def _fmt(v) -> str:
     return f"{100 * v:.1f}"
 
 
+def findings(s: dict) -> str:
+    """A short paragraph of what this run shows, generated from its numbers (test split)."""
+    def pd(k: str, sub: str = "test") -> float:
+        return 100 * s[k][sub]["PDMS"]
+
+    d0, d0h = pd("ID0") - pd("ID1"), pd("ID0", "hard") - pd("ID1", "hard")
+    d4 = pd("ID4") - pd("ID1")
+    verb = "improves on" if d0 > 0.05 else ("matches" if abs(d0) <= 0.05 else "falls short of")
+    out = [f"**Findings (seed {s.get('seed')}, test split).** Gated R2SE (ID0) scores {pd('ID0'):.1f} PDMS and "
+           f"{verb} the pretrained planner (ID1, {pd('ID1'):.1f}): {d0:+.1f}; on the hard subset "
+           f"{pd('ID0', 'hard'):.1f} vs {pd('ID1', 'hard'):.1f} ({d0h:+.1f}). The always-on specialist (ID4) "
+           f"scores {pd('ID4'):.1f} ({d4:+.1f})"]
+    if pd("ID4") > pd("ID0") + 0.05:
+        out.append(f", so on this seed the gate cost {pd('ID4') - pd('ID0'):.1f} PDMS against using the specialist "
+                   "everywhere")
+    elif pd("ID0") > pd("ID4") + 0.05:
+        out.append(f"; the gate adds {pd('ID0') - pd('ID4'):.1f} by falling back to the generalist")
+    sh = s.get("shifts", {}).get("ID0", {})
+    gate = s.get("gate", {})
+    out.append(f". The gate gives {100 * s['specialist_share']:.0f} % of the test scenes to the specialist (sigma "
+               f"{gate.get('sigma')}, chosen on {gate.get('sigma_chosen_on', '?')}); against ID1, ID0 lowers the PDMS "
+               f"of {100 * sh.get('forget_rate', float('nan')):.1f} % of the scenes (forget rate) and raises it on "
+               f"{100 * sh.get('improve_rate', float('nan')):.1f} %.")
+    tf = (s.get("story") or {}).get("test_failures")
+    if tf:
+        out.append(f" Of the {tf['n']} test scenes ID1 fails (PDMS < 0.5), ID0 fixes {tf['fixed_ID0']} and breaks "
+                   f"{tf['broken_ID0']} that ID1 passed.")
+    best = max((k for k in IDS if k in s), key=lambda k: s[k]["test"]["PDMS"])
+    out.append(f" Best roadmap row: {best} ({pd(best):.1f}).")
+    return "".join(out)
+
+
+DEFINITIONS = ("Definitions (per test scene, against ID1): forget rate = share of scenes whose PDMS drops; "
+               "improve rate = share whose PDMS rises; HIR / HFR = share that gains / loses at least 0.5; remaining "
+               "hard = share of ID1's failures (PDMS < 0.5) that still fail. Hard subset: the benchmark's "
+               "navsafe-like hard scenes.")
+
+
 def markdown(s: dict) -> str:
     planner = s.get("planner", "generalist")
-    lines = [f"# R2SE run report (seed {s.get('seed')})", "",
+    lines = [f"# R2SE run report (seed {s.get('seed')})", "", findings(s), "",
              f"Refined planner: `{planner}` (ID1: it as pretrained; 'generalist' below means this planner).", "",
              "Roadmap (x100): ID1 IL | ID2 IL + GRPO-cost | ID3 GRPO-cost + RL, no IL | ID4 IL + cost + RL | "
              "ID0 ID4 + expansion", "", "**test**", ""]
@@ -269,8 +310,12 @@ def markdown(s: dict) -> str:
     for k, v in s["shifts"].items():
         lines.append(f"| {k} | {100 * v['forget_rate']:.1f}% | {100 * v['improve_rate']:.1f}% | {100 * v['HIR']:.1f}% | "
                      f"{100 * v['HFR']:.1f}% | {100 * v['remaining_hard']:.1f}% of {v['generalist_failures']} |")
-    lines += ["", f"Gate: {s['gate']}; specialist share {100 * s['specialist_share']:.1f}%, "
-              f"fallback share {100 * s['fallback_share']:.1f}%.", "", "**tail distributions (same sigma)**", "",
+    g = s["gate"]
+    lines += ["", DEFINITIONS, "",
+              f"Gate: {g['tail']} tail fitted on the {g['fit_on']} hard cases, sigma {g['sigma']} (chosen on "
+              f"{g['sigma_chosen_on']}), specialist when the tail CDF of U is {g['specialist_when'].split('_')[1]} "
+              f"sigma; specialist share {100 * s['specialist_share']:.1f}%, fallback share "
+              f"{100 * s['fallback_share']:.1f}%.", "", "**tail distributions (same sigma)**", "",
               "| tail | PDMS | hard PDMS | specialist share |", "|---|---|---|---|"]
     for k, v in s["tails"].items():
         lines.append(f"| {k} | {100 * v['PDMS']:.1f} | {100 * v['hard_PDMS']:.1f} | {100 * v['specialist_share']:.1f}% |")
@@ -301,7 +346,10 @@ def markdown(s: dict) -> str:
             if gn:
                 lines.append(f"- {v} gradient norms (last epoch's first step): " +
                              ", ".join(f"{k} {val:.2f}" for k, val in gn.items()))
-    lines += ["", f"Stage seconds: {s['stage_seconds']}", "", "![GPD fit](gpd_fit.png)", "",
+    plat = (s.get("platforms") or {}).get("pretrain") or {}
+    lines += ["", "Stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in s["stage_seconds"].items()) + ".",
+              f"Trained on: {plat.get('cpu', '?')} ({plat.get('cpu_capability', '?')}, torch {plat.get('torch', '?')}, "
+              f"{plat.get('threads', '?')} threads); commit {s.get('git_commit', '?')}.", "", "![GPD fit](gpd_fit.png)", "",
               "![sigma sweep](sigma_sweep.png)", ""]
     return "\n".join(lines) + "\n"
 

@@ -35,3 +35,19 @@ def test_bad_inputs_are_named(smoke_data, tmp_path, capsys):
     assert main(["evaluate", "--data", str(smoke_data), "--planners", "--checkpoint", f"x={bad}",
                  "--out", str(tmp_path / "e")]) == 2
     assert "bad.safetensors" in capsys.readouterr().err
+
+
+def test_a_planner_class_by_name_in_check_and_evaluate(smoke_data, tmp_path, capsys):
+    """module:Class (or path/file.py:Class) names a user's planner in check and evaluate."""
+    from pathlib import Path
+
+    spec = f"{Path(__file__).resolve().parents[2] / 'examples' / 'my_planner.py'}:PooledBevPlanner"
+    assert main(["check", "--data", str(smoke_data), spec]) == 0
+    assert ": OK" in capsys.readouterr().out
+    ev = tmp_path / "ev"
+    assert main(["evaluate", "--data", str(smoke_data), "--out", str(ev), "--planners", "constant_velocity", spec,
+                 "--workers", "1"]) == 0
+    summary = json.loads((ev / "summary.json").read_text())
+    assert set(summary) == {"constant_velocity", spec}
+    assert main(["evaluate", "--data", str(smoke_data), "--planners", "nosuch_mod_xyz:P"]) == 2
+    assert "cannot import nosuch_mod_xyz" in capsys.readouterr().err
