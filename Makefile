@@ -1,5 +1,7 @@
 # r2se: every target sets up the virtual environment from the repo's own files first.
 PYTHON ?= python3
+SHELL  := /bin/bash
+.SHELLFLAGS := -o pipefail -c
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
@@ -7,9 +9,11 @@ STAMP  := $(VENV)/.installed-stamp
 .PHONY: setup run test bench clean
 
 $(STAMP): pyproject.toml
+	@echo "make: creating $(VENV) and installing r2se with its pinned dependencies (about 1-3 min; once)"
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --disable-pip-version-check -q -e ".[dev]"
+	$(BIN)/pip install --disable-pip-version-check --progress-bar off -e ".[dev]" | { grep -E "^(Collecting|Successfully)" || true; }
 	touch $(STAMP)
+	@echo "make: $(VENV) is ready"
 
 setup: $(STAMP)
 

@@ -1,6 +1,6 @@
 """Bulk format versus JSON: size on disk and load time for N scenes (default 200 synthetic scenes).
 
-    python benchmarks/bench_bulk.py [--n 200] [--json out.json]
+    .venv/bin/python benchmarks/bench_bulk.py [--n 200] [--json out.json]
 """
 
 import argparse

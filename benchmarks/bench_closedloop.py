@@ -1,6 +1,6 @@
 """Closed-loop simulation steps per second with the planner in the loop (2 cores).
 
-    python benchmarks/bench_closedloop.py [--checkpoint runs/default-s0/pretrain/generalist/model.safetensors] [--routes 5]
+    .venv/bin/python benchmarks/bench_closedloop.py [--checkpoint runs/default-s0/pretrain/generalist/model.safetensors] [--routes 5]
 
 Highway routes (seeds 0..routes-1) of 20 s: highway-env traffic at 10 Hz, replanning at 2 Hz
 (live scene -> sensor model -> planner), pure-pursuit tracking. Reports simulated steps per wall

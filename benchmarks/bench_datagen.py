@@ -1,6 +1,6 @@
 """Benchmark generation speed: build a preset from scratch with N workers and report scenes/s.
 
-    python benchmarks/bench_datagen.py [--preset default] [--workers 2] [--json out.json]
+    .venv/bin/python benchmarks/bench_datagen.py [--preset default] [--workers 2] [--json out.json]
 
 Everything a scene needs is included: highway-env simulation, windowing, map extraction,
 the PDM-Closed reference (metric cache), the expert's scores and the shard writes.

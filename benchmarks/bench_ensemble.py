@@ -1,6 +1,6 @@
 """Latency of the batched generalist + K-member forward against the generalist alone and a loop.
 
-    python benchmarks/bench_ensemble.py [--data data/default] [--m 256 1024 8192] [--k 6] [--targets ...] [--json out.json]
+    .venv/bin/python benchmarks/bench_ensemble.py [--data data/default] [--m 256 1024 8192] [--k 6] [--targets ...] [--json out.json]
 
 One scene per call (batch 1, eval mode, no grad), median over --reps calls after warm-up:
 * generalist: ``Generalist.forward`` (the policy over M candidates);

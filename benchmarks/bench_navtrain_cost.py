@@ -1,6 +1,6 @@
 """What a NAVSIM-scale score cache costs: trajectories scored per second on one core at M = 8192.
 
-    python benchmarks/bench_navtrain_cost.py [--data data/default] [--split val] [--scenes 12] [--m 8192]
+    .venv/bin/python benchmarks/bench_navtrain_cost.py [--data data/default] [--split val] [--scenes 12] [--m 8192]
                                              [--json out.json]
 
 For each of --scenes scenes (spread over the split's families) and the NAVSIM-format fixture scene

@@ -1,6 +1,6 @@
 """Generalist throughput on this machine: training samples/s and inference latency per scene.
 
-    python benchmarks/bench_planner.py [--data data/default] [--m 256 1024 8192] [--threads 2] [--json out.json]
+    .venv/bin/python benchmarks/bench_planner.py [--data data/default] [--m 256 1024 8192] [--threads 2] [--json out.json]
 
 Training: full pretraining steps (forward, L_pretrain with Hungarian matching and sub-score BCE,
 backward, AdamW) at the default config on real feature batches of the train split (M = 256).

@@ -1,6 +1,6 @@
 """Vocabulary score-cache throughput: trajectories scored per second, 2 workers, simulation included.
 
-    python benchmarks/bench_score_cache.py [--data data/default] [--split val] [--m 256 1024] [--json out.json]
+    .venv/bin/python benchmarks/bench_score_cache.py [--data data/default] [--split val] [--m 256 1024] [--json out.json]
 
 Fits a vocabulary of M plans on the train split (k-means++), then scores every scene of --split
 against it from scratch (each scene: metric cache incl. PDM-Closed only if absent, then M plans).

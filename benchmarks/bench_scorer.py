@@ -3,7 +3,7 @@
 Simulation (interpolation + LQR + bicycle) included, one core (BLAS / OpenMP threads = 1).
 Also checks the fast path against the plain loop-based scorer (r2se.sim.plain) on a subsample.
 
-    python benchmarks/bench_scorer.py [--m 8192] [--repeats 3] [--check 256] [--json out.json]
+    .venv/bin/python benchmarks/bench_scorer.py [--m 8192] [--repeats 3] [--check 256] [--json out.json]
 """
 
 import os

@@ -1,7 +1,7 @@
 """Check the sound-benchmark invariants on every scene of a built benchmark (the suite checks
 them on the smoke preset; this runs them on any preset, e.g. the default's 4,911 scenes).
 
-    python benchmarks/check_benchmark.py [data/default]
+    .venv/bin/python benchmarks/check_benchmark.py [data/default]
 
 Per scene: the route's heading never turns by 90 deg or more between samples; the expert's
 progress along the route over the scored 4 s is monotone (no step back of more than 0.5 m); the

@@ -1,6 +1,6 @@
 """Mean and std of closed-loop results over seeds (learned planners retrained per seed).
 
-    python benchmarks/closedloop_seeds.py runs/closedloop-s0 runs/closedloop-s1 runs/closedloop-s2
+    .venv/bin/python benchmarks/closedloop_seeds.py runs/closedloop-s0 runs/closedloop-s1 runs/closedloop-s2
 
 Reads each folder's per_route.csv and prints two markdown tables, x100: DS, SR, RC, IS with the
 success per ability, and the driving score per ability (more telling where success is rare).

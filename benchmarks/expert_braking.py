@@ -1,6 +1,6 @@
 """How the IDM/MOBIL expert handles the closed-loop emergency-brake routes.
 
-    python benchmarks/expert_braking.py [--routes-per-ability 20] [--seed 0]
+    .venv/bin/python benchmarks/expert_braking.py [--routes-per-ability 20] [--seed 0]
 
 For each emergency-brake route: the expert's peak deceleration after the takeover, its speed drop
 and whether it changes lane; then how many routes brake harder than 4 m/s^2 and the median drop.

@@ -1,6 +1,6 @@
 """Every scene of a split where the expert's own logged plan fails (PDMS 0), with its cause.
 
-    python benchmarks/expert_failures.py [data/default] [--split test] [--json out.json]
+    .venv/bin/python benchmarks/expert_failures.py [data/default] [--split test] [--json out.json]
 
 Causes:
 * ``tracked_off_road`` / ``tracked_contact``: the logged path itself keeps every box corner on the

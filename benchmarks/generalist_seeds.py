@@ -1,6 +1,6 @@
 """The generalist and the ego-status MLP over several seeds on the default test split (mean, std).
 
-    python benchmarks/generalist_seeds.py [--data data/default] [--seeds 0 1 2] [--out runs/seeds] [--set KEY=VALUE ...]
+    .venv/bin/python benchmarks/generalist_seeds.py [--data data/default] [--seeds 0 1 2] [--out runs/seeds] [--set KEY=VALUE ...]
 
 For each seed: ``r2se pretrain`` of both planners (resumes / skips finished runs), then one
 ``r2se evaluate --split test`` with the baselines and all checkpoints. Writes ``<out>/table.md``

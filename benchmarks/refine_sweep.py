@@ -1,6 +1,6 @@
 """Refinement settings compared on the *validation* split (never the test split), from a finished run.
 
-    python benchmarks/refine_sweep.py runs/default-s0 --set refine.objective=dense --set mine.eps_percent=5 [--name NAME]
+    .venv/bin/python benchmarks/refine_sweep.py runs/default-s0 --set refine.objective=dense --set mine.eps_percent=5 [--name NAME]
 
 Re-mines the run's training split with the given ``mine.*`` overrides, re-refines the ID4
 specialist of the run's generalist with the ``refine.*`` overrides (into <run>/sweep/<name>/), and

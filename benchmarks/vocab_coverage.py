@@ -1,6 +1,6 @@
 """How hard can the vocabulary and the expert plans brake at speed? (closed-loop study)
 
-    python benchmarks/vocab_coverage.py [--data data/default] [--m 256 1024 8192]
+    .venv/bin/python benchmarks/vocab_coverage.py [--data data/default] [--m 256 1024 8192]
 
 A vocabulary planner (the generalist, the ego MLP, every R2SE specialist: they only re-weight the
 same candidates) can brake no harder than its vocabulary's candidates. For candidates and for the

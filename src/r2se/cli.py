@@ -277,7 +277,7 @@ def _learned_plans(d: Path, split: str, checkpoints: list[str], workers: int | N
         try:
             planner, meta = load_planner(path)
         except ValueError as exc:
-            raise BadInput(f"--checkpoint {spec}: {exc}") from None
+            raise BadInput(f"--checkpoint {spec}: {str(exc).removeprefix(path + ': ')}") from None
         name = name or planner.name
         fs = fs or pipeline.features(d, split, meta["config"].get("sensor_seed", 0), workers=workers)
         plans = plan_all(planner, fs)
@@ -299,7 +299,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     learned = _learned_plans(d, args.split, classes + list(args.checkpoint or []), args.workers)
     args.planners = [p for p in args.planners if p in BASELINES]
     rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers, learned=learned,
-                              metric=args.metric)
+                              metric=args.metric, progress=not args.no_progress)
     summary = summarize(rows)
     out = Path(args.out or Path("runs") / "eval" / args.split)
     write_results(rows, summary, out)
@@ -438,7 +438,9 @@ def cmd_check(args: argparse.Namespace) -> int:
             try:
                 planner, _ = load_planner(spec, allow_nonfinite=True)  # the checker reports non-finite weights
             except ValueError as exc:
-                raise BadInput(f"{spec}: {exc} (or name a baseline: {', '.join(named)})") from None
+                msg = str(exc) if str(exc).startswith(spec) else f"{spec}: {exc}"  # the path once
+                raise BadInput(f"{msg} (or name a baseline: {', '.join(named)}, or a planner class module:Class)") \
+                    from None
         torch.manual_seed(0)
         rep = check_planner(planner, observation(fs, idx, privileged=True))
         print(rep)
@@ -738,6 +740,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--planners", nargs="*", default=["constant_velocity", "expert", "pdm_closed"],
                     help="baselines to evaluate: constant_velocity, expert, pdm_closed, or a planner class as "
                          "module:Class / path/file.py:Class (built as Class(vocabulary), untrained)")
+    pv.add_argument("--no-progress", action="store_true", help="no progress bar")
     pv.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH",
                     help="a learned planner from r2se pretrain (repeatable), e.g. generalist=runs/pretrain/generalist-s0/model.safetensors")
     pv.add_argument("--workers", type=int, help="processes (default: one per core)")

@@ -137,7 +137,7 @@ def _lookup(plans: dict[str, np.ndarray], token: str, name: str) -> np.ndarray:
 
 def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "test",
                        workers: int | None = None, learned: dict[str, dict[str, np.ndarray]] | None = None,
-                       missing_ok: bool = False, metric: str = "pdms") -> list[dict]:
+                       missing_ok: bool = False, metric: str = "pdms", progress: bool = False) -> list[dict]:
     """Score the named baselines and the precomputed plans of ``learned`` planners
     ({name: {token: plan [8, 3]}}) on every scene of a built benchmark split, in parallel."""
     global _LEARNED
@@ -149,7 +149,7 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
         raise ValueError(f"metric {metric!r}: 'pdms' or 'epdms'")
     jobs = [(str(Path(benchmark) / sh["path"]), names, metric) for sh in man["shards"] if sh["split"] == split]
     _LEARNED = dict(learned or {})
-    parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split}", progress=False)
+    parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split} (shards)", progress=progress)
     rows = [r for p in parts for r in p]
     failed: dict = defaultdict(int)
     for r in rows:
