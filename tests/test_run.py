@@ -301,6 +301,11 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     for r in rows.values():
         assert 0.0 <= r["PDMS"] <= 1.0 and 0.0 <= r["forget_rate"] <= 1.0
     assert rows["full FT, imitation"]["trainable_params"] > rows["R2SE ID4"]["trainable_params"] > 0
+    tta = [n for n in rows if "TTT" in n or "rejection sampling" in n]
+    assert len(tta) == 2 and all(rows[n]["ms_per_scene"] > 0 for n in tta)
+    steps = sorted(r["step"] for n, r in rows.items() if n.startswith("incremental") and n.endswith("ID4"))
+    assert steps == [1, 2, 3, 4, 5]
+    assert rows["incremental step 5 ID4"]["members"] == 5 * rows["incremental step 1 ID4"]["members"]
     k_row = ex.ablation_rows("k", 1)
     assert k_row[0]["name"] == "k = 1 ID4" and k_row[0]["value"] == 1.0
     stamp = (run / "experiments" / "baseline_ewc" / "result.json").stat().st_mtime_ns
@@ -308,4 +313,5 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     assert (run / "experiments" / "baseline_ewc" / "result.json").stat().st_mtime_ns == stamp  # skipped
     md = (run / "experiments" / "experiments.md").read_text()
     assert "## Refinement methods" in md and "## The paper's claims, here" in md and "R2SE improves the generalist" in md
+    assert "## Test-time adaptation" in md and "## Incremental expansion" in md
     assert (run / "experiments" / "experiments.png").stat().st_size > 1000

@@ -195,6 +195,141 @@ class Experiments:
             return rows
         return self._cached(f"ablation_{kind}_{value:g}", fn)
 
+    # ------------------------------------------------------------------ test-time adaptation
+    def tta_rows(self, steps: int = 3, lr: float = 1e-3, batch: int = 64, samples: int = 5) -> list[dict]:
+        """Two test-time variants of the run's ID4 specialist, each with its extra latency per scene:
+        entropy TTT (Centaur-style: per test batch, ``steps`` Adam steps on the adapters minimising the
+        entropy of the ensemble-mean policy, then plan; the adapters are restored after each batch) and
+        rejection sampling (``samples`` draws from the specialist, the one the planner's own sub-score heads
+        rate best: PDMS-hat = NC DAC (5 TTC + 2 C + 5 EP) / 12 from the heads' sigmoids; no privileged scorer)."""
+        def fn(_out: Path) -> list[dict]:
+            from r2se.adapters.ensemble import ensemble_mean
+            from r2se.planner.imitation import observation
+
+            ens = self.r.ensemble("ID4")
+            fs, n = self.test, len(self.test)
+            base_choice = np.empty(n, dtype=np.int64)
+            ttt_choice, rs_choice = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+            t_plain = t_ttt = t_rs = 0.0
+            gen = torch.Generator().manual_seed(self.r.cfg.seed)
+            params = ens.adapter_parameters()
+            for s in range(0, n, batch):
+                idx = np.arange(s, min(s + batch, n))
+                obs = observation(fs, idx)
+                t0 = time.perf_counter()
+                with torch.no_grad():
+                    lp, heads, _ = ens.members(obs)
+                    mean = ensemble_mean(lp[1:])
+                base_choice[idx] = mean.argmax(1).numpy()
+                t1 = time.perf_counter()
+                # rejection sampling by the heads (member mean of the sub-score probabilities)
+                draw = torch.multinomial(mean.exp(), samples, replacement=True, generator=gen)  # [B, S]
+                pr = torch.sigmoid(heads["subscore_logits"][1:]).mean(0)  # [B, M, 5]: NC, DAC, TTC, C, EP
+                hat = pr[..., 0] * pr[..., 1] * (5 * pr[..., 2] + 2 * pr[..., 3] + 5 * pr[..., 4]) / 12  # [B, M]
+                best = torch.gather(hat, 1, draw).argmax(1)
+                rs_choice[idx] = torch.gather(draw, 1, best[:, None])[:, 0].numpy()
+                t2 = time.perf_counter()
+                # entropy test-time training on this batch, then restore
+                saved = [p.detach().clone() for p in params]
+                opt = torch.optim.Adam(params, lr=lr)
+                for _ in range(steps):
+                    lp_t, _, _ = ens.members(obs)
+                    m = ensemble_mean(lp_t[1:])
+                    ent = -(m.exp() * m).sum(1).mean()
+                    opt.zero_grad(set_to_none=True)
+                    ent.backward()
+                    opt.step()
+                with torch.no_grad():
+                    ttt_choice[idx] = ensemble_mean(ens.members(obs)[0][1:]).argmax(1).numpy()
+                    for p, v in zip(params, saved):
+                        p.copy_(v)
+                t3 = time.perf_counter()
+                t_plain, t_rs, t_ttt = t_plain + (t1 - t0), t_rs + (t2 - t1), t_ttt + (t3 - t2)
+            ms = 1000.0 / n
+            n_ad = sum(p.numel() for p in params)
+            return [self._row("R2SE ID4 (no test-time adaptation)", base_choice, n_ad, 0.0,
+                              {"ms_per_scene": round(t_plain * ms, 2), "extra_ms_per_scene": 0.0}),
+                    self._row(f"R2SE ID4 + entropy TTT ({steps} steps per batch of {batch})", ttt_choice, n_ad, 0.0,
+                              {"ms_per_scene": round((t_plain + t_ttt) * ms, 2),
+                               "extra_ms_per_scene": round(t_ttt * ms, 2)}),
+                    self._row(f"R2SE ID4 + rejection sampling ({samples} samples, own sub-score heads)", rs_choice,
+                              n_ad, 0.0, {"ms_per_scene": round((t_plain + t_rs) * ms, 2),
+                                          "extra_ms_per_scene": round(t_rs * ms, 2)})]
+        return self._cached("tta", fn)
+
+    # ------------------------------------------------------------------ incremental expansion
+    def incremental_rows(self, parts: int = 5) -> list[dict]:
+        """The training split cut into ``parts`` by episode; after each part its hard cases are mined (same
+        rule, within the part), K new adapter members are refined on its RL set and appended to the ensemble;
+        the ensemble of all members so far is scored (ID4) and gated (ID0, GPD on val) after every step."""
+        def fn(out: Path) -> list[dict]:
+            from r2se.adapters.ensemble import ensemble_mean
+            from r2se.expansion.gate import choose_sigma, decide, sigma_sweep
+            from r2se.expansion.gpd import fit_tail
+            from r2se.expansion.uncertainty import ensemble_uncertainty
+            from r2se.mining.hard_cases import rl_set, select_hard
+            from r2se.planner.imitation import observation
+            from r2se.refine.trainer import load_ensemble, refine
+
+            fs, scores = self.r.features("train"), self.r.train_scores()
+            mc = self.r.cfg.mine
+            d = self.r.difficulty("train")
+            episodes = np.unique(fs.episode)
+            chunks = np.array_split(episodes, parts)
+
+            def member_lp(ens, f) -> tuple[np.ndarray, np.ndarray]:
+                gen, mem = [], []
+                with torch.no_grad():
+                    for s in range(0, len(f), 256):
+                        lp = ens.members(observation(f, np.arange(s, min(s + 256, len(f)))))[0]
+                        gen.append(lp[0])
+                        mem.append(lp[1:])
+                return torch.cat(gen, 0), torch.cat(mem, 1)  # [N, M], [K, N, M]
+
+            members_v, members_t, rows = [], [], []
+            gc = self.r.cfg.gate
+            hv = np.asarray(self.gate.get("hard_val_index") or [], dtype=np.int64)
+            seen = np.zeros(len(fs), dtype=bool)
+            t_total = 0.0
+            for j, ch in enumerate(chunks):
+                part = np.isin(fs.episode, ch)
+                seen |= part
+                elig = (d["ceiling"] >= mc.min_ceiling) & part
+                f_part = np.where(part, d["F"], -np.inf)
+                n_hard = max(1, int(round(part.sum() * mc.eps_percent / 100)))
+                hard = select_hard(f_part, 100.0 * n_hard / len(fs), elig)
+                rl = rl_set(hard, fs.episode, fs.frame, fs.family, mc.clip_halfwidth, mc.n_normal_clips,
+                            mc.retrieval, mc.seed)["index"]
+                cfg = replace(self.r.cfg.refine, seed=self.r.cfg.refine.seed + 101 * (j + 1),
+                              adapters=replace(self.r.cfg.refine.adapters, seed=self.r.cfg.refine.adapters.seed + j))
+                t0 = time.perf_counter()
+                refine(cfg, self.r.generalist_path, fs, rl, scores, out / f"part_{j}", progress=False,
+                       tensorboard=False, hard_index=hard)
+                t_total += time.perf_counter() - t0
+                ens, _ = load_ensemble(self.r.generalist_path, out / f"part_{j}" / "adapters.safetensors")
+                gv, mv = member_lp(ens, self.val)
+                gt, mt = member_lp(ens, self.test)
+                members_v.append(mv)
+                members_t.append(mt)
+                mv_all, mt_all = torch.cat(members_v), torch.cat(members_t)  # [K (j + 1), N, M]
+                spec_v, spec_t = ensemble_mean(mv_all).argmax(1).numpy(), ensemble_mean(mt_all).argmax(1).numpy()
+                uv = ensemble_uncertainty(mv_all.exp()).double().numpy()
+                ut = ensemble_uncertainty(mt_all.exp()).double().numpy()
+                h = hv if len(hv) >= 3 else np.argsort(-uv, kind="stable")[:3]
+                tail = fit_tail(uv[h], gc.tail, gc.u0)
+                sigma = choose_sigma(sigma_sweep(tail.cdf(uv), self._pdms(spec_v, "val"),
+                                                 self._pdms(gv.argmax(1).numpy(), "val"), tuple(gc.sigma_grid),
+                                                 gc.specialist_when))
+                use = decide(tail.cdf(ut), sigma, gc.specialist_when)
+                gated = np.where(use, spec_t, gt.argmax(1).numpy())
+                extra = {"step": j + 1, "train_scenes_seen": int(seen.sum()), "hard_cases": int(len(hard)),
+                         "members": int(mt_all.shape[0])}
+                rows.append(self._row(f"incremental step {j + 1} ID4", spec_t, 0, t_total, extra))
+                rows.append(self._row(f"incremental step {j + 1} ID0", gated, 0, t_total,
+                                      {**extra, "sigma": sigma, "specialist_share": float(use.mean())}))
+            return rows
+        return self._cached("incremental", fn)
+
     def run_all(self, baselines: bool = True, ablations: bool = True) -> dict:
         from tqdm import tqdm
 
@@ -202,6 +337,8 @@ class Experiments:
         jobs = [("r2se", lambda: self._cached("r2se", self.r2se_rows))]
         if baselines:
             jobs += [(m, (lambda m=m: self.baseline_rows(m))) for m in ("ft_imitation", "ft_rl", "ewc", "dynamic")]
+        if baselines:
+            jobs += [("tta", self.tta_rows), ("incremental", self.incremental_rows)]
         if ablations:
             default = {"eps": d.mine.eps_percent, "rank": d.refine.adapters.rank, "k": d.refine.adapters.k}
             for kind, values in (("eps", EPS), ("rank", RANKS), ("k", KS)):
@@ -259,8 +396,30 @@ def write_markdown(results: list[dict], out: Path) -> None:
         return (f"| {n} | " + " | ".join(_fmt([r[c] for r in rs]) for c in _COLS) +
                 f" | {rs[0]['trainable_params']:,} | {_fmt([r['train_s'] for r in rs], pct=False)} |")
 
-    method_names = [n for n in names if not any(n.startswith(f"{k} = ") for k in ("eps", "rank", "k"))]
+    tta = [n for n in names if n.startswith("R2SE ID4 ") and ("TTT" in n or "rejection" in n or "no test-time" in n)]
+    inc = sorted([n for n in names if n.startswith("incremental step")], key=lambda n: (int(n.split()[2]), n))
+    method_names = [n for n in names if not any(n.startswith(f"{k} = ") for k in ("eps", "rank", "k"))
+                    and n not in tta and n not in inc]
     lines += [line(n) for n in method_names]
+    if tta:
+        lines += ["", "## Test-time adaptation (on the ID4 specialist; no privileged scorer at test time)", "",
+                  "| variant | PDMS | hard PDMS | forget | HIR | HFR | remaining hard | ms / scene | extra ms / scene |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for n in tta:
+            rs = [p[n] for p in per]
+            lines.append(f"| {n} | " + " | ".join(_fmt([r[c] for r in rs]) for c in _COLS) +
+                         f" | {_fmt([r['ms_per_scene'] for r in rs], pct=False)} | "
+                         f"{_fmt([r['extra_ms_per_scene'] for r in rs], pct=False)} |")
+    if inc:
+        lines += ["", "## Incremental expansion (training split in 5 parts by episode; K members appended per part)",
+                  "", "| step | train scenes seen | members | PDMS | hard PDMS | forget | HIR | HFR | remaining hard |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for n in inc:
+            rs = [p[n] for p in per]
+            lines.append(f"| {n.replace('incremental ', '')} | {rs[0]['train_scenes_seen']} | {rs[0]['members']} | " +
+                         " | ".join(_fmt([r[c] for r in rs]) for c in _COLS) + " |")
+        lines += ["", "![incremental](incremental.png)"]
+        _plot_incremental(per, inc, out / "incremental.png")
     for kind, label in (("eps", "eps (hard-case share, %)"), ("rank", "adapter rank (64 = full rank of the head)"),
                         ("k", "K (ensemble members)")):
         d = results[0]["defaults"][kind]
@@ -330,6 +489,29 @@ def _plot(per: list[dict], names: list[str], path: Path) -> None:
     ax.set_xlabel("trainable parameters (log; the generalist: 1)")
     ax.set_ylabel("test PDMS x100")
     ax.set_title("refinement methods: PDMS vs cost; marker size = forget rate", fontsize=9)
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def _plot_incremental(per: list[dict], names: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 3.6), dpi=110)
+    for tag, style in (("ID4", "o-"), ("ID0", "s--")):
+        ns = [n for n in names if n.endswith(tag)]
+        steps = [per[0][n]["step"] for n in ns]
+        ax.plot(steps, [100 * np.mean([p[n]["PDMS"] for p in per]) for n in ns], style, label=f"PDMS {tag}")
+        ax.plot(steps, [100 * np.mean([p[n]["forget_rate"] for p in per]) for n in ns], style, alpha=0.4,
+                label=f"forget rate % {tag}")
+    base = 100 * np.mean([p["generalist (ID1)"]["PDMS"] for p in per if "generalist (ID1)" in p])
+    ax.axhline(base, color="gray", ls=":", label="generalist PDMS")
+    ax.set_xlabel("step (parts of the training split seen)")
+    ax.set_ylabel("x100")
+    ax.legend(fontsize=7, loc="center right")
     fig.tight_layout()
     atomic_savefig(fig, path)
     plt.close(fig)
