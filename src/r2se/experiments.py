@@ -464,6 +464,20 @@ def claims(per: list[dict], names: list[str]) -> list[str]:
         out.append(f"- Self-aware expansion (the gate) reduces forgetting: {'holds' if d < 0 else 'does not hold'} "
                    f"(forget rate ID0 - ID4 = {d:+.1f} points; PDMS ID0 - ID4 = "
                    f"{100 * (m(r0, 'PDMS') - m(r4, 'PDMS')):+.2f}).")
+    allnames = set(per[0])
+    base4 = "R2SE ID4 (no test-time adaptation)"
+    for n in sorted(allnames):
+        if base4 in allnames and n.startswith("R2SE ID4 +"):
+            d = 100 * (m(n, "PDMS") - m(base4, "PDMS"))
+            out.append(f"- {n[len('R2SE ID4 + '):]} improves the specialist at test time: "
+                       f"{'holds' if d > 0 else 'does not hold'} (PDMS {d:+.2f}, extra "
+                       f"{np.mean([p[n]['extra_ms_per_scene'] for p in per]):.1f} ms per scene).")
+    if "incremental step 1 ID0" in allnames and "incremental step 5 ID0" in allnames:
+        a, b = "incremental step 1 ID0", "incremental step 5 ID0"
+        out.append(f"- Incremental expansion gains as parts are added without forgetting more: PDMS step 1 -> 5 "
+                   f"{100 * m(a, 'PDMS'):.1f} -> {100 * m(b, 'PDMS'):.1f}, forget rate {100 * m(a, 'forget_rate'):.1f}"
+                   f" -> {100 * m(b, 'forget_rate'):.1f} % ("
+                   f"{'holds' if m(b, 'PDMS') > m(a, 'PDMS') and m(b, 'forget_rate') <= m(a, 'forget_rate') + 0.01 else 'does not hold'}).")
     dyn = [n for n in names if n.startswith("dynamic")]
     if r0 in names and dyn:
         d = 100 * (m(r0, "PDMS") - m(dyn[0], "PDMS"))
