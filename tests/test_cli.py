@@ -137,3 +137,14 @@ def test_git_commit_is_asked_once_per_process():
     for _ in range(5):
         assert git_commit() == first
     assert git_commit.cache_info().misses == 1  # one `git status` per process, not one per checkpoint
+
+
+def test_data_list_prints_the_tokens_show_and_export_take(smoke_data, capsys, tmp_path):
+    from r2se.cli import main
+
+    assert main(["data", "list", "--data", str(smoke_data), "--split", "test", "--hard", "--limit", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "token\tsplit\tfamily\thard" and len(lines) == 3
+    token = lines[1].split("\t")[0]
+    assert lines[1].endswith("\t1")
+    assert main(["data", "export", token, "-o", str(tmp_path / "s.json"), "--data", str(smoke_data)]) == 0

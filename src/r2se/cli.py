@@ -205,6 +205,28 @@ def cmd_data_show(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_data_list(args: argparse.Namespace) -> int:
+    """The scene tokens of a benchmark (what data show / data export take), with family, hard flag, split."""
+    from r2se.bench.build import iter_scenes
+
+    d = _data_dir(args)
+    _require_benchmark(d)
+    n = 0
+    print("token\tsplit\tfamily\thard")
+    for split in ([args.split] if args.split else ["train", "val", "test"]):
+        for sc in iter_scenes(d, split):
+            meta = sc.meta or {}
+            if args.family and meta.get("family") != args.family:
+                continue
+            if args.hard and not meta.get("hard"):
+                continue
+            print(f"{sc.token}\t{split}\t{meta.get('family', '')}\t{int(bool(meta.get('hard', False)))}")
+            n += 1
+            if args.limit and n >= args.limit:
+                return EXIT_OK
+    return EXIT_OK
+
+
 def cmd_data_export(args: argparse.Namespace) -> int:
     from r2se.data.io import save_scene
 
@@ -720,16 +742,23 @@ def build_parser() -> argparse.ArgumentParser:
     pst.add_argument("--data", help=argparse.SUPPRESS)
     pst.add_argument("--json", action="store_true", help="print one JSON object")
     pst.set_defaults(func=cmd_data_stats)
+    pli = dsub.add_parser("list", help="scene tokens (what show and export take), with split, family and hard flag")
+    pli.add_argument("--data", help="benchmark folder (default data/default)")
+    pli.add_argument("--split", choices=["train", "val", "test"], help="one split (default: all)")
+    pli.add_argument("--family", help="one scenario family, e.g. roundabout")
+    pli.add_argument("--hard", action="store_true", help="only the hard subset")
+    pli.add_argument("--limit", type=int, help="at most this many tokens")
+    pli.set_defaults(func=cmd_data_list)
     psh = dsub.add_parser("show", help="BEV picture of one scene (optionally candidates coloured by PDMS)")
-    psh.add_argument("token")
+    psh.add_argument("token", help="a scene token (r2se data list shows them)")
     psh.add_argument("-o", "--output", required=True, help="PNG file to write")
     psh.add_argument("--data", help="benchmark folder (default data/default)")
     psh.add_argument("--candidates", help=".npy / .json plans [M, 8, 3] to draw, coloured by their PDMS")
     psh.add_argument("--radius", type=float, default=60.0, help="half-size of the picture [m]")
     psh.set_defaults(func=cmd_data_show)
     pe = dsub.add_parser("export", help="write one scene as r2se.scene/1 JSON")
-    pe.add_argument("token")
-    pe.add_argument("-o", "--output", required=True)
+    pe.add_argument("token", help="a scene token (r2se data list shows them)")
+    pe.add_argument("-o", "--output", required=True, help="the JSON file to write")
     pe.add_argument("--data", help="benchmark folder (default data/default)")
     pe.set_defaults(func=cmd_data_export)
 
