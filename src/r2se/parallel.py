@@ -18,7 +18,8 @@ def _init_worker() -> None:
 
 
 def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: str = "", progress: bool = True,
-              postfix: Callable[[list], dict] | None = None, on_result: Callable | None = None) -> list:
+              postfix: Callable[[list], dict] | None = None, on_result: Callable | None = None,
+              unit: str = "shard") -> list:
     """``[fn(t) for t in tasks]`` in completion order, on ``workers`` forked processes (default: one
     per core, at most one per task). Modules imported before the call are shared by the workers.
     ``on_result(result)`` runs in the parent as each result arrives (e.g. to journal it)."""
@@ -28,7 +29,7 @@ def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: s
 
     workers = workers or min(len(tasks), os.cpu_count() or 1) or 1
     results: list = []
-    bar = tqdm(total=len(tasks), desc=desc, unit="shard", disable=not progress)
+    bar = tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress)
 
     def take(res_iter: Iterable) -> None:
         for res in res_iter:

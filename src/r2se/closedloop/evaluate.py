@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 from pathlib import Path
 from typing import Callable
 
@@ -22,6 +23,7 @@ from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
 from r2se.data.io import atomic_write_bytes
 
 _PLANNERS: dict[str, Callable] = {}  # set in the parent before forking
+log = logging.getLogger("r2se.closedloop")
 
 
 def oracle_planner(expert: EpisodeLog) -> Callable:
@@ -116,6 +118,9 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
     done = read_journal(Path(journal)) if journal else {}
     todo = [t for t in tasks if _task_key(*t, keys) not in done]
     rows = [done[_task_key(*t, keys)] for t in tasks if _task_key(*t, keys) in done]
+    if rows:
+        log.info("closed loop: %d of %d route runs reused from the journal %s; %d to drive", len(rows), len(tasks),
+                 journal, len(todo))
     fh = None
     if journal:
         Path(journal).parent.mkdir(parents=True, exist_ok=True)
@@ -128,7 +133,8 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
             fh.flush()
 
     try:
-        rows += run_tasks(run_route, todo, workers, desc="closed loop", progress=progress, on_result=record)
+        rows += run_tasks(run_route, todo, workers, desc="closed loop", progress=progress, on_result=record,
+                          unit="route")
     finally:
         if fh is not None:
             fh.close()
@@ -170,11 +176,16 @@ def write(rows: list[dict], summary: dict, out: str | Path) -> None:
 
 
 def format_table(summary: dict) -> str:
-    head = f"{'planner':<20}{'DS':>7}{'SR':>7}{'RC':>7}{'IS':>7}" + "".join(f"{a[:9]:>10}" for a in ABILITIES)
-    lines = [head, "-" * len(head)]
+    """DS, SR, RC, IS and the success rate per ability (all x100), one row per planner."""
+    w = max([20] + [len(n) + 2 for n in summary])
+    cols = [max(len(a) + 2, 9) for a in ABILITIES]
+    head = f"{'planner':<{w}}{'DS':>7}{'SR':>7}{'RC':>7}{'IS':>7}" + "".join(f"{a:>{c}}" for a, c in zip(ABILITIES, cols))
+    lines = [" " * (w + 28) + "success rate per ability (%)".center(sum(cols)), head, "-" * len(head)]
     for n, d in summary.items():
-        lines.append(f"{n:<20}{100 * d['DS']:7.1f}{100 * d['SR']:7.1f}{100 * d['RC']:7.1f}{100 * d['IS']:7.1f}"
-                     + "".join(f"{100 * d['ability_success'].get(a, float('nan')):10.1f}" for a in ABILITIES))
+        lines.append(f"{n:<{w}}{100 * d['DS']:7.1f}{100 * d['SR']:7.1f}{100 * d['RC']:7.1f}{100 * d['IS']:7.1f}"
+                     + "".join(f"{100 * d['ability_success'].get(a, float('nan')):{c}.1f}"
+                               for a, c in zip(ABILITIES, cols)))
+    lines.append("DS driving score, SR success rate, RC route completion, IS infraction score (Bench2Drive's rules)")
     return "\n".join(lines)
 
 

@@ -149,7 +149,7 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
         raise ValueError(f"metric {metric!r}: 'pdms' or 'epdms'")
     jobs = [(str(Path(benchmark) / sh["path"]), names, metric) for sh in man["shards"] if sh["split"] == split]
     _LEARNED = dict(learned or {})
-    parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split} (shards)", progress=progress)
+    parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split}", progress=progress)
     rows = [r for p in parts for r in p]
     failed: dict = defaultdict(int)
     for r in rows:
