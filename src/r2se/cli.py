@@ -683,10 +683,15 @@ def cmd_carla(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     r = dry_run(planner)
-    print(f"agent config {args.config}: ok ({conf.planner if conf.run else conf.checkpoint})")
+    print(f"agent config {args.config}: loads ({conf.planner if conf.run else conf.checkpoint})")
     print(f"dry run, 4 s at 20 Hz on a straight road behind a car at 5 m/s: {r['replans']} replans "
           f"({r['ms_per_replan']:.1f} ms each), final speed {r['final_speed']:.1f} m/s, gap {r['final_gap_m']:.1f} m, "
           f"{r['brake_ticks']} braking ticks")
+    if r["final_gap_m"] <= 0:
+        print(f"dry run: the planner drove into the car ahead (gap {r['final_gap_m']:.1f} m): the adapter works, the "
+              "planner does not keep its distance here (an untrained or weak planner does this)")
+    else:
+        print(f"dry run: kept {r['final_gap_m']:.1f} m to the car ahead")
     for mod in ("carla", "leaderboard", "srunner"):
         print(f"  {mod:<12} {'importable' if importlib.util.find_spec(mod) else 'not importable (needed to evaluate in CARLA)'}")
     return EXIT_OK
