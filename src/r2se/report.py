@@ -100,6 +100,9 @@ def write_report(run) -> dict:
     summary["baselines"] = {n: {"test": _mean([rows[n][t] for t in tokens]),
                                 "hard": _mean([rows[n][t] for t, h in zip(tokens, hard) if h])}
                             for n in BASELINE_ROWS if n in rows}
+    fams = sorted({rows["ID1"][t]["family"] for t in tokens})
+    summary["families"] = {n: {f: float(np.mean([rows[n][t]["PDMS"] for t in tokens if rows[n][t]["family"] == f]))
+                               for f in fams} for n in list(IDS) + list(BASELINE_ROWS) if n in rows}
     g = np.array([rows["ID1"][t]["PDMS"] for t in tokens])
     shifts = {n: shift_stats(np.array([rows[n][t]["PDMS"] for t in tokens]), g) for n in IDS if n in rows and n != "ID1"}
     summary["forget_rate"] = shifts["ID0"]["forget_rate"]
@@ -223,7 +226,9 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
     ax2 = ax.twinx()
     ax2.plot(xs, [100 * sw[s]["specialist_share"] for s in sw], "s:", color="tab:orange", label="specialist share %")
     ax2.set_ylabel("specialist share [%]")
-    fig.legend(fontsize=8, loc="lower left")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=3, frameon=False)
     fig.tight_layout()
     atomic_savefig(fig, out / "sigma_sweep.png")
     plt.close(fig)
@@ -240,7 +245,8 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
         pd = np.array([s1["PDMS"][i], s4["PDMS"][i]])
         title = (f"{what}: {t}\ngeneralist PDMS {pd[0]:.2f} vs specialist {pd[1]:.2f}; "
                  f"gate {'specialist' if gr['use_specialist'] == '1' else 'generalist'} (U = {float(gr['uncertainty']):.3g})")
-        draw_scene(scene, out / f"scene_{what}_{n}.png", candidates=plans, pdms=pd, title=title)
+        draw_scene(scene, out / f"scene_{what}_{n}.png", candidates=plans, pdms=pd, title=title,
+                   labels=["generalist (ID1)", "specialist (ID4)"])
 
 
 def _table(rows: dict[str, dict], keys=KEYS) -> list[str]:
@@ -303,8 +309,19 @@ def markdown(s: dict) -> str:
     lines += _table({k: s[k]["test"] for k in IDS if k in s})
     lines += ["", "**hard subset of test**", ""]
     lines += _table({k: s[k]["hard"] for k in IDS if k in s})
-    lines += ["", "**baselines (test)**", ""]
-    lines += _table({k: v["test"] for k, v in s["baselines"].items()})
+    lines += ["", "**baselines (test; the last column: PDMS on the hard subset)**", ""]
+    bt = _table({k: v["test"] for k, v in s["baselines"].items()})
+    bt[0] += " hard PDMS |"
+    bt[1] += "---|"
+    for i, k in enumerate(s["baselines"], start=2):
+        bt[i] += f" {100 * s['baselines'][k]['hard'].get('PDMS', float('nan')):.1f} |"
+    lines += bt
+    fam = s.get("families") or {}
+    if fam:
+        fs_ = sorted(next(iter(fam.values())))
+        lines += ["", "**PDMS per scenario family (test)**", "", "| | " + " | ".join(fs_) + " |",
+                  "|---|" + "---|" * len(fs_)]
+        lines += [f"| {n} | " + " | ".join(f"{100 * v[f]:.1f}" for f in fs_) + " |" for n, v in fam.items()]
     lines += ["", "**against the generalist (test)**", "",
               "| | forget rate | improve rate | HIR | HFR | remaining hard |", "|---|---|---|---|---|---|"]
     for k, v in s["shifts"].items():

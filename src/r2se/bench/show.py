@@ -12,8 +12,10 @@ from r2se.data.scene import Scene
 
 def draw_scene(scene: Scene, out: str | Path, candidates: np.ndarray | None = None,
                pdms: np.ndarray | None = None, radius_m: float = 60.0, title: str | None = None,
-               dpi: int = 110) -> Path:
-    """Write a BEV picture of ``scene`` to ``out`` (PNG). Candidates [M, 8, 3] are ego-frame plans."""
+               dpi: int = 110, labels: list[str] | None = None) -> Path:
+    """Write a BEV picture of ``scene`` to ``out`` (PNG). Candidates [M, 8, 3] are ego-frame plans,
+    coloured by ``pdms``; ``labels`` (one per candidate) name them in the legend, each with its own
+    line style and end marker."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,8 +56,17 @@ def draw_scene(scene: Scene, out: str | Path, candidates: np.ndarray | None = No
         glob = relative_to_absolute(np.array([ox, oy, h]), np.asarray(candidates, dtype=float))
         cmap = plt.get_cmap("RdYlGn")
         vals = np.zeros(len(glob)) if pdms is None else np.asarray(pdms, dtype=float)
-        for g, val in zip(glob, vals):
-            ax.plot(np.r_[e.x[i0], g[:, 0]], np.r_[e.y[i0], g[:, 1]], color=cmap(val), lw=1.0, alpha=0.9, zorder=8)
+        styles = [("-", "o"), ("--", "s"), ("-.", "^"), (":", "D")]
+        for k, (g, val) in enumerate(zip(glob, vals)):
+            if labels is not None and k < len(labels):
+                ls, mk = styles[k % len(styles)]
+                lab = labels[k] + (f" (PDMS {val:.2f})" if pdms is not None else "")
+                ax.plot(np.r_[e.x[i0], g[:, 0]], np.r_[e.y[i0], g[:, 1]], color=cmap(val), lw=2.0, ls=ls, alpha=0.95,
+                        zorder=8, label=lab)
+                ax.plot(g[-1, 0], g[-1, 1], mk, color=cmap(val), ms=6, mec="black", mew=0.6, zorder=9)
+            else:
+                ax.plot(np.r_[e.x[i0], g[:, 0]], np.r_[e.y[i0], g[:, 1]], color=cmap(val), lw=1.0, alpha=0.9,
+                        zorder=8)
         if pdms is not None:
             sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 1))
             fig.colorbar(sm, ax=ax, fraction=0.04, pad=0.02, label="PDMS")
