@@ -42,6 +42,18 @@ def _draw(ax, log: EpisodeLog, roads: RoadGeometry, f: int, radius_m: float, pla
     ax.tick_params(labelsize=6)
 
 
+def legend_handles() -> list:
+    """What the colours of ``_draw`` mean."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    return [Patch(fc="0.85", ec="0.6", label="drivable road"), Line2D([], [], ls="--", color="0.35", label="route"),
+            Line2D([], [], color="tab:blue", lw=1.5, label="path driven"),
+            Line2D([], [], marker=".", color="tab:green", lw=1.0, label="plan in force (0.5 s dots)"),
+            Patch(fc="tab:orange", ec="k", label="other vehicles"),
+            Patch(fc="tab:blue", ec="k", label="ego (red: after a collision)")]
+
+
 def strip(log: EpisodeLog, out: str | Path, title: str = "", panels: int = 4, radius_m: float = 45.0,
           plans: list | None = None, route_xy: np.ndarray | None = None) -> Path:
     """PNG with ``panels`` BEV snapshots (ego-centred) from the takeover to the end of ``log``:
@@ -59,7 +71,8 @@ def strip(log: EpisodeLog, out: str | Path, title: str = "", panels: int = 4, ra
     for ax, f in zip(np.atleast_1d(axes), frames):
         _draw(ax, log, roads, int(f), radius_m, plans, route_xy)
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+    fig.legend(handles=legend_handles(), loc="lower center", ncol=6, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}{out.suffix}")
