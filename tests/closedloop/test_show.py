@@ -17,7 +17,8 @@ def test_image_strip_shows_the_plan(tmp_path):
     px = np.asarray(Image.open(strip(r.log, tmp_path / "a.png", plans=r.plans, route_xy=r.log.ego[:, :2])).convert("RGB"))
     green = (np.abs(px.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()  # tab:green, the plan
     px0 = np.asarray(Image.open(strip(r.log, tmp_path / "b.png")).convert("RGB"))
-    green0 = (np.abs(px0.astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()
+    panels = slice(0, int(0.9 * px0.shape[0]))  # above the legend (which shows the plan's colour too)
+    green0 = (np.abs(px0[panels].astype(int) - [0x2C, 0xA0, 0x2C]).sum(axis=-1) < 30).sum()
     assert green > 50 and green0 == 0
 
 
