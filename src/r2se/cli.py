@@ -984,8 +984,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
     except ValueError:  # not the main thread (e.g. called from a test's worker thread)
         previous = None
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     try:
-        return int(args.func(args))
+        with logging_redirect_tqdm():  # log lines go above the progress bars, not glued onto them
+            return int(args.func(args))
     except (BadInput, SceneFormatError, ConfigError, PlanError, CheckpointError) as exc:
         print(f"r2se: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return EXIT_BAD_INPUT
