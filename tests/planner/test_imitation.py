@@ -154,5 +154,6 @@ def test_checkpoint_checksum_and_refusals(smoke_train, smoke_data, tmp_path, cap
     # the CLI: one clean line, exit 2
     for bad in (flipped, nan, no_cfg, missing):
         assert main(["evaluate", "--data", str(smoke_data), "--checkpoint", str(bad), "--out", str(tmp_path / "ev")]) == 2
-        err = capsys.readouterr().err
-        assert err.startswith("r2se: error:") and err.count("\n") == 1
+        lines = capsys.readouterr().err.splitlines()  # a log warning (e.g. "no checksum") may come first
+        assert lines[-1].startswith("r2se: error:") and sum(ln.startswith("r2se: error:") for ln in lines) == 1
+        assert not any("Traceback" in ln for ln in lines)
