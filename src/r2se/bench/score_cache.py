@@ -44,16 +44,15 @@ def cache_key(vocab: np.ndarray, scorer: ScorerConfig, source: Path) -> str:
     return h.hexdigest()[:16]
 
 
-_VOCAB: np.ndarray | None = None  # set in the parent before forking the workers
-_SCORER: ScorerConfig | None = None
-
-
 def _score_shard(task: CacheTask) -> dict:
+    from r2se.parallel import shared
+
+    vocab, scorer = shared()["vocab"], shared()["scorer"]  # handed to each worker by run_tasks
     t0 = time.perf_counter()
     scenes = load_bulk(task.source)
-    scores = np.zeros((len(scenes), len(_VOCAB), len(SUBSCORES)), dtype=np.float32)
+    scores = np.zeros((len(scenes), len(vocab), len(SUBSCORES)), dtype=np.float32)
     for i, scene in enumerate(scenes):
-        table = MetricCache(scene, _SCORER).score(_VOCAB)
+        table = MetricCache(scene, scorer).score(vocab)
         scores[i] = np.stack([getattr(table, k) for k in SUBSCORES], axis=1)
     buf = io.BytesIO()
     np.savez(buf, tokens=np.array([s.token for s in scenes]), scores=scores,
@@ -74,7 +73,6 @@ def build_score_cache(benchmark: str | Path, vocab: np.ndarray, out: str | Path,
                       scorer: ScorerConfig | None = None, workers: int | None = None,
                       progress: bool = True) -> dict:
     """Score every scene of ``split`` against the vocabulary [M, 8, 3]; returns throughput figures."""
-    global _VOCAB, _SCORER
     scorer = scorer or ScorerConfig()
     man = load_manifest(benchmark)
     tasks = []
@@ -85,10 +83,10 @@ def build_score_cache(benchmark: str | Path, vocab: np.ndarray, out: str | Path,
         tasks.append(CacheTask(str(src), str(Path(out) / sh["path"]).replace(".r2sb", ".npz"),
                                cache_key(vocab, scorer, src)))
     todo = [t for t in tasks if not _done(t)]
-    _VOCAB, _SCORER = np.asarray(vocab, dtype=np.float64), scorer
     workers = workers or min(len(todo), os.cpu_count() or 1) or 1
     t0 = time.perf_counter()
-    done = run_tasks(_score_shard, todo, workers, desc=f"score cache {split} (M={len(vocab)})", progress=progress)
+    done = run_tasks(_score_shard, todo, workers, desc=f"score cache {split} (M={len(vocab)})", progress=progress,
+                     shared={"vocab": np.asarray(vocab, dtype=np.float64), "scorer": scorer})
     wall = time.perf_counter() - t0
     n = sum(d["scenes"] for d in done)
     res = {"split": split, "m": int(len(vocab)), "shards": len(tasks), "built_now": len(done), "scenes_now": n,

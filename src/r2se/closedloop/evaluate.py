@@ -22,7 +22,6 @@ from r2se.closedloop.routes import (ABILITIES, TIME_BUDGET_FACTOR, Route, collis
 from r2se.closedloop.runner import ClosedLoopConfig, run_closed_loop
 from r2se.data.io import atomic_write_bytes
 
-_PLANNERS: dict[str, Callable] = {}  # set in the parent before forking
 log = logging.getLogger("r2se.closedloop")
 
 
@@ -63,7 +62,9 @@ def run_route(task: tuple[Route, str]) -> dict:
     if name == "expert":
         log, replans = expert, 0
     else:
-        planner = oracle_planner(expert) if name == "oracle" else _PLANNERS[name]
+        from r2se.parallel import shared
+
+        planner = oracle_planner(expert) if name == "oracle" else shared()["planners"][name]
         cfg = ClosedLoopConfig(duration_s=route.duration_s * TIME_BUDGET_FACTOR)
         res = run_closed_loop(route.family, route.seed, planner, cfg, setup=setup_for(route), route_log=expert,
                               start=start_for(route))
@@ -107,11 +108,10 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
     With ``journal`` (a JSON-lines file) every finished route is appended to it as it arrives, and
     routes already there (same route, length, planner name and ``planner_keys[name]``, e.g. a hash
     of its weights) are not driven again: a killed evaluation resumes where it stopped."""
-    global _PLANNERS
     from r2se.parallel import run_tasks
 
     keys = planner_keys or {}
-    _PLANNERS = {k: v for k, v in planners.items() if v is not None}
+    live = {k: v for k, v in planners.items() if v is not None}  # handed to the workers (r2se.parallel.shared)
     # the rules of a route (budget, metrics) are part of its key: a journal of older rules is not reused
     keys = {**{n: f"{keys.get(n, n)}|rules{RULES_VERSION}" for n in planners}}
     tasks = [(r, n) for r in routes(per_ability, seed, duration_s) for n in planners]
@@ -134,7 +134,7 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
 
     try:
         rows += run_tasks(run_route, todo, workers, desc="closed loop", progress=progress, on_result=record,
-                          unit="route")
+                          unit="route", shared={"planners": live})
     finally:
         if fh is not None:
             fh.close()

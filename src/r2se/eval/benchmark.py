@@ -109,16 +109,14 @@ def write_results(rows: list[dict], summary: dict, out: str | Path) -> None:
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
 
 
-_LEARNED: dict[str, dict[str, np.ndarray]] = {}  # planner -> token -> plan [8, 3]; set before forking
-
-
 def _score_shard(args) -> list[dict]:
     path, names, metric = args
     from r2se.data.io import load_bulk
     from r2se.eval.baselines import BASELINES
+    from r2se.parallel import shared
 
     planners: dict[str, Callable[[Scene], np.ndarray]] = {n: BASELINES[n] for n in names if n in BASELINES}
-    for n, plans in _LEARNED.items():
+    for n, plans in shared().get("learned", {}).items():  # planner -> token -> plan [8, 3]
         planners[n] = lambda scene, plans=plans, n=n: _lookup(plans, scene.token, n)
     return score_planners(load_bulk(path), planners, metric)
 
@@ -140,7 +138,6 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
                        missing_ok: bool = False, metric: str = "pdms", progress: bool = False) -> list[dict]:
     """Score the named baselines and the precomputed plans of ``learned`` planners
     ({name: {token: plan [8, 3]}}) on every scene of a built benchmark split, in parallel."""
-    global _LEARNED
     from r2se.bench.build import load_manifest
     from r2se.parallel import run_tasks
 
@@ -148,8 +145,9 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
     if metric not in ("pdms", "epdms"):
         raise ValueError(f"metric {metric!r}: 'pdms' or 'epdms'")
     jobs = [(str(Path(benchmark) / sh["path"]), names, metric) for sh in man["shards"] if sh["split"] == split]
-    _LEARNED = dict(learned or {})
-    parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split}", progress=progress)
+    learned = dict(learned or {})
+    parts = run_tasks(_score_shard, jobs, workers, desc=f"evaluate {split}", progress=progress,
+                      shared={"learned": learned})
     rows = [r for p in parts for r in p]
     failed: dict = defaultdict(int)
     for r in rows:
@@ -158,6 +156,6 @@ def evaluate_baselines(benchmark: str | Path, names: list[str], split: str = "te
     for (planner, why), n in sorted(failed.items()):
         log.warning("planner %s: %d of %d %s scenes scored 0 because of %s (see the reason column of per_scene.csv)",
                     planner, n, sum(r["planner"] == planner for r in rows), split, why)
-    rank = {n: k for k, n in enumerate(list(names) + list(_LEARNED))}
+    rank = {n: k for k, n in enumerate(list(names) + list(learned))}
     rows.sort(key=lambda r: (r["token"], rank.get(r["planner"], 99)))
     return rows

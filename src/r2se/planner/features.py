@@ -120,18 +120,15 @@ def _key(shards: Sequence[Path], cfg: SensorConfig, seed: int) -> str:
     return h.hexdigest()[:16]
 
 
-_CFG: SensorConfig | None = None  # set in the parent before forking the workers
-_SEED = 0
-
-
 def _shard_features(path: str) -> tuple[str, FeatureSet]:
-    return path, features_of_scenes(load_bulk(path), _CFG, _SEED)
+    from r2se.parallel import shared
+
+    return path, features_of_scenes(load_bulk(path), shared()["cfg"], shared()["seed"])
 
 
 def build_feature_set(shards: Sequence[str | Path], out: str | Path, cfg: SensorConfig = SensorConfig(),
                       seed: int = 0, workers: int | None = None, progress: bool = True) -> FeatureSet:
     """Features of every scene in ``shards`` (in shard order) cached at ``out``; reused when the key matches."""
-    global _CFG, _SEED
     from r2se.parallel import run_tasks
 
     shards = [Path(p) for p in shards]
@@ -144,9 +141,8 @@ def build_feature_set(shards: Sequence[str | Path], out: str | Path, cfg: Sensor
                 return fs
         except ValueError:
             pass
-    _CFG, _SEED = cfg, seed
     done = dict(run_tasks(_shard_features, [str(p) for p in shards], workers, desc=f"features {out.stem}",
-                          progress=progress))
+                          progress=progress, shared={"cfg": cfg, "seed": seed}))
     fs = FeatureSet.concat([done[str(p)] for p in shards], key=key)
     fs.save(out)
     return fs
