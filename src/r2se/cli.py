@@ -596,6 +596,7 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     print(format_table(summary))
     if args.pictures or args.gif or args.picture_routes or args.picture_failures:
         from r2se.closedloop.evaluate import draw_examples, pick_routes
+        from r2se.closedloop.routes import ABILITIES
 
         chosen = None
         drawn = planners
@@ -606,7 +607,10 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
                 raise BadInput(str(exc)) from None
             if args.picture_failures and not args.picture_routes:  # the failing planner beside the expert
                 drawn = {k: v for k, v in planners.items() if k in (args.picture_failures, "expert")}
-        pics = draw_examples(drawn, out / "pictures", args.seed, gifs=args.gif, duration_s=duration, route_list=chosen)
+        log.info("closed loop: drawing %d routes x %d planners (each route is driven again to draw it)",
+                 len(chosen) if chosen is not None else len(ABILITIES), len(drawn))
+        pics = draw_examples(drawn, out / "pictures", args.seed, gifs=args.gif, duration_s=duration, route_list=chosen,
+                             progress=not args.no_progress)
         print(f"wrote {len(pics)} pictures to {out / 'pictures'}")
     print(f"wrote {out / 'per_route.csv'} and {out / 'summary.json'}")
     return EXIT_OK

@@ -190,18 +190,24 @@ def format_table(summary: dict) -> str:
 
 
 def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0, gifs: bool = False,
-                  duration_s: float = 20.0, route_list: list[Route] | None = None) -> list[Path]:
+                  duration_s: float = 20.0, route_list: list[Route] | None = None,
+                  progress: bool = False) -> list[Path]:
     """An image strip per route and planner in ``out`` (``<planner>_<route>.png``), with ``gifs``
     an animated GIF of each too. Routes: ``route_list`` (see ``pick_routes``), by default the
     first route of each ability. Planners named with None are the built-ins (expert, oracle)."""
+    from tqdm import tqdm
+
     from r2se.closedloop.show import gif, strip
 
     paths = []
     if route_list is None:
         route_list = list({r.ability: r for r in reversed(routes(1, seed, duration_s))}.values())[::-1]
+    bar = tqdm(total=len(route_list) * len(planners), desc="pictures" + (" and GIFs" if gifs else ""),
+               unit="drive", disable=not progress)
     for route in route_list:
         expert = expert_log(route)
         for name, fn in planners.items():
+            bar.set_postfix_str(f"{name} {route.name}")
             plans = None
             if fn is None and name != "oracle":
                 log = expert
@@ -216,6 +222,8 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0,
             if gifs:
                 paths.append(gif(log, Path(out) / f"{name}_{route.name}.gif", title=title, plans=plans,
                                  route_xy=route_xy))
+            bar.update(1)
+    bar.close()
     return paths
 
 
