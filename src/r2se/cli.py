@@ -890,7 +890,8 @@ def build_parser() -> argparse.ArgumentParser:
     pc.set_defaults(func=cmd_carla)
 
     pn = sub.add_parser("navsim", help="NAVSIM files: convert logs and maps, write a submission pickle, score one",
-                        description="Files NAVSIM users submit and read, without navsim installed. `submission` writes "
+                        description="Files NAVSIM users submit and read, without navsim installed. `convert` turns "
+                                    "NAVSIM logs + nuPlan maps, or v1.1 metric caches, into r2se scenes; `submission` writes "
                                     "the leaderboard pickle (team fields + token -> Trajectory) of a planner on a "
                                     "benchmark split; `score` reads a submission pickle (restricted: it runs no code) "
                                     "and writes the per-token CSV that navsim's run_pdm_score writes.")

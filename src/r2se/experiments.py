@@ -66,6 +66,12 @@ class Experiments:
         self.base_choice = o["generalist_choice"]
         self.base = self._pdms(self.base_choice)
 
+    def train_difficulty(self) -> dict:
+        """The generalist's F_X on train (one forward over the split), computed once for all rows."""
+        if not hasattr(self, "_difficulty"):
+            self._difficulty = self.r.difficulty("train")
+        return self._difficulty
+
     # ------------------------------------------------------------------ scoring helpers
     def _pdms(self, choice: np.ndarray, split: str = "test") -> np.ndarray:
         s = self.st if split == "test" else self.sv
@@ -175,7 +181,7 @@ class Experiments:
             rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
             if kind == "eps":
                 mc = self.r.cfg.mine
-                d = self.r.difficulty("train")
+                d = self.train_difficulty()
                 hard = select_hard(d["F"], float(value), d["ceiling"] >= mc.min_ceiling)
                 rl = rl_set(hard, fs.episode, fs.frame, fs.family, mc.clip_halfwidth, mc.n_normal_clips,
                             mc.retrieval, mc.seed)["index"]
@@ -273,7 +279,7 @@ class Experiments:
 
             fs, scores = self.r.features("train"), self.r.train_scores()
             mc = self.r.cfg.mine
-            d = self.r.difficulty("train")
+            d = self.train_difficulty()
             episodes = np.unique(fs.episode)
             chunks = np.array_split(episodes, parts)
 

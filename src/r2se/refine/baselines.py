@@ -19,7 +19,6 @@ the report says so.
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 from pathlib import Path
@@ -32,15 +31,10 @@ from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import load_planner, observation, pretrain_loss
 from r2se.planner.losses import kl_divergence, soft_target
 from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss
-from r2se.refine.trainer import imitation_weights
+from r2se.refine.trainer import expert_target_pdms, imitation_weights
 
 log = logging.getLogger("r2se.refine")
 METHODS = ("ft_imitation", "ft_rl", "ewc", "dynamic")
-
-
-def _expert_nearest_pdms(vocab: np.ndarray, fs: FeatureSet, scores: np.ndarray) -> np.ndarray:
-    near = ((vocab[None] - fs.expert[:, None]) ** 2).sum(axis=(2, 3)).argmin(axis=1)
-    return scores[np.arange(len(fs)), near, PDMS_COL]
 
 
 def fisher_diagonal(planner, fs: FeatureSet, pcfg: PretrainConfig, scores: np.ndarray, batches: int = 8,
@@ -81,7 +75,7 @@ def finetune(method: str, cfg: RefineConfig, generalist_path: str | Path, fs: Fe
     vocab = planner.vocabulary
     is_hard = np.zeros(len(fs), dtype=bool)
     is_hard[np.asarray(hard_index, dtype=np.int64)] = True
-    w_imi = imitation_weights(_expert_nearest_pdms(vocab.numpy(), fs, scores), is_hard, cfg)
+    w_imi = imitation_weights(expert_target_pdms(vocab.numpy(), fs.expert, scores), is_hard, cfg)
     rl = np.asarray(rl_index, dtype=np.int64)
     steps = math.ceil(len(rl) / cfg.batch_size)
     history = []
@@ -152,6 +146,3 @@ def dynamic_clusters(emb_train: np.ndarray, hard_index: np.ndarray, n_clusters: 
 def nearest(z: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     return ((z[:, None] - centroids[None]) ** 2).sum(-1).argmin(1)
 
-
-def clone(planner):
-    return copy.deepcopy(planner)

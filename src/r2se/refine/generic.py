@@ -26,12 +26,13 @@ from r2se.adapters.generic import GenericEnsemble
 from r2se.adapters.lora import adapter_view, stacked
 from r2se.config import RefineConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.base import Planner
-from r2se.planner.checkpoint import compute_platform, optimizer_state, read_checkpoint, save_checkpoint
+from r2se.planner.checkpoint import compute_platform, read_checkpoint, save_checkpoint
 from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import observation
 from r2se.planner.losses import kl_divergence, soft_target
 from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss
-from r2se.refine.trainer import gradient_shares, imitation_weights, member_orders
+from r2se.refine.trainer import (expert_target_pdms, gradient_shares, imitation_weights, member_orders,
+                                 resume_adapters)
 
 log = logging.getLogger("r2se.refine")
 FORMAT = "r2se.generic_adapters/1"
@@ -63,11 +64,10 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
     view = adapter_view(ens.planner)
     voc = torch.as_tensor(np.asarray(vocabulary), dtype=torch.float32)
-    near = ((np.asarray(vocabulary)[None] - fs.expert[:, None]) ** 2).sum(axis=(2, 3)).argmin(axis=1)
     is_hard = np.zeros(len(fs), dtype=bool)
     if hard_index is not None:
         is_hard[np.asarray(hard_index, dtype=np.int64)] = True
-    w_imi = imitation_weights(scores[np.arange(len(fs)), near, PDMS_COL], is_hard, cfg)
+    w_imi = imitation_weights(expert_target_pdms(vocabulary, fs.expert, scores), is_hard, cfg)
     rl_index = np.asarray(rl_index, dtype=np.int64)
     s_b = cfg.batch_size
     steps = int(np.ceil(len(rl_index) / s_b))
@@ -101,18 +101,8 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
         key = to_json_dict({"refine": to_dict(cfg), "planner": weights, "targets": ens.targets,
                             "rl": _digest(rl_index), "data": fs.fingerprint, "sigma": sigma,
                             "hard": None if hard_index is None else _digest(np.asarray(hard_index, dtype=np.int64))})
-        last = out_dir / "last.safetensors"
-        if last.exists():
-            meta = {}
-            try:
-                sd, optim_t, meta = read_checkpoint(last)
-            except ValueError as exc:
-                log.warning("cannot resume from %s (%s): starting from scratch", last, exc)
-            if meta.get("key") == key:
-                view.load_state_dict(sd)
-                opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
-                start, history = int(meta["epoch"]), list(meta["history"])
-                log.info("resuming refinement of %s at epoch %d/%d", name, start, cfg.epochs)
+        start, history = resume_adapters(out_dir / "last.safetensors", key, view, opt, cfg.epochs,
+                                         f"refinement of {name}")
     rl_w = w_imi[rl_index]
     log.info("refine %s: %d RL scenes, imitation kept on %d (%.0f %%), adapters on %s", name, len(rl_index),
              int(rl_w.sum()), 100 * rl_w.mean(), ens.targets)

@@ -80,6 +80,36 @@ def imitation_weights(expert_nearest_pdms: np.ndarray, is_hard: np.ndarray, cfg:
     return w
 
 
+def expert_target_pdms(vocabulary: np.ndarray, expert: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """PDMS [N] of each scene's imitation target: the vocabulary entry [M, 8, 3] nearest its expert plan
+    [N, 8, 3], read from the score cache [N, M, 7] (what ``imitation_weights`` masks on)."""
+    near = ((np.asarray(vocabulary)[None] - expert[:, None]) ** 2).sum(axis=(2, 3)).argmin(axis=1)  # [N]
+    return scores[np.arange(len(expert)), near, PDMS_COL]
+
+
+def resume_adapters(last: Path, key, view: torch.nn.Module, opt: torch.optim.Optimizer, epochs: int,
+                    what: str = "refinement") -> tuple[int, list]:
+    """(start epoch, history) from ``last`` when its key matches (adapters and optimizer restored), else
+    (0, []); a damaged checkpoint means starting over, with a warning."""
+    if not last.exists():
+        return 0, []
+    meta: dict = {}
+    try:
+        sd, optim_t, meta = read_checkpoint(last)
+    except ValueError as exc:  # a damaged resume checkpoint: start over rather than stop
+        log.warning("cannot resume from %s (%s): starting from scratch", last, exc)
+    if meta.get("key") != key:
+        return 0, []
+    view.load_state_dict(sd)
+    opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
+    start = int(meta["epoch"])
+    log.info("resuming %s at epoch %d/%d", what, start, epochs)
+    if not same_kernels(meta.get("platform"), compute_platform()):
+        log.warning("%s was written on another compute platform: the resumed adapters will not be "
+                    "bit-identical to an uninterrupted run", last)
+    return start, list(meta["history"])
+
+
 def gradient_shares(terms: dict[str, torch.Tensor], params: list[torch.Tensor]) -> dict[str, float]:
     """The global gradient norm of each loss term over ``params`` (one backward per term; the graph is kept)."""
     out = {}
@@ -127,21 +157,7 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                         "hard": None if hard_index is None else hashlib.sha256(
                             np.asarray(hard_index, dtype=np.int64).tobytes()).hexdigest()[:16]})
     last = out_dir / "last.safetensors"
-    start, history = 0, []
-    meta = {}
-    if last.exists():
-        try:
-            sd, optim_t, meta = read_checkpoint(last)
-        except ValueError as exc:  # a damaged resume checkpoint: start over rather than stop
-            log.warning("cannot resume from %s (%s): starting from scratch", last, exc)
-        if meta.get("key") == key:
-            view.load_state_dict(sd)
-            opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
-            start, history = int(meta["epoch"]), list(meta["history"])
-            log.info("resuming refinement at epoch %d/%d", start, cfg.epochs)
-            if not same_kernels(meta.get("platform"), compute_platform()):
-                log.warning("%s was written on another compute platform: the resumed adapters will not be "
-                            "bit-identical to an uninterrupted run", last)
+    start, history = resume_adapters(last, key, view, opt, cfg.epochs)
     writer = None
     if tensorboard:
         from torch.utils.tensorboard import SummaryWriter
@@ -161,11 +177,10 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                                     for i in range(0, len(uniq), 256)])
     w_sc = torch.tensor(pcfg.w_subscores)
     # imitation masks: the PDMS of each scene's imitation target (the vocabulary entry nearest the expert)
-    near = ((vocab.numpy()[None] - fs.expert[:, None]) ** 2).sum(axis=(2, 3)).argmin(axis=1)  # [N]
     is_hard = np.zeros(len(fs), dtype=bool)
     if hard_index is not None:
         is_hard[np.asarray(hard_index, dtype=np.int64)] = True
-    w_imi = imitation_weights(scores[np.arange(len(fs)), near, PDMS_COL], is_hard, cfg)  # [N]
+    w_imi = imitation_weights(expert_target_pdms(vocab.numpy(), fs.expert, scores), is_hard, cfg)  # [N]
     rl_w = w_imi[np.asarray(rl_index)]
     log.info("refine: %d RL scenes, imitation kept on %d (%.0f %%)", len(rl_index), int(rl_w.sum()), 100 * rl_w.mean())
     inner_steps = 1 if cfg.objective != "sampled" else cfg.inner_steps  # no sampling: one step per batch
