@@ -212,6 +212,8 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
     import highway_env  # noqa: F401  (registers the envs)
     from highway_env.vehicle.behavior import IDMVehicle
 
+    from r2se.bench.lane_index import index_network
+
     spec = FAMILIES[family]
     if spec.max_episode_s is not None and controller is None:  # a planner may be slower than the expert
         duration_s = min(duration_s, spec.max_episode_s)
@@ -229,6 +231,7 @@ def run_episode(family: str, seed: int, duration_s: float, warmup_s: float = 1.0
         env.reset(seed=int(seed))
     u = env.unwrapped
     road = u.road
+    index_network(road.network)  # the same closest-lane answers, fewer lane evaluations (r2se.bench.lane_index)
     old = u.vehicle
     Expert = _expert_class()
     if hasattr(old, "target_lane_index"):
