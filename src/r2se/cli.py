@@ -708,6 +708,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"r2se {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    parser.add_argument("--engine", choices=("local", "ray"), default=None,
+                        help="where the parallel stages run (data build, features, score cache, evaluate, closed "
+                             "loop): local processes, or Ray tasks (pip install 'r2se[ray]'; default $R2SE_ENGINE or "
+                             "local)")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="with --engine ray: the cluster to join ('auto', 'ray://HEAD:10001'); default "
+                             "$R2SE_RAY_ADDRESS, else a local Ray instance with one CPU per worker")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
@@ -992,6 +999,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     try:
+        from r2se import parallel
+
+        if args.ray_address and (args.engine or parallel.engine_choice()[0]) != "ray":
+            raise ConfigError("--ray-address is only used with --engine ray")
+        parallel.configure(args.engine, args.ray_address)
         with logging_redirect_tqdm():  # log lines go above the progress bars, not glued onto them
             return int(args.func(args))
     except (BadInput, SceneFormatError, ConfigError, PlanError, CheckpointError) as exc:

@@ -45,15 +45,17 @@ def lr_at(step: int, total_steps: int, cfg: PretrainConfig) -> float:
 
 
 def pretrain_loss(planner: Planner, fs: FeatureSet, idx: np.ndarray, cfg: PretrainConfig,
-                  scores: np.ndarray | None = None, vocab_idx: np.ndarray | None = None
+                  scores: np.ndarray | None = None, vocab_idx: np.ndarray | None = None, forward=None
                   ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_pretrain on the batch ``idx`` of ``fs``; ``scores`` [N, M, 7] is the score cache (or None).
 
     ``vocab_idx`` (vocabulary dropout, GTRS): the step sees only these entries; the soft target
-    and the sub-score targets are taken on the same subset (the target renormalises over it)."""
+    and the sub-score targets are taken on the same subset (the target renormalises over it).
+    ``forward``: what runs the planner (its DistributedDataParallel wrapper under torchrun)."""
     obs = observation(fs, idx)
     vi = None if vocab_idx is None else torch.from_numpy(vocab_idx)
-    out = planner(obs, vocab_idx=vi) if vi is not None else planner(obs)
+    run = forward if forward is not None else planner
+    out = run(obs, vocab_idx=vi) if vi is not None else run(obs)
     voc = planner.vocabulary if vi is None else planner.vocabulary[vi]
     target = soft_target(voc, torch.from_numpy(fs.expert[idx]), cfg.sigma)  # [B, M]
     imi_log_q = torch.log_softmax(out.aux["imi_logits"], dim=1)
@@ -102,9 +104,13 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
              progress: bool = True, stop_after_epochs: int | None = None, tensorboard: bool = True) -> Planner:
     """Train ``kind`` on ``train``; checkpoints go to ``out_dir`` (``last.safetensors`` after every epoch,
     ``model.safetensors`` at the end). Resumes from ``last.safetensors`` when its config and data match.
-    ``stop_after_epochs`` stops early (to test resumption)."""
+    ``stop_after_epochs`` stops early (to test resumption). Under torchrun, every process takes its part
+    of each global batch and the gradients are summed (:mod:`r2se.planner.distributed`)."""
     from tqdm import tqdm
 
+    from r2se.planner.distributed import world_from_env
+
+    world = world_from_env()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
@@ -117,6 +123,11 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
     n = len(train)
     steps_per_epoch = math.ceil(n / cfg.batch_size)
     total = steps_per_epoch * cfg.epochs
+    if world.distributed and min(cfg.batch_size, n - (steps_per_epoch - 1) * cfg.batch_size) < world.size:
+        from r2se.config import ConfigError
+
+        raise ConfigError(f"pretrain: {world.size} processes need at least {world.size} scenes in every batch "
+                          f"(batch_size {cfg.batch_size}, {n} scenes); use fewer processes or a larger batch_size")
     start_epoch, history = 0, []
     last = out_dir / "last.safetensors"
     meta = None
@@ -131,7 +142,8 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
             planner.load_state_dict(model_sd)
             opt.load_state_dict(optimizer_state(optim_t, meta["optim_param_groups"]))
             start_epoch, history = int(meta["epoch"]), list(meta.get("history", []))
-            log.info("resuming %s from %s at epoch %d/%d", kind, last, start_epoch, cfg.epochs)
+            if world.main:
+                log.info("resuming %s from %s at epoch %d/%d", kind, last, start_epoch, cfg.epochs)
             here = compute_platform()
             if not same_kernels(meta.get("platform"), here):
                 log.warning("%s was written on another compute platform (%s, here %s): the resumed weights will "
@@ -139,12 +151,17 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
         else:
             log.warning("%s: config or data differ from this run; starting from scratch", last)
     writer = None
-    if tensorboard:
+    if tensorboard and world.main:
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start_epoch * steps_per_epoch)
     bar = tqdm(total=total, initial=start_epoch * steps_per_epoch, desc=f"pretrain {kind}", unit="step",
-               disable=not progress)
+               disable=not progress or not world.main)
+    model = planner
+    if world.distributed:  # after any resume: every rank holds the same weights; DDP sums the gradients
+        model = torch.nn.parallel.DistributedDataParallel(planner)
+        log.info("pretrain: rank %d of %d, %d scenes of each batch of %d", world.rank, world.size,
+                 math.ceil(cfg.batch_size / world.size), cfg.batch_size)
     weights_sc = scores if (kind == "generalist" and cfg.model.subscore_heads) else None
     for epoch in range(start_epoch, cfg.epochs):
         if stop_after_epochs is not None and epoch >= stop_after_epochs:
@@ -154,7 +171,8 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
         t0, sums = time.perf_counter(), {}
         for s in range(steps_per_epoch):
             step = epoch * steps_per_epoch + s
-            idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
+            batch = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
+            idx = world.part(batch)  # all of it in one process
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, total, cfg)
             vocab_idx = None
@@ -162,7 +180,11 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
                 m = planner.m
                 keep = max(2, int(round(m * (1 - cfg.vocab_dropout))))
                 vocab_idx = np.sort(np.random.default_rng([cfg.seed, epoch, s, 1]).choice(m, keep, replace=False))
-            loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc, vocab_idx)
+            loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc, vocab_idx, forward=model)
+            if world.distributed:  # DDP averages over processes: scale so that the average is the batch mean
+                share = len(idx) / len(batch)
+                loss = loss * world.loss_scale(len(idx), len(batch))
+                parts = world.sum_floats({k: v * share for k, v in parts.items()})
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -185,13 +207,16 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
                 for k in ("val_kl", "val_l2_m"):
                     writer.add_scalar(f"val/{k[4:]}", rec[k], epoch + 1)
         history.append(rec)
-        log.info("epoch %s", json.dumps(rec))
-        save_checkpoint(last, planner, _meta(cfg, kind, train, epoch + 1, history), opt)
+        if world.main:
+            log.info("epoch %s", json.dumps(rec))
+            save_checkpoint(last, planner, _meta(cfg, kind, train, epoch + 1, history), opt)
+        world.barrier()
     bar.close()
     if writer is not None:
         writer.close()
-    if len(history) == cfg.epochs:
+    if len(history) == cfg.epochs and world.main:
         save_checkpoint(out_dir / "model.safetensors", planner, _meta(cfg, kind, train, cfg.epochs, history))
+    world.barrier()
     planner.eval()
     return planner
 

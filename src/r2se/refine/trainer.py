@@ -131,6 +131,9 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     any other planner (``ego_mlp``, ``module:Class``) is refined by the generic path."""
     from tqdm import tqdm
 
+    from r2se.planner.distributed import world_from_env
+
+    world = world_from_env()  # under torchrun: each process takes its part of every member's batch
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
@@ -139,6 +142,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     if not isinstance(generalist, Generalist):  # any other planner: the generic path (r2se.refine.generic)
         from r2se.refine.generic import refine_any
 
+        if world.distributed:
+            from r2se.config import ConfigError
+
+            raise ConfigError("refinement of a planner other than r2se's generalist runs in one process; "
+                              "start it without torchrun")
         return refine_any(cfg, generalist, fs, rl_index, scores, generalist.vocabulary.numpy(), hard_index, pcfg.sigma,
                           progress, out_dir=out_dir, planner_path=generalist_path,
                           stop_after_epochs=stop_after_epochs)[0]
@@ -148,6 +156,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     view = _adapter_module(ens)
     k, s_b, g_n = cfg.adapters.k, cfg.batch_size, cfg.group_size
     steps = math.ceil(len(rl_index) / s_b)
+    if world.distributed and min(s_b, len(rl_index) - (steps - 1) * s_b) < world.size:
+        from r2se.config import ConfigError
+
+        raise ConfigError(f"refine: {world.size} processes need at least {world.size} RL scenes in every batch "
+                          f"(batch_size {s_b}, {len(rl_index)} RL scenes); use fewer processes")
     # what a resumable checkpoint must match, as it reads back from JSON: the config, the generalist's
     # exact weights (a retrained generalist, e.g. on another CPU, invalidates the adapters), the RL set, the data
     key = to_json_dict({"refine": to_dict(cfg),
@@ -159,7 +172,7 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     last = out_dir / "last.safetensors"
     start, history = resume_adapters(last, key, view, opt, cfg.epochs)
     writer = None
-    if tensorboard:
+    if tensorboard and world.main:
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=start * steps)
@@ -184,7 +197,8 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     rl_w = w_imi[np.asarray(rl_index)]
     log.info("refine: %d RL scenes, imitation kept on %d (%.0f %%)", len(rl_index), int(rl_w.sum()), 100 * rl_w.mean())
     inner_steps = 1 if cfg.objective != "sampled" else cfg.inner_steps  # no sampling: one step per batch
-    bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=f"refine K={k}", unit="step", disable=not progress)
+    bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=f"refine K={k}", unit="step",
+               disable=not progress or not world.main)
     for epoch in range(start, cfg.epochs):
         if stop_after_epochs is not None and epoch >= stop_after_epochs:
             break
@@ -192,8 +206,10 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
         sums: dict[str, float] = {}
         shares_epoch: dict[str, float] = {}
         for step in range(steps):
-            idx = orders[:, step * s_b:(step + 1) * s_b]  # [K, S]
+            idx_all = orders[:, step * s_b:(step + 1) * s_b]  # [K, S] every member's batch
+            idx = idx_all[:, world.rank::world.size]  # [K, S'] this process's part (all of it in one process)
             s = idx.shape[1]
+            share = s / idx_all.shape[1]
             flat = idx.reshape(-1)
             rows = torch.from_numpy(row_of[flat])
             tokens, ego = pre_tokens[rows], pre_ego[rows]  # [K S, T, d], [K S, d]
@@ -248,12 +264,15 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                                               "imitation_kl": cfg.alpha_pretrain * k * l_kl,
                                               "subscore_bce": cfg.alpha_pretrain * k * l_sc}, params)
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                (loss * share if world.distributed else loss).backward()
+                world.sum_gradients(params)  # the gradient of the global batch mean (no-op in one process)
                 opt.step()
             parts = {"loss": float(loss.detach()), "rl": float(l_rl.detach()) / k, "kl": float(l_kl.detach()),
                      "subscore_bce": float(l_sc.detach()), "reward_mean": float(rewards.mean()),
                      **st, **{f"sample_{n}": float(sub[..., c].mean()) for n, c in
                               zip(("NC", "DAC", "DDC", "TTC", "EP", "C"), range(6))}}
+            if world.distributed:  # batch means over all processes (gradient norms stay rank 0's own)
+                parts = world.sum_floats({n: v * share for n, v in parts.items()})
             for n, v in parts.items():
                 sums[n] = sums.get(n, 0.0) + v
             if shares:
@@ -266,16 +285,19 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
         rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()},
                **{n: round(v, 5) for n, v in shares_epoch.items()}}
         history.append(rec)
-        log.info("refine epoch %s", json.dumps(rec))
-        save_checkpoint(last, view, {"key": key, "epoch": epoch + 1, "history": history,
-                                     "platform": compute_platform()}, opt)
+        if world.main:
+            log.info("refine epoch %s", json.dumps(rec))
+            save_checkpoint(last, view, {"key": key, "epoch": epoch + 1, "history": history,
+                                         "platform": compute_platform()}, opt)
+        world.barrier()
     bar.close()
     if writer is not None:
         writer.close()
-    if len(history) == cfg.epochs:
+    if len(history) == cfg.epochs and world.main:
         save_checkpoint(out_dir / "adapters.safetensors", view,
                         {"key": key, "epoch": cfg.epochs, "history": history, "refine": to_dict(cfg),
                          "generalist": str(generalist_path), "platform": compute_platform()})
+    world.barrier()
     return ens
 
 
