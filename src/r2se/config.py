@@ -287,7 +287,8 @@ class AdapterConfig:
     # glob patterns over module names (plain nn.Linear only; "layers.-1." = the last decoder layer).
     # Default: the planning head's per-candidate output heads (imitation and sub-score MLPs). Everything
     # before the first adapted module is shared by all members and computed once, so earlier targets
-    # (e.g. "layers.-1.ffn.*", "status_to_query") cost more: refinement time grows ~5x with the last layer.
+    # (e.g. "layers.-1.ffn.*", "status_to_query") cost more: refinement took 6.3x as long with the last layer
+    # FFN, and lowered val PDMS (docs/refinement.md).
     targets: tuple[str, ...] = ("imi_head.*", "score_head.*")
     seed: int = 0
 
