@@ -248,8 +248,12 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     d = _data_dir(args)
     _require_benchmark(d)
     overrides = list(args.set or []) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    overrides += [f"device={args.device}"] if args.device else []
     try:
         cfg = load_config(PretrainConfig, args.config, overrides)
+        from r2se.planner.device import resolve_device
+
+        resolve_device(cfg.device)  # a device that is not there stops before any work
     except ConfigError as exc:
         raise BadInput(str(exc)) from None
     out = Path(args.out or Path("runs") / "pretrain" / f"{args.planner}-s{cfg.seed}")
@@ -283,17 +287,19 @@ def _user_planner(d: Path, spec: str):
         raise BadInput(str(exc)) from None
 
 
-def _learned_plans(d: Path, split: str, checkpoints: list[str], workers: int | None) -> dict:
+def _learned_plans(d: Path, split: str, checkpoints: list[str], workers: int | None, device: str | None = None) -> dict:
     from r2se import pipeline
+    from r2se.planner.device import resolve_device
     from r2se.planner.imitation import load_planner, plan_all
 
+    dev = resolve_device(device or "cpu")
     out = {}
     fs = None
     for spec in checkpoints:
         if _is_class_spec(spec):  # a user's planner class by name (evaluated as built: Class(vocabulary))
             planner = _user_planner(d, spec)
             fs = fs or pipeline.features(d, split, 0, workers=workers)
-            out[spec] = {str(t): p for t, p in zip(fs.tokens, plan_all(planner, fs))}
+            out[spec] = {str(t): p for t, p in zip(fs.tokens, plan_all(planner.to(dev), fs))}
             continue
         name, _, path = spec.rpartition("=")
         try:
@@ -302,7 +308,7 @@ def _learned_plans(d: Path, split: str, checkpoints: list[str], workers: int | N
             raise BadInput(f"--checkpoint {spec}: {str(exc).removeprefix(path + ': ')}") from None
         name = name or planner.name
         fs = fs or pipeline.features(d, split, meta["config"].get("sensor_seed", 0), workers=workers)
-        plans = plan_all(planner, fs)
+        plans = plan_all(planner.to(dev), fs)
         out[name] = {str(t): p for t, p in zip(fs.tokens, plans)}
     return out
 
@@ -318,7 +324,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise BadInput(f"--planners: unknown {unknown}; available: {', '.join(BASELINES)}, or a planner class as "
                        "module:Class (learned planners: --checkpoint NAME=PATH)")
     classes = [p for p in args.planners if _is_class_spec(p)]
-    learned = _learned_plans(d, args.split, classes + list(args.checkpoint or []), args.workers)
+    learned = _learned_plans(d, args.split, classes + list(args.checkpoint or []), args.workers, args.device)
     args.planners = [p for p in args.planners if p in BASELINES]
     rows = evaluate_baselines(d, args.planners, split=args.split, workers=args.workers, learned=learned,
                               metric=args.metric, progress=not args.no_progress)
@@ -479,8 +485,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from r2se.planner.registry import is_builtin, planner_class
 
+    device = [f"{sec}.device={args.device}" for sec in ("pretrain", "refine")] if args.device else []
     try:
-        cfg = load_run_config(args.config, args.set or [], args.preset, args.seed)
+        cfg = load_run_config(args.config, list(args.set or []) + device, args.preset, args.seed)
+        from r2se.planner.device import resolve_device
+
+        for dev_name in (cfg.pretrain.device, cfg.refine.device):  # a device that is not there: before any work
+            resolve_device(dev_name)
         if not is_builtin(cfg.planner):
             planner_class(cfg.planner)  # a user's planner must import before any work starts
     except ConfigError as exc:
@@ -789,6 +800,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH",
                     help="a learned planner from r2se pretrain (repeatable), e.g. generalist=runs/pretrain/generalist-s0/model.safetensors")
     pv.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pv.add_argument("--device", help="where the learned planners plan: cpu (default), cuda, cuda:N or auto")
     pv.add_argument("--metric", choices=["pdms", "epdms"], default="pdms",
                     help="epdms adds NAVSIM v2's TLC, LK, HC and EPDMS columns (about twice the scoring time)")
     pv.set_defaults(func=cmd_evaluate)
@@ -805,6 +817,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--config", help="YAML file of PretrainConfig fields (the `pretrain:` section of configs/default.yaml "
                                      "lists them)")
     pp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field, e.g. epochs=4 or model.d_model=128")
+    pp.add_argument("--device", help="cpu (default), cuda, cuda:N or auto (the first GPU if there is one)")
     pp.add_argument("--workers", type=int, help="processes for features and the score cache (default: one per core)")
     pp.add_argument("--stop-after-epochs", type=int, help=argparse.SUPPRESS)
     pp.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
@@ -820,6 +833,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--seeds", type=int, nargs="+", metavar="S",
                     help="run several seeds into <out>/<preset>-s<S> and aggregate mean and std into <out>/<preset>-report")
     pr.add_argument("--config", help="YAML file of RunConfig fields, e.g. configs/smoke.yaml")
+    pr.add_argument("--device", help="where pretraining, refinement and evaluation run: cpu (default), cuda, cuda:N "
+                                     "or auto (sets pretrain.device and refine.device)")
     pr.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a field, e.g. refine.epochs=4 or gate.sigma=0.5")
     pr.add_argument("--force", action="append", metavar="STAGE", help="redo STAGE and every later stage (repeatable)")

@@ -22,6 +22,13 @@ class ConfigError(ValueError):
     """A config file or override that cannot be used; the message names the file, the field and the fix."""
 
 
+def check_device_name(name: str, field: str = "device") -> None:
+    """ConfigError unless ``name`` is cpu, auto, cuda or cuda:N (r2se.planner.device resolves it)."""
+    base, _, idx = str(name).partition(":")
+    if base not in ("cpu", "cuda", "auto") or (idx and (base != "cuda" or not idx.isdigit())):
+        raise ConfigError(f"{field} = {name!r}: cpu, cuda, cuda:N or auto")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """The generalist's sizes (small for CPU; the paper uses d = 256)."""
@@ -78,6 +85,8 @@ class PretrainConfig:
     seed: int = 0
     threads: int = 2  # torch intra-op threads (fixed: the thread count changes float reduction order)
     sensor_seed: int = 0  # seed of the sensor degradations of the feature sets
+    device: str = "cpu"  # cpu, cuda, cuda:N or auto (r2se.planner.device); another device, other floats
+    amp: bool = False  # bfloat16 autocast of the forward passes, on CUDA only
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -97,6 +106,7 @@ class PretrainConfig:
             raise ConfigError("w_subscores: five weights >= 0 in the order NC, DAC, TTC, C, EP")
         if self.threads < 1:
             raise ConfigError("threads must be >= 1")
+        check_device_name(self.device, "pretrain.device")
 
 
 def to_dict(cfg: Any) -> dict:
@@ -326,8 +336,11 @@ class RefineConfig:
     bootstrap: bool = True  # each member trains on its own bootstrap resample of the RL set
     seed: int = 0
     threads: int = 2
+    device: str = "cpu"  # cpu, cuda, cuda:N or auto (r2se.planner.device)
+    amp: bool = False  # bfloat16 autocast of the forward passes, on CUDA only
 
     def __post_init__(self) -> None:
+        check_device_name(self.device, "refine.device")
         if isinstance(self.adapters, dict):
             object.__setattr__(self, "adapters", from_dict(AdapterConfig, self.adapters))
         if self.group_size < 2:

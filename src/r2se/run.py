@@ -88,6 +88,16 @@ class RunConfig:
                        refine=replace(self.refine, seed=s, adapters=ad))
 
 
+def _keyed(cfg) -> dict:
+    """A training config as it enters a stage key: the device fields are left out at their CPU defaults,
+    so the runs made before devices existed (all on the CPU) keep their keys."""
+    d = to_dict(cfg)
+    for name, default in (("device", "cpu"), ("amp", False)):
+        if d.get(name) == default:
+            d.pop(name, None)
+    return d
+
+
 def _key(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -172,8 +182,8 @@ class Run:
 
     def _config_parts(self, stage: str) -> list:
         c = self.cfg
-        parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [to_dict(c.pretrain), c.planner],
-                 "mine": [to_dict(c.mine)], "refine": [to_dict(c.refine), c.ablations],
+        parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [_keyed(c.pretrain), c.planner],
+                 "mine": [to_dict(c.mine)], "refine": [_keyed(c.refine), c.ablations],
                  "calibrate": [to_dict(c.gate)], "evaluate": [to_dict(c.gate), c.sigma_sweep], "report": [1]}
         return parts[stage]
 
@@ -320,6 +330,13 @@ class Run:
         return self._cache["scores"]
 
     @property
+    def device(self) -> torch.device:
+        """Where mining, calibration and evaluation run the networks: the pretraining config's device."""
+        from r2se.planner.device import resolve_device
+
+        return resolve_device(self.cfg.pretrain.device)
+
+    @property
     def planner_folder(self) -> str:
         """``pretrain/<folder>``: ``generalist``, ``ego_mlp``, or ``planner`` for a user's ``module:Class``."""
         return self.cfg.planner if self.cfg.planner in ("generalist", "ego_mlp") else "planner"
@@ -392,11 +409,12 @@ class Run:
 
         fs, scores = self.features(split), self.split_scores(split)
         planner, _ = load_planner(self.generalist_path)
+        planner.to(self.device)
         lps, per = [], []
         with torch.no_grad():
             for s in range(0, len(fs), 256):
                 idx = np.arange(s, min(s + 256, len(fs)))
-                lps.append(planner(observation(fs, idx)).log_probs.double().numpy())
+                lps.append(planner(observation(fs, idx).to(self.device)).log_probs.double().cpu().numpy())
                 per.append(perception_error(planner, fs, idx))
         lp, per = np.concatenate(lps), np.concatenate(per)
         pdms = scores[np.arange(len(fs)), lp.argmax(1), 6]
@@ -476,10 +494,13 @@ class Run:
         from r2se.planner.imitation import observation
 
         gen, spec, u = [], [], []
+        dev = self.device if isinstance(ens, torch.nn.Module) else torch.device("cpu")
+        if isinstance(ens, torch.nn.Module):
+            ens.to(dev)
         with torch.no_grad():
             for s in range(0, len(fs), 128):
                 idx = np.arange(s, min(s + 128, len(fs)))
-                lp = ens.members(observation(fs, idx))[0]  # [K + 1, B, M]
+                lp = ens.members(observation(fs, idx).to(dev))[0].cpu()  # [K + 1, B, M]
                 gen.append(lp[0].argmax(1).numpy())
                 spec.append(ensemble_mean(lp[1:]).argmax(1).numpy())
                 u.append(ensemble_uncertainty(lp[1:].exp()).double().numpy())

@@ -93,7 +93,7 @@ def test_batch_too_small_for_the_processes_is_named(monkeypatch, smoke_data, tmp
 
     fs = pipeline.features(smoke_data, "train", 0, progress=False)
     voc = pipeline.vocabulary(smoke_data, CFG.vocab_size, 0)
-    monkeypatch.setattr(distributed, "world_from_env", lambda: World(0, 64))
+    monkeypatch.setattr(distributed, "world_from_env", lambda device=None: World(0, 64))
     cfg = PretrainConfig(**{**CFG.__dict__, "batch_size": 32})
     with pytest.raises(ConfigError, match="64 processes need at least 64 scenes"):
         pretrain(cfg, fs, voc.poses, tmp_path / "x", kind="ego_mlp", progress=False, tensorboard=False)

@@ -77,12 +77,12 @@ def same_kernels(a: dict | None, b: dict | None) -> bool:
 
 def save_checkpoint(path: str | Path, model: torch.nn.Module, meta: dict[str, Any],
                     optimizer: torch.optim.Optimizer | None = None) -> None:
-    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}  # from any device
     if optimizer is not None:
         sd = optimizer.state_dict()
         for i, st in sd["state"].items():
             for k, v in st.items():
-                tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().clone().contiguous()
+                tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().cpu().clone().contiguous()
         meta = {**meta, "optim_param_groups": sd["param_groups"]}
     from r2se.data.io import atomic_write_bytes
 

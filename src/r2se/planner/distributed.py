@@ -13,8 +13,9 @@ tolerance this leaves is measured in ``tests/planner/test_distributed.py``). Onl
 checkpoints, TensorBoard scalars and the progress bar; every rank reads the same resume checkpoint,
 so the run folder must be on a file system all processes see.
 
-Backend: gloo (training runs on the CPU; ``$R2SE_DDP_BACKEND`` names another). With ``WORLD_SIZE``
-unset or 1, nothing changes: :data:`SINGLE` is a one-process world.
+Backend: gloo on the CPU, nccl on CUDA (``$R2SE_DDP_BACKEND`` names another). With ``WORLD_SIZE``
+unset or 1, nothing changes: :data:`SINGLE` is a one-process world. On CUDA, each process should
+use its own GPU: ``--set device=cuda:$LOCAL_RANK``.
 """
 
 from __future__ import annotations
@@ -81,13 +82,15 @@ class World:
 SINGLE = World()
 
 
-def world_from_env() -> World:
-    """The process group torchrun describes in the environment (initialised once), or :data:`SINGLE`."""
+def world_from_env(device: torch.device | None = None) -> World:
+    """The process group torchrun describes in the environment (initialised once), or :data:`SINGLE`.
+    Backend: ``$R2SE_DDP_BACKEND``, else nccl for a CUDA ``device`` and gloo otherwise."""
     size = int(os.environ.get("WORLD_SIZE", "1") or 1)
     if size <= 1:
         return SINGLE
     import torch.distributed as td
 
     if not td.is_initialized():
-        td.init_process_group(os.environ.get("R2SE_DDP_BACKEND") or "gloo")
+        cuda = device is not None and device.type == "cuda"
+        td.init_process_group(os.environ.get("R2SE_DDP_BACKEND") or ("nccl" if cuda else "gloo"))
     return World(td.get_rank(), td.get_world_size())

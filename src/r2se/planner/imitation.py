@@ -18,6 +18,7 @@ import torch
 
 from r2se.config import PretrainConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.base import Observation, Planner
+from r2se.planner.device import module_device
 from r2se.planner.checkpoint import (compute_platform, git_commit, optimizer_state, read_checkpoint, same_kernels,
                                      save_checkpoint)
 from r2se.planner.features import FeatureSet
@@ -52,26 +53,27 @@ def pretrain_loss(planner: Planner, fs: FeatureSet, idx: np.ndarray, cfg: Pretra
     ``vocab_idx`` (vocabulary dropout, GTRS): the step sees only these entries; the soft target
     and the sub-score targets are taken on the same subset (the target renormalises over it).
     ``forward``: what runs the planner (its DistributedDataParallel wrapper under torchrun)."""
-    obs = observation(fs, idx)
-    vi = None if vocab_idx is None else torch.from_numpy(vocab_idx)
+    dev = module_device(planner)  # the batch goes where the planner is (a no-op on the CPU)
+    obs = observation(fs, idx).to(dev)
+    vi = None if vocab_idx is None else torch.from_numpy(vocab_idx).to(dev)
     run = forward if forward is not None else planner
     out = run(obs, vocab_idx=vi) if vi is not None else run(obs)
     voc = planner.vocabulary if vi is None else planner.vocabulary[vi]
-    target = soft_target(voc, torch.from_numpy(fs.expert[idx]), cfg.sigma)  # [B, M]
+    target = soft_target(voc, torch.from_numpy(fs.expert[idx]).to(dev), cfg.sigma)  # [B, M]
     imi_log_q = torch.log_softmax(out.aux["imi_logits"], dim=1)
     kl = kl_divergence(target, imi_log_q).mean()
     total = cfg.alpha * kl
     parts = {"kl": float(kl.detach())}
     if "det_boxes" in out.aux:
-        cls, box = detection_loss(out.aux["det_boxes"], out.aux["det_logits"], torch.from_numpy(fs.boxes[idx]),
-                                  torch.from_numpy(fs.box_mask[idx]), planner.box_scale)
-        seg = segmentation_loss(out.aux["semantic_logits"], torch.from_numpy(fs.semantic[idx]))
+        cls, box = detection_loss(out.aux["det_boxes"], out.aux["det_logits"], torch.from_numpy(fs.boxes[idx]).to(dev),
+                                  torch.from_numpy(fs.box_mask[idx]).to(dev), planner.box_scale)
+        seg = segmentation_loss(out.aux["semantic_logits"], torch.from_numpy(fs.semantic[idx]).to(dev))
         total = total + cfg.w_det * (cls + box) + cfg.w_seg * seg
         parts.update(det_cls=float(cls.detach()), det_l1=float(box.detach()), seg=float(seg.detach()))
     if scores is not None and "subscore_logits" in out.aux:
         sc = scores[idx] if vocab_idx is None else scores[idx][:, vocab_idx]
-        tgt = torch.from_numpy(sc[..., list(CACHE_TO_HEADS)]).float()  # [B, M, 5]
-        sc = subscore_loss(out.aux["subscore_logits"], tgt, torch.tensor(cfg.w_subscores))
+        tgt = torch.from_numpy(sc[..., list(CACHE_TO_HEADS)]).float().to(dev)  # [B, M, 5]
+        sc = subscore_loss(out.aux["subscore_logits"], tgt, torch.tensor(cfg.w_subscores, device=dev))
         total = total + sc
         parts["subscores"] = float(sc.detach())
     parts["loss"] = float(total.detach())
@@ -82,15 +84,17 @@ def perception_error(planner: Planner, fs: FeatureSet, idx: np.ndarray) -> np.nd
     """Per-scene perception loss [B] (detection objectness + matched L1 + segmentation BCE), no grad.
 
     F_per of hard-case allocation; zeros for planners without perception heads."""
+    dev = module_device(planner)
     with torch.no_grad():
-        out = planner(observation(fs, idx))
+        out = planner(observation(fs, idx).to(dev))
         if "det_boxes" not in out.aux:
             return np.zeros(len(idx))
-        fs_boxes, fs_mask = torch.from_numpy(fs.boxes[idx]), torch.from_numpy(fs.box_mask[idx])
+        fs_boxes, fs_mask = torch.from_numpy(fs.boxes[idx]).to(dev), torch.from_numpy(fs.box_mask[idx]).to(dev)
         cls, box = detection_loss(out.aux["det_boxes"], out.aux["det_logits"], fs_boxes, fs_mask, planner.box_scale,
                                   per_sample=True)
-        seg = segmentation_loss(out.aux["semantic_logits"], torch.from_numpy(fs.semantic[idx]), per_sample=True)
-        res = (cls + box + seg).double().numpy()
+        seg = segmentation_loss(out.aux["semantic_logits"], torch.from_numpy(fs.semantic[idx]).to(dev),
+                                per_sample=True)
+        res = (cls + box + seg).double().cpu().numpy()
     return np.asarray(res)
 
 
@@ -108,13 +112,15 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
     of each global batch and the gradients are summed (:mod:`r2se.planner.distributed`)."""
     from tqdm import tqdm
 
+    from r2se.planner.device import autocast, resolve_device
     from r2se.planner.distributed import world_from_env
 
-    world = world_from_env()
+    dev = resolve_device(cfg.device)
+    world = world_from_env(dev)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
-    planner = build_planner(kind, vocabulary, cfg.model, cfg.seed)
+    planner = build_planner(kind, vocabulary, cfg.model, cfg.seed).to(dev)
     params = [p for p in planner.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim >= 2]
     no_decay = [p for p in params if p.ndim < 2]
@@ -159,7 +165,8 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
                disable=not progress or not world.main)
     model = planner
     if world.distributed:  # after any resume: every rank holds the same weights; DDP sums the gradients
-        model = torch.nn.parallel.DistributedDataParallel(planner)
+        model = torch.nn.parallel.DistributedDataParallel(planner, device_ids=[dev.index or 0] if dev.type == "cuda"
+                                                          else None)
         log.info("pretrain: rank %d of %d, %d scenes of each batch of %d", world.rank, world.size,
                  math.ceil(cfg.batch_size / world.size), cfg.batch_size)
     weights_sc = scores if (kind == "generalist" and cfg.model.subscore_heads) else None
@@ -180,7 +187,8 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
                 m = planner.m
                 keep = max(2, int(round(m * (1 - cfg.vocab_dropout))))
                 vocab_idx = np.sort(np.random.default_rng([cfg.seed, epoch, s, 1]).choice(m, keep, replace=False))
-            loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc, vocab_idx, forward=model)
+            with autocast(dev, cfg.amp):
+                loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc, vocab_idx, forward=model)
             if world.distributed:  # DDP averages over processes: scale so that the average is the batch mean
                 share = len(idx) / len(batch)
                 loss = loss * world.loss_scale(len(idx), len(batch))
@@ -218,21 +226,23 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
         save_checkpoint(out_dir / "model.safetensors", planner, _meta(cfg, kind, train, cfg.epochs, history))
     world.barrier()
     planner.eval()
-    return planner
+    return planner.cpu()  # what leaves a stage is on the CPU (r2se.planner.device)
 
 
 def validate(planner: Planner, fs: FeatureSet, cfg: PretrainConfig, batch: int = 256) -> dict[str, float]:
     """Mean imitation KL and mean L2 [m] of the chosen plan to the expert (over the 8 poses)."""
     planner.eval()
+    dev = module_device(planner)
     kls, l2s = [], []
     with torch.no_grad():
         for s in range(0, len(fs), batch):
             idx = np.arange(s, min(s + batch, len(fs)))
-            out = planner(observation(fs, idx))
-            tgt = soft_target(planner.vocabulary, torch.from_numpy(fs.expert[idx]), cfg.sigma)
-            kls.append(kl_divergence(tgt, torch.log_softmax(out.aux["imi_logits"], 1)))
+            out = planner(observation(fs, idx).to(dev))
+            expert = torch.from_numpy(fs.expert[idx]).to(dev)
+            tgt = soft_target(planner.vocabulary, expert, cfg.sigma)
+            kls.append(kl_divergence(tgt, torch.log_softmax(out.aux["imi_logits"].float(), 1)).cpu())
             mode = planner.mode(None, out=out)
-            l2s.append((mode[..., :2] - torch.from_numpy(fs.expert[idx])[..., :2]).norm(dim=-1).mean(1))
+            l2s.append((mode[..., :2] - expert[..., :2]).norm(dim=-1).mean(1).cpu())
     planner.train()
     return {"val_kl": round(float(torch.cat(kls).mean()), 5), "val_l2_m": round(float(torch.cat(l2s).mean()), 4)}
 
@@ -275,9 +285,11 @@ def load_planner(path: str | Path, allow_nonfinite: bool = False) -> tuple[Plann
 def plan_all(planner: Planner, fs: FeatureSet, batch: int = 256) -> np.ndarray:
     """The chosen plan [N, 8, 3] of every scene of ``fs`` (eval mode, no grad)."""
     planner.eval()
+    dev = module_device(planner)  # where the caller put it
     plans = []
     with torch.no_grad():
         for s in range(0, len(fs), batch):
             idx = np.arange(s, min(s + batch, len(fs)))
-            plans.append(planner.mode(observation(fs, idx, privileged=planner.privileged)).double().numpy())
+            obs = observation(fs, idx, privileged=planner.privileged).to(dev)
+            plans.append(planner.mode(obs).double().cpu().numpy())
     return np.concatenate(plans)

@@ -55,12 +55,12 @@ def detection_loss(pred_boxes: Tensor, pred_logits: Tensor, gt_boxes: Tensor, gt
     target = torch.zeros_like(pred_logits)
     l1 = pred_logits.new_zeros(pb.shape[0])
     n_gt = pred_logits.new_zeros(pb.shape[0])
-    pb_np, pl_np = pb.detach().cpu().numpy(), pred_logits.detach().cpu().numpy()
+    pb_np, pl_np = pb.detach().float().cpu().numpy(), pred_logits.detach().float().cpu().numpy()
     for b in range(pb.shape[0]):
         gt_idx_all = torch.nonzero(gt_mask[b]).squeeze(1)
-        r, c = match_detections(pb_np[b], pl_np[b], gb[b, gt_idx_all].cpu().numpy())
+        r, c = match_detections(pb_np[b], pl_np[b], gb[b, gt_idx_all].float().cpu().numpy())
         if len(r):
-            r_t, c_t = torch.from_numpy(r), gt_idx_all[torch.from_numpy(c)]
+            r_t, c_t = torch.from_numpy(r).to(pb.device), gt_idx_all[torch.from_numpy(c).to(pb.device)]
             target[b, r_t] = 1.0
             l1[b] = (pb[b, r_t] - gb[b, c_t]).abs().sum()
             n_gt[b] = len(r)

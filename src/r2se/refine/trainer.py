@@ -30,6 +30,7 @@ from r2se.adapters.ensemble import AdapterEnsemble
 from r2se.adapters.lora import adapter_view, stacked
 from r2se.config import PretrainConfig, RefineConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.checkpoint import compute_platform, optimizer_state, read_checkpoint, same_kernels, save_checkpoint
+from r2se.planner.device import module_device
 from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import load_planner, observation
 from r2se.planner.losses import CACHE_TO_HEADS, kl_divergence, soft_target, subscore_loss
@@ -52,11 +53,13 @@ def member_orders(rl_index: np.ndarray, k: int, epoch: int, cfg: RefineConfig) -
 
 
 def precompute(generalist: Generalist, fs: FeatureSet, idx: np.ndarray, batch: int = 128):
-    """(tokens [n, T, d], ego [n, d], head prefix [n, M, d] or None) of the scenes ``idx``, no grad."""
+    """(tokens [n, T, d], ego [n, d], head prefix [n, M, d] or None) of the scenes ``idx``, no grad,
+    on the generalist's device."""
     toks, egos, qs = [], [], []
+    dev = module_device(generalist)
     with torch.no_grad():
         for s in range(0, len(idx), batch):
-            t, e, _ = generalist.encode(observation(fs, idx[s:s + batch]))
+            t, e, _ = generalist.encode(observation(fs, idx[s:s + batch]).to(dev))
             q = generalist.plan_prefix(t, e)
             toks.append(t)
             egos.append(e)
@@ -131,9 +134,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     any other planner (``ego_mlp``, ``module:Class``) is refined by the generic path."""
     from tqdm import tqdm
 
+    from r2se.planner.device import autocast, resolve_device
     from r2se.planner.distributed import world_from_env
 
-    world = world_from_env()  # under torchrun: each process takes its part of every member's batch
+    dev = resolve_device(cfg.device)
+    world = world_from_env(dev)  # under torchrun: each process takes its part of every member's batch
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
@@ -142,15 +147,15 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     if not isinstance(generalist, Generalist):  # any other planner: the generic path (r2se.refine.generic)
         from r2se.refine.generic import refine_any
 
-        if world.distributed:
+        if world.distributed or dev.type != "cpu":
             from r2se.config import ConfigError
 
-            raise ConfigError("refinement of a planner other than r2se's generalist runs in one process; "
-                              "start it without torchrun")
+            raise ConfigError("refinement of a planner other than r2se's generalist runs in one process on the "
+                              "CPU; start it without torchrun and with refine.device=cpu")
         return refine_any(cfg, generalist, fs, rl_index, scores, generalist.vocabulary.numpy(), hard_index, pcfg.sigma,
                           progress, out_dir=out_dir, planner_path=generalist_path,
                           stop_after_epochs=stop_after_epochs)[0]
-    ens = AdapterEnsemble(generalist, cfg.adapters)
+    ens = AdapterEnsemble(generalist, cfg.adapters).to(dev)  # the generalist and its adapters on the device
     params = ens.adapter_parameters()
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
     view = _adapter_module(ens)
@@ -188,7 +193,7 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
             pre_lp_gen = torch.cat([generalist.plan_suffix(None if pre_q is None else pre_q[i:i + 256],
                                                            pre_tokens[i:i + 256], pre_ego[i:i + 256])[0]
                                     for i in range(0, len(uniq), 256)])
-    w_sc = torch.tensor(pcfg.w_subscores)
+    w_sc = torch.tensor(pcfg.w_subscores, device=dev)
     # imitation masks: the PDMS of each scene's imitation target (the vocabulary entry nearest the expert)
     is_hard = np.zeros(len(fs), dtype=bool)
     if hard_index is not None:
@@ -211,30 +216,30 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
             s = idx.shape[1]
             share = s / idx_all.shape[1]
             flat = idx.reshape(-1)
-            rows = torch.from_numpy(row_of[flat])
+            rows = torch.from_numpy(row_of[flat]).to(dev)
             tokens, ego = pre_tokens[rows], pre_ego[rows]  # [K S, T, d], [K S, d]
             q = None if pre_q is None else pre_q[rows]  # [K S, M, d]
             tokens, ego = torch.cat([tokens[:s], tokens]), torch.cat([ego[:s], ego])  # block 0: layout only
             q = None if q is None else torch.cat([q[:s], q])
             gen = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, epoch, step]).integers(2 ** 62)))
-            expert = torch.from_numpy(fs.expert[flat])
+            expert = torch.from_numpy(fs.expert[flat]).to(dev)
             target = soft_target(vocab, expert, pcfg.sigma)  # [K S, M]
-            sc_t = torch.from_numpy(scores[flat][..., list(CACHE_TO_HEADS)]).float()  # [K S, M, 5]
-            kl_w = torch.from_numpy(w_imi[flat])  # [K S] imitation mask
+            sc_t = torch.from_numpy(scores[flat][..., list(CACHE_TO_HEADS)]).float().to(dev)  # [K S, M, 5]
+            kl_w = torch.from_numpy(w_imi[flat]).to(dev)  # [K S] imitation mask
             cand = logp_old = None
             shares: dict[str, float] = {}
             for inner in range(inner_steps):
-                with stacked(generalist):
+                with stacked(generalist), autocast(dev, cfg.amp):
                     lp, heads = generalist.plan_suffix(q, tokens, ego, members=1)  # [(K+1) S, M]
                 lp_m = lp[s:]  # [K S, M] member rows
                 if cfg.objective == "dense":  # every cached candidate, exact expectation under the member
-                    sub = torch.from_numpy(scores[flat]).float()  # [K S, M, 7]
+                    sub = torch.from_numpy(scores[flat]).float().to(dev)  # [K S, M, 7]
                     rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
 
                     def rl_terms(w_r, lam_):
                         return dense_loss(lp_m, rewards, costs, w_r, lam_)
                 elif cfg.objective == "dense_target":
-                    sub = torch.from_numpy(scores[flat]).float()  # [K S, M, 7]
+                    sub = torch.from_numpy(scores[flat]).float().to(dev)  # [K S, M, 7]
                     rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
                     lp_gen = pre_lp_gen[rows]  # [K S, M]
 
@@ -242,9 +247,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                         return target_loss(lp_m, lp_gen, rewards, costs, w_r, lam_, cfg.tau)
                 else:
                     if cand is None:
-                        cand = torch.multinomial(lp_m.detach().exp(), g_n, replacement=True, generator=gen)  # [K S, G]
-                        logp_old = torch.gather(lp_m, 1, cand).detach()
+                        # [K S, G], drawn on the CPU (the seeded generator lives there)
+                        cand = torch.multinomial(lp_m.detach().exp().cpu(), g_n, replacement=True, generator=gen)
                         sub = torch.from_numpy(np.take_along_axis(scores[flat], cand.numpy()[..., None], 1)).float()
+                        cand, sub = cand.to(dev), sub.to(dev)
+                        logp_old = torch.gather(lp_m, 1, cand).detach()
                         rewards = sub[..., PDMS_COL]  # [K S, G]
                         costs = cost(sub[..., list(COST_COLS)])
                     logp_new = torch.gather(lp_m, 1, cand)
@@ -298,7 +305,7 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                         {"key": key, "epoch": cfg.epochs, "history": history, "refine": to_dict(cfg),
                          "generalist": str(generalist_path), "platform": compute_platform()})
     world.barrier()
-    return ens
+    return ens.cpu()
 
 
 def load_ensemble(generalist_path: str | Path, adapters_path: str | Path):
