@@ -14,8 +14,8 @@ checkpoints, TensorBoard scalars and the progress bar; every rank reads the same
 so the run folder must be on a file system all processes see.
 
 Backend: gloo on the CPU, nccl on CUDA (``$R2SE_DDP_BACKEND`` names another). With ``WORLD_SIZE``
-unset or 1, nothing changes: :data:`SINGLE` is a one-process world. On CUDA, each process should
-use its own GPU: ``--set device=cuda:$LOCAL_RANK``.
+unset or 1, nothing changes: :data:`SINGLE` is a one-process world. On CUDA, ``device: cuda`` puts
+each process on its own GPU, ``cuda:$LOCAL_RANK`` (:func:`rank_device`).
 """
 
 from __future__ import annotations
@@ -94,3 +94,10 @@ def world_from_env(device: torch.device | None = None) -> World:
         cuda = device is not None and device.type == "cuda"
         td.init_process_group(os.environ.get("R2SE_DDP_BACKEND") or ("nccl" if cuda else "gloo"))
     return World(td.get_rank(), td.get_world_size())
+
+
+def rank_device(device: torch.device, world: World) -> torch.device:
+    """Under torchrun, a CUDA device without an index becomes this process's GPU, ``cuda:$LOCAL_RANK``."""
+    if world.distributed and device.type == "cuda" and device.index is None:
+        return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0') or 0)}")
+    return device

@@ -113,11 +113,12 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
     from tqdm import tqdm
 
     from r2se.planner.device import autocast, resolve_device
-    from r2se.planner.distributed import world_from_env
+    from r2se.planner.distributed import rank_device, world_from_env
 
     dev = resolve_device(cfg.device)
     world = world_from_env(dev)
     out_dir = Path(out_dir)
+    dev = rank_device(dev, world)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     planner = build_planner(kind, vocabulary, cfg.model, cfg.seed).to(dev)

@@ -135,10 +135,11 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     from tqdm import tqdm
 
     from r2se.planner.device import autocast, resolve_device
-    from r2se.planner.distributed import world_from_env
+    from r2se.planner.distributed import rank_device, world_from_env
 
     dev = resolve_device(cfg.device)
     world = world_from_env(dev)  # under torchrun: each process takes its part of every member's batch
+    dev = rank_device(dev, world)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
