@@ -66,7 +66,8 @@ class BenchPreset:
 PRESETS: dict[str, BenchPreset] = {
     "smoke": BenchPreset("smoke", {"train": 2, "val": 1, "test": 1}, episode_s=12.0, episodes_per_shard=2),
     "default": BenchPreset("default", {"train": 16, "val": 3, "test": 6}, episode_s=30.0, episodes_per_shard=2),
-    "large": BenchPreset("large", {"train": 240, "val": 24, "test": 48}, episode_s=30.0, episodes_per_shard=8),
+    # navtrain-sized (about 10^5 scenes): for a cluster (--engine ray) and GPUs; configs/large.yaml sets M = 8192
+    "large": BenchPreset("large", {"train": 420, "val": 42, "test": 84}, episode_s=30.0, episodes_per_shard=8),
 }
 
 
