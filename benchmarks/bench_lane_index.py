@@ -16,24 +16,7 @@ import numpy as np
 from highway_env.road.road import RoadNetwork
 
 from r2se.bench import lane_index
-from r2se.bench.episode import FAMILIES, run_episode
-
-
-def record(family: str, seconds: float) -> list:
-    calls = []
-    plain = RoadNetwork.get_closest_lane_index
-
-    def recording(self, position, heading=None):
-        calls.append((self, np.array(position, dtype=float), heading))
-        return plain(self, position, heading)
-
-    saved = lane_index._CLASS
-    lane_index._CLASS = type("Recording", (RoadNetwork,), {"get_closest_lane_index": recording})
-    try:
-        run_episode(family, 3, seconds)
-    finally:
-        lane_index._CLASS = saved
-    return calls
+from r2se.bench.episode import FAMILIES
 
 
 def per_query_us(fn, net, calls) -> float:
@@ -55,7 +38,7 @@ def main() -> None:
     indexed = lane_index._network_class().get_closest_lane_index
     rows = []
     for family in FAMILIES:
-        calls = record(family, args.seconds)
+        calls = lane_index.recorded_queries(family, 3, args.seconds)
         net = calls[0][0]
         same = all(indexed(net, p, h) == plain(net, p, h) for _, p, h in calls)
         rows.append({"family": family, "queries": len(calls),

@@ -6,7 +6,7 @@ from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.road import RoadNetwork
 
 from r2se.bench import lane_index
-from r2se.bench.episode import FAMILIES, run_episode
+from r2se.bench.episode import FAMILIES
 
 
 def _hand_network() -> RoadNetwork:
@@ -59,19 +59,8 @@ def test_same_answers_as_highway_env_on_a_hand_network():
 @pytest.mark.parametrize("family", sorted(FAMILIES))
 def test_same_answers_as_highway_env_in_every_family(family):
     """Every query of a simulated episode (all vehicles, every step) gets highway-env's own answer."""
-    calls = []
+    calls = lane_index.recorded_queries(family, 5, 3.0)
     plain = RoadNetwork.get_closest_lane_index
-
-    def recording(self, position, heading=None):
-        calls.append((self, np.array(position, dtype=float), heading))
-        return plain(self, position, heading)
-
-    saved = lane_index._CLASS
-    lane_index._CLASS = type("Recording", (RoadNetwork,), {"get_closest_lane_index": recording})
-    try:
-        run_episode(family, 5, 3.0)
-    finally:
-        lane_index._CLASS = saved
     assert len(calls) > 50
     net = calls[0][0]
     indexed = lane_index._network_class().get_closest_lane_index

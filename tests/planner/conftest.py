@@ -35,3 +35,14 @@ def obs():
 @pytest.fixture
 def vocab():
     return make_vocab()
+
+
+@pytest.fixture(scope="module")
+def smoke_train(smoke_data):
+    """(vocabulary of M = 32, train features, train score cache) of the smoke preset."""
+    from r2se import pipeline
+
+    voc = pipeline.vocabulary(smoke_data, 32, 0)
+    fs = pipeline.features(smoke_data, "train", 0, progress=False)
+    scores = pipeline.score_cache(smoke_data, voc, "train", fs.tokens, progress=False)
+    return voc, fs, scores

@@ -64,14 +64,6 @@ def test_world_parts_and_scales_by_hand():
     assert SINGLE.sum_floats({"x": 1.5}) == {"x": 1.5} and SINGLE.main and not SINGLE.distributed
 
 
-@pytest.fixture(scope="module")
-def smoke_train(smoke_data):
-    voc = pipeline.vocabulary(smoke_data, CFG.vocab_size, 0)
-    fs = pipeline.features(smoke_data, "train", 0, progress=False)
-    scores = pipeline.score_cache(smoke_data, voc, "train", fs.tokens, progress=False)
-    return voc, fs, scores
-
-
 def test_two_processes_follow_the_one_process_loss_curve(smoke_train, tmp_path):
     voc, fs, scores = smoke_train
     pretrain(CFG, fs, voc.poses, tmp_path / "one", scores=scores, progress=False, tensorboard=False)

@@ -16,14 +16,6 @@ CFG = PretrainConfig(model=ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=2,
                      vocab_size=32, epochs=2, batch_size=32, warmup_steps=2, threads=1)
 
 
-@pytest.fixture(scope="module")
-def smoke_train(smoke_data):
-    voc = pipeline.vocabulary(smoke_data, CFG.vocab_size, 0)
-    fs = pipeline.features(smoke_data, "train", 0, progress=False)
-    scores = pipeline.score_cache(smoke_data, voc, "train", fs.tokens, progress=False)
-    return voc, fs, scores
-
-
 def _weights(planner):
     return {k: v.clone() for k, v in planner.state_dict().items()}
 

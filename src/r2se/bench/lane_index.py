@@ -121,3 +121,27 @@ def index_network(network) -> None:
         _CLASS = _network_class()
     if type(network).__name__ == "RoadNetwork":
         network.__class__ = _CLASS
+
+
+def recorded_queries(family: str, seed: int, seconds: float) -> list[tuple]:
+    """Every closest-lane query of one simulated episode, (network, position [2], heading), answered by
+    highway-env's own method while recorded (for the equality test and the benchmark)."""
+    from highway_env.road.road import RoadNetwork
+
+    from r2se.bench.episode import run_episode
+
+    global _CLASS
+    calls = []
+    plain = RoadNetwork.get_closest_lane_index
+
+    def recording(self, position, heading=None):
+        calls.append((self, np.array(position, dtype=float), heading))
+        return plain(self, position, heading)
+
+    saved = _CLASS
+    _CLASS = type("Recording", (RoadNetwork,), {"get_closest_lane_index": recording})
+    try:
+        run_episode(family, seed, seconds)
+    finally:
+        _CLASS = saved
+    return calls
