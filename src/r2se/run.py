@@ -494,9 +494,8 @@ class Run:
         from r2se.planner.imitation import observation
 
         gen, spec, u = [], [], []
-        dev = self.device if isinstance(ens, torch.nn.Module) else torch.device("cpu")
-        if isinstance(ens, torch.nn.Module):
-            ens.to(dev)
+        dev = self.device
+        ens.to(dev)
         with torch.no_grad():
             for s in range(0, len(fs), 128):
                 idx = np.arange(s, min(s + 128, len(fs)))

@@ -71,7 +71,6 @@ class _Index:
             b = lane_bound(lane)
             if b is not None:
                 self.lo[i], self.hi[i], self.inv_kappa[i] = b
-        self.signature = _signature(graph)
 
     def closest(self, position, heading) -> tuple:
         if len(self.lanes) <= _PLAIN_UP_TO:  # a bound costs more than it saves: evaluate every lane
@@ -91,19 +90,19 @@ class _Index:
         return self.indexes[best_i]
 
 
-def _signature(graph: dict) -> tuple:
-    return tuple((f, t, len(lanes)) for f, to_dict in graph.items() for t, lanes in to_dict.items())
-
-
 def _network_class():
     from highway_env.road.road import RoadNetwork
 
     class IndexedRoadNetwork(RoadNetwork):
         """highway-env's RoadNetwork whose closest-lane query prunes lanes by a distance bound (module doc)."""
 
+        def add_lane(self, _from, _to, lane):
+            self.__dict__.pop("_r2se_lane_index", None)  # the index is rebuilt at the next query
+            return super().add_lane(_from, _to, lane)
+
         def get_closest_lane_index(self, position, heading=None):
             idx = self.__dict__.get("_r2se_lane_index")
-            if idx is None or idx.signature != _signature(self.graph):  # lanes added or removed: rebuild
+            if idx is None:
                 idx = _Index(self.graph)
                 self.__dict__["_r2se_lane_index"] = idx
             return idx.closest(position, heading)

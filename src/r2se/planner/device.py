@@ -1,8 +1,8 @@
 """Where the networks run: ``cpu``, ``cuda`` (``cuda:N``) or ``auto``, and mixed precision where it is safe.
 
 ``device`` is a field of the pretraining and refinement configs (so a resumable checkpoint records
-it: another device computes other floats) and an option of ``r2se run``, ``pretrain``, ``evaluate``
-and ``check`` (``--device``). Features and score caches stay NumPy arrays on the host; each batch is
+it: another device computes other floats) and an option of ``r2se run``, ``pretrain`` and
+``evaluate`` (``--device``). Features and score caches stay NumPy arrays on the host; each batch is
 moved to the device as it is used, and everything that leaves a stage (checkpoints, plans, scores)
 is on the CPU again.
 
@@ -19,9 +19,6 @@ import contextlib
 import torch
 
 from r2se.config import ConfigError, check_device_name
-
-DEVICES = ("cpu", "cuda", "auto")
-
 
 def resolve_device(name: str = "cpu") -> torch.device:
     """The torch device for a name; ``auto`` is the first CUDA device if there is one, else the CPU.

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from r2se.config import PretrainConfig, from_dict, to_dict, to_json_dict
+from r2se.config import ConfigError, PretrainConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.base import Observation, Planner
 from r2se.planner.device import module_device
 from r2se.planner.checkpoint import (compute_platform, git_commit, optimizer_state, read_checkpoint, same_kernels,
@@ -131,8 +131,6 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
     steps_per_epoch = math.ceil(n / cfg.batch_size)
     total = steps_per_epoch * cfg.epochs
     if world.distributed and min(cfg.batch_size, n - (steps_per_epoch - 1) * cfg.batch_size) < world.size:
-        from r2se.config import ConfigError
-
         raise ConfigError(f"pretrain: {world.size} processes need at least {world.size} scenes in every batch "
                           f"(batch_size {cfg.batch_size}, {n} scenes); use fewer processes or a larger batch_size")
     start_epoch, history = 0, []
@@ -253,7 +251,6 @@ def load_planner(path: str | Path, allow_nonfinite: bool = False) -> tuple[Plann
     a user's planner, kind ``module:Class``, imports that module as a config naming it would).
     Refuses (CheckpointError) a checkpoint without its config, with other shapes or missing tensors,
     and, unless ``allow_nonfinite``, one with non-finite weights."""
-    from r2se.config import ConfigError
     from r2se.planner.checkpoint import CheckpointError, check_finite
 
     model_sd, _, meta = read_checkpoint(path)

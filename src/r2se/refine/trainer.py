@@ -28,7 +28,7 @@ import torch
 
 from r2se.adapters.ensemble import AdapterEnsemble
 from r2se.adapters.lora import adapter_view, stacked
-from r2se.config import PretrainConfig, RefineConfig, from_dict, to_dict, to_json_dict
+from r2se.config import ConfigError, PretrainConfig, RefineConfig, from_dict, to_dict, to_json_dict
 from r2se.planner.checkpoint import compute_platform, optimizer_state, read_checkpoint, same_kernels, save_checkpoint
 from r2se.planner.device import module_device
 from r2se.planner.features import FeatureSet
@@ -149,8 +149,6 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
         from r2se.refine.generic import refine_any
 
         if world.distributed or dev.type != "cpu":
-            from r2se.config import ConfigError
-
             raise ConfigError("refinement of a planner other than r2se's generalist runs in one process on the "
                               "CPU; start it without torchrun and with refine.device=cpu")
         return refine_any(cfg, generalist, fs, rl_index, scores, generalist.vocabulary.numpy(), hard_index, pcfg.sigma,
@@ -163,8 +161,6 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     k, s_b, g_n = cfg.adapters.k, cfg.batch_size, cfg.group_size
     steps = math.ceil(len(rl_index) / s_b)
     if world.distributed and min(s_b, len(rl_index) - (steps - 1) * s_b) < world.size:
-        from r2se.config import ConfigError
-
         raise ConfigError(f"refine: {world.size} processes need at least {world.size} RL scenes in every batch "
                           f"(batch_size {s_b}, {len(rl_index)} RL scenes); use fewer processes")
     # what a resumable checkpoint must match, as it reads back from JSON: the config, the generalist's
