@@ -6,7 +6,7 @@ Run it with Bench2Drive's evaluator (a CARLA 0.9.15 server, Bench2Drive's ``lead
     python leaderboard/leaderboard/leaderboard_evaluator.py --routes leaderboard/data/bench2drive220.xml \\
         --agent $(r2se carla agent --path) --agent-config r2se_agent.yaml --track MAP ...
 
-``r2se_agent.yaml``::
+``r2se_agent.yaml`` (``examples/r2se_agent.yaml`` in the repository)::
 
     run: runs/default-s0        # a finished r2se run ...
     planner: r2se               # ... and which of its planners: generalist, r2se, r2se_online, ego_mlp
