@@ -10,7 +10,8 @@ The sandbox is the repository's layout at the smoke preset's size:
   benchmark's scenes), ``configs/default.yaml`` (it reads ``configs/smoke.yaml``) and the closed-loop
   ``default`` preset (5 routes of 8 s);
 * before the first command, the prerequisites a reader has by then are made with documented commands:
-  ``r2se run --seeds 0 1 2`` (runs/default-s0 ... s2), ``r2se pretrain`` (runs/pretrain/generalist-s0)
+  ``r2se run --seeds 0 1 2`` (runs/default-s0 ... s2), ``r2se pretrain`` (runs/pretrain/generalist-s0,
+  and diffusion-s0)
   and a NAVSIM submission file;
 * a user's files stand in with files of the same format: the Bench2Drive route file and the
   evaluator's results (tests/fixtures/carla), a folder of scene JSON files (examples/).
@@ -36,6 +37,7 @@ TOKEN = re.compile(r"^([a-z]+)_\d+_\d{4}$")
 PREREQUISITES = (
     "run --seeds 0 1 2 --no-progress",
     "pretrain --no-progress",
+    "pretrain --planner diffusion --no-progress",
     "navsim submission --planner constant_velocity --out runs/navsim/cv.pkl --team-name TEAM --authors NAMES "
     "--email MAIL --institution INST --country COUNTRY",
 )

@@ -812,7 +812,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "<out>/tensorboard.")
     pp.add_argument("--data", help="benchmark folder (default data/default)")
     pp.add_argument("--out", help="run folder (default runs/pretrain/<planner>-s<seed>)")
-    pp.add_argument("--planner", default="generalist", choices=["generalist", "ego_mlp"])
+    pp.add_argument("--planner", default="generalist", choices=["generalist", "diffusion", "ego_mlp"],
+                    help="generalist (categorical over the vocabulary), diffusion (truncated diffusion from anchors, "
+                         "DiffusionDrive-style) or ego_mlp (default generalist)")
     pp.add_argument("--seed", type=int, help="training seed (overrides the config)")
     pp.add_argument("--config", help="YAML file of PretrainConfig fields (the `pretrain:` section of configs/default.yaml "
                                      "lists them)")

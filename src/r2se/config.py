@@ -30,6 +30,28 @@ def check_device_name(name: str, field: str = "device") -> None:
 
 
 @dataclass(frozen=True)
+class DiffusionConfig:
+    """The diffusion generalist's head (``planner: diffusion``; DiffusionDrive's truncated diffusion)."""
+
+    n_anchors: int = 20  # k-means anchors of the vocabulary (DiffusionDrive: 20)
+    train_t_max: int = 50  # training noise levels t ~ U{0 .. train_t_max - 1} of 1000 (truncated: 5 %)
+    start_t: int = 8  # inference: the anchors are noised to t = start_t ...
+    steps: int = 2  # ... and denoised in this many DDIM steps (deterministic, eta = 0)
+    w_cls: float = 10.0  # focal loss on the positive anchor (DiffusionDrive: 10)
+    w_reg: float = 8.0  # L1 of the positive anchor's trajectory (DiffusionDrive: 8)
+
+    def __post_init__(self) -> None:
+        if self.n_anchors < 2:
+            raise ConfigError(f"model.diffusion.n_anchors = {self.n_anchors}: at least 2 anchors")
+        if not 1 <= self.start_t < 1000 or not 1 <= self.train_t_max <= 1000:
+            raise ConfigError("model.diffusion: start_t in [1, 999] and train_t_max in [1, 1000] (of 1000 noise levels)")
+        if not 1 <= self.steps <= self.start_t:
+            raise ConfigError(f"model.diffusion.steps = {self.steps}: between 1 and start_t = {self.start_t}")
+        if min(self.w_cls, self.w_reg) < 0:
+            raise ConfigError("model.diffusion: w_cls and w_reg must be >= 0")
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     """The generalist's sizes (small for CPU; the paper uses d = 256)."""
 
@@ -47,8 +69,11 @@ class ModelConfig:
     w_nc: float = 0.5
     w_dac: float = 0.5
     w_bundle: float = 8.0
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)  # used by planner: diffusion only
 
     def __post_init__(self) -> None:
+        if isinstance(self.diffusion, dict):
+            object.__setattr__(self, "diffusion", from_dict(DiffusionConfig, self.diffusion))
         if self.d_model % 8:
             raise ConfigError(f"model.d_model = {self.d_model} must be a multiple of 8 (GroupNorm groups)")
         if self.d_model % self.n_heads:

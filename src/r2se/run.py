@@ -50,7 +50,7 @@ class RunConfig:
     data: str = ""
     data_seed: int = 0  # seed of the benchmark the data stage builds itself
     # the planner that is pretrained, mined, refined and gated: generalist, ego_mlp, or a user's class as
-    # module:Class (e.g. examples.my_planner:PooledBevPlanner; see r2se.planner.registry)
+    # module:Class categorical over the vocabulary (not diffusion: its own plans need online scoring) (e.g. examples.my_planner:PooledBevPlanner; see r2se.planner.registry)
     planner: str = "generalist"
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     mine: MineConfig = field(default_factory=MineConfig)
@@ -67,6 +67,11 @@ class RunConfig:
                 object.__setattr__(self, name, from_dict(cls, getattr(self, name), name))
         object.__setattr__(self, "sigma_sweep", tuple(float(s) for s in self.sigma_sweep))
         check_spec(self.planner, "planner")
+        if self.planner == "diffusion":
+            raise ConfigError("planner = 'diffusion': r2se run's mining, refinement and gate read the vocabulary score "
+                              "cache, and a diffusion planner's plans are its own (online scoring is not built yet); "
+                              "pretrain it with `r2se pretrain --planner diffusion` and score it with `r2se evaluate "
+                              "--checkpoint` or `r2se closedloop --checkpoint` (docs/diffusion.md)")
         if self.preset not in ("smoke", "default", "large"):
             raise ConfigError(f"preset = {self.preset!r}: smoke, default or large")
         if not all(0 <= s <= 1 for s in self.sigma_sweep):
@@ -90,11 +95,15 @@ class RunConfig:
 
 def _keyed(cfg) -> dict:
     """A training config as it enters a stage key: the device fields are left out at their CPU defaults,
-    so the runs made before devices existed (all on the CPU) keep their keys."""
+    and the diffusion head's at theirs, so the runs made before these fields existed keep their keys."""
+    from r2se.config import DiffusionConfig
+
     d = to_dict(cfg)
     for name, default in (("device", "cpu"), ("amp", False)):
         if d.get(name) == default:
             d.pop(name, None)
+    if isinstance(d.get("model"), dict) and d["model"].get("diffusion") == to_dict(DiffusionConfig()):
+        d["model"].pop("diffusion")  # nor the diffusion head's settings at their defaults (added later)
     return d
 
 

@@ -46,24 +46,34 @@ def lr_at(step: int, total_steps: int, cfg: PretrainConfig) -> float:
 
 
 def pretrain_loss(planner: Planner, fs: FeatureSet, idx: np.ndarray, cfg: PretrainConfig,
-                  scores: np.ndarray | None = None, vocab_idx: np.ndarray | None = None, forward=None
-                  ) -> tuple[torch.Tensor, dict[str, float]]:
+                  scores: np.ndarray | None = None, vocab_idx: np.ndarray | None = None, forward=None,
+                  step: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
     """L_pretrain on the batch ``idx`` of ``fs``; ``scores`` [N, M, 7] is the score cache (or None).
 
     ``vocab_idx`` (vocabulary dropout, GTRS): the step sees only these entries; the soft target
     and the sub-score targets are taken on the same subset (the target renormalises over it).
-    ``forward``: what runs the planner (its DistributedDataParallel wrapper under torchrun)."""
+    ``forward``: what runs the planner (its DistributedDataParallel wrapper under torchrun).
+    A planner with ``trains_itself`` (the diffusion generalist) computes its own imitation loss from
+    the expert plans, with noise drawn from a generator seeded by (cfg.seed, ``step``); it is
+    reported as "kl" (the imitation term) beside its own parts."""
     dev = module_device(planner)  # the batch goes where the planner is (a no-op on the CPU)
     obs = observation(fs, idx).to(dev)
-    vi = None if vocab_idx is None else torch.from_numpy(vocab_idx).to(dev)
     run = forward if forward is not None else planner
-    out = run(obs, vocab_idx=vi) if vi is not None else run(obs)
-    voc = planner.vocabulary if vi is None else planner.vocabulary[vi]
-    target = soft_target(voc, torch.from_numpy(fs.expert[idx]).to(dev), cfg.sigma)  # [B, M]
-    imi_log_q = torch.log_softmax(out.aux["imi_logits"], dim=1)
-    kl = kl_divergence(target, imi_log_q).mean()
-    total = cfg.alpha * kl
-    parts = {"kl": float(kl.detach())}
+    if getattr(planner, "trains_itself", False):
+        g = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + int(step))
+        out = run(obs, expert=torch.from_numpy(fs.expert[idx]).to(dev), generator=g)
+        imi = out.aux.pop("imitation_loss")
+        total = cfg.alpha * imi
+        parts = {"kl": float(imi.detach()), **{k: float(out.aux.pop(k)) for k in ("focal", "l1") if k in out.aux}}
+    else:
+        vi = None if vocab_idx is None else torch.from_numpy(vocab_idx).to(dev)
+        out = run(obs, vocab_idx=vi) if vi is not None else run(obs)
+        voc = planner.vocabulary if vi is None else planner.vocabulary[vi]
+        target = soft_target(voc, torch.from_numpy(fs.expert[idx]).to(dev), cfg.sigma)  # [B, M]
+        imi_log_q = torch.log_softmax(out.aux["imi_logits"], dim=1)
+        kl = kl_divergence(target, imi_log_q).mean()
+        total = cfg.alpha * kl
+        parts = {"kl": float(kl.detach())}
     if "det_boxes" in out.aux:
         cls, box = detection_loss(out.aux["det_boxes"], out.aux["det_logits"], torch.from_numpy(fs.boxes[idx]).to(dev),
                                   torch.from_numpy(fs.box_mask[idx]).to(dev), planner.box_scale)
@@ -187,7 +197,7 @@ def pretrain(cfg: PretrainConfig, train: FeatureSet, vocabulary: np.ndarray, out
                 keep = max(2, int(round(m * (1 - cfg.vocab_dropout))))
                 vocab_idx = np.sort(np.random.default_rng([cfg.seed, epoch, s, 1]).choice(m, keep, replace=False))
             with autocast(dev, cfg.amp):
-                loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc, vocab_idx, forward=model)
+                loss, parts = pretrain_loss(planner, train, idx, cfg, weights_sc, vocab_idx, forward=model, step=step)
             if world.distributed:  # DDP averages over processes: scale so that the average is the batch mean
                 share = len(idx) / len(batch)
                 loss = loss * world.loss_scale(len(idx), len(batch))
@@ -238,8 +248,13 @@ def validate(planner: Planner, fs: FeatureSet, cfg: PretrainConfig, batch: int =
             idx = np.arange(s, min(s + batch, len(fs)))
             out = planner(observation(fs, idx).to(dev))
             expert = torch.from_numpy(fs.expert[idx]).to(dev)
-            tgt = soft_target(planner.vocabulary, expert, cfg.sigma)
-            kls.append(kl_divergence(tgt, torch.log_softmax(out.aux["imi_logits"].float(), 1)).cpu())
+            if getattr(planner, "trains_itself", False):  # its own imitation loss, at fixed noise
+                g = torch.Generator().manual_seed(s)
+                loss = planner(observation(fs, idx).to(dev), expert=expert, generator=g).aux["imitation_loss"]
+                kls.append(loss.detach().cpu().expand(len(idx)))
+            else:
+                tgt = soft_target(planner.vocabulary, expert, cfg.sigma)
+                kls.append(kl_divergence(tgt, torch.log_softmax(out.aux["imi_logits"].float(), 1)).cpu())
             mode = planner.mode(None, out=out)
             l2s.append((mode[..., :2] - expert[..., :2]).norm(dim=-1).mean(1).cpu())
     planner.train()

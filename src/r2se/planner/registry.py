@@ -1,4 +1,4 @@
-"""Which planner a config names: r2se's own (``generalist``, ``ego_mlp``) or a user's class.
+"""Which planner a config names: r2se's own (``generalist``, ``diffusion``, ``ego_mlp``) or a user's class.
 
 A user's planner is named ``module:Class`` (``examples.my_planner:PooledBevPlanner``, imported
 with the current directory on ``sys.path``) or ``path/to/file.py:Class``. The class must be a
@@ -23,18 +23,18 @@ import torch
 from r2se.config import ConfigError, ModelConfig
 from r2se.planner.base import Planner
 
-BUILTIN = ("generalist", "ego_mlp")
+BUILTIN = ("generalist", "ego_mlp", "diffusion")
 
 
 def check_spec(spec: str, field: str = "planner") -> str:
     """``spec`` if it is a built-in name or has the form ``module:Class``; ConfigError otherwise."""
     if not isinstance(spec, str) or not spec:
-        raise ConfigError(f"{field} = {spec!r}: generalist, ego_mlp or module:Class")
+        raise ConfigError(f"{field} = {spec!r}: generalist, diffusion, ego_mlp or module:Class")
     if spec in BUILTIN:
         return spec
     mod, sep, cls = spec.rpartition(":")
     if not sep or not mod or not cls.isidentifier():
-        raise ConfigError(f"{field} = {spec!r}: generalist, ego_mlp, or a planner class as module:Class "
+        raise ConfigError(f"{field} = {spec!r}: generalist, diffusion, ego_mlp, or a planner class as module:Class "
                           "(e.g. examples.my_planner:PooledBevPlanner or path/to/file.py:MyPlanner)")
     return spec
 
@@ -91,6 +91,10 @@ def build_planner(kind: str, vocabulary: np.ndarray, cfg: ModelConfig = ModelCon
         return Generalist(voc, cfg)
     if kind == "ego_mlp":
         return EgoStatusMLP(voc)
+    if kind == "diffusion":
+        from r2se.planner.diffusion import DiffusionGeneralist
+
+        return DiffusionGeneralist(voc, cfg)
     if ":" not in str(kind):
         raise ValueError(f"unknown planner kind {kind!r}; known: {', '.join(BUILTIN)}, or module:Class")
     cls = planner_class(kind)
