@@ -296,7 +296,16 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     res = ex.run_all(baselines=True, ablations=False)
     rows = {r["name"]: r for v in res.values() if isinstance(v, list) for r in v}
     assert {"generalist (ID1)", "R2SE ID4", "R2SE ID0", "full FT, imitation", "full FT, RL objective",
-            "EWC (lambda 1)"} <= set(rows) and any(n.startswith("dynamic network") for n in rows)
+            "EWC"} <= set(rows) and any(n.startswith("dynamic network") for n in rows)
+    from r2se.experiments import EWC_LAMBDA_GRID, FT_LR_GRID
+
+    for name in ("full FT, imitation", "full FT, RL objective"):  # lr chosen on val: the best of the grid
+        g = rows[name]["val_grid"]
+        assert list(g) == [f"lr {lr:g}" for lr in FT_LR_GRID] and rows[name]["chosen_on"] == "val"
+        assert g[f"lr {rows[name]['lr']:g}"] == max(g.values())
+    g = rows["EWC"]["val_grid"]
+    assert list(g) == [f"lambda {v:g}" for v in EWC_LAMBDA_GRID] and g[f"lambda {rows['EWC']['ewc_lambda']:g}"] == max(g.values())
+    assert rows["EWC"]["lr"] == rows["full FT, RL objective"]["lr"]
     assert rows["generalist (ID1)"]["forget_rate"] == 0.0 and rows["generalist (ID1)"]["trainable_params"] == 0
     for r in rows.values():
         assert 0.0 <= r["PDMS"] <= 1.0 and 0.0 <= r["forget_rate"] <= 1.0

@@ -35,6 +35,10 @@ log = logging.getLogger("r2se.experiments")
 EPS = (0.5, 1.0, 5.0, 10.0)
 RANKS = (4, 16, 64)  # 64 = the full rank of the adapted head layers (d_model 64)
 KS = (1, 3, 6, 10)
+FT_LR_GRID = (5e-5, 2e-4, 1e-3)  # full fine-tuning's lr, chosen on val (2e-4: a tenth of pretraining's)
+EWC_LAMBDA_GRID = (0.1, 1.0, 10.0)  # EWC's lambda, chosen on val at ft_rl's chosen lr
+# cached results made before a setting was chosen on val lack this key and are redone
+STALE_WITHOUT = {f"baseline_{m}": "val_grid" for m in ("ft_imitation", "ft_rl", "ewc")}
 
 
 def _metrics(pdms: np.ndarray, base: np.ndarray, hard: np.ndarray) -> dict:
@@ -102,8 +106,12 @@ class Experiments:
     def _cached(self, name: str, fn) -> list[dict]:
         f = self.out / name / "result.json"
         if f.exists():
-            log.info("experiments: %s done (skipped)", name)
-            return json.loads(f.read_text())
+            rows = json.loads(f.read_text())
+            if name in STALE_WITHOUT and not all(STALE_WITHOUT[name] in r for r in rows):
+                log.info("experiments: %s was made before its settings were chosen on val: redoing it", name)
+            else:
+                log.info("experiments: %s done (skipped)", name)
+                return rows
         log.info("experiments: %s running", name)
         rows = fn(self.out / name)
         atomic_write_bytes(f, json.dumps(rows, indent=2).encode())
@@ -130,20 +138,53 @@ class Experiments:
                 out.append(planner(observation(fs, np.arange(s, min(s + 256, len(fs))))).log_probs.argmax(1).numpy())
         return np.concatenate(out)
 
-    def baseline_rows(self, method: str, lr: float = 2e-4, ewc_lambda: float = 1.0, n_clusters: int = 4):
+    def _finetune_candidate(self, out: Path, method: str, lr: float, ewc_lambda: float) -> dict:
+        """One grid point of a fine-tuning baseline: its val PDMS and its test row, kept in ``out`` as it
+        finishes (a rerun skips it)."""
+        from r2se.refine import baselines as B
+
+        f = out / f"lr{lr:g}_lambda{ewc_lambda:g}.json"
+        if f.exists():
+            return json.loads(f.read_text())
+        fs, scores = self.r.features("train"), self.r.train_scores()
+        rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
+        t0 = time.perf_counter()
+        planner, hist = B.finetune(method, self.r.cfg.refine, self.r.generalist_path, fs, rl, scores, hard,
+                                   lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
+        sec = time.perf_counter() - t0
+        rec = {"lr": lr, "ewc_lambda": ewc_lambda, "val_PDMS": float(self._pdms(self._choices(planner, self.val), "val").mean()),
+               "row": self._row({"ft_imitation": "full FT, imitation", "ft_rl": "full FT, RL objective",
+                                 "ewc": "EWC"}[method], self._choices(planner, self.test), B.trainable_parameters(planner),
+                                sec, {"lr": lr, "last_epoch": hist[-1]} | ({"ewc_lambda": ewc_lambda}
+                                                                            if method == "ewc" else {}))}
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(f, json.dumps(rec, indent=2).encode())
+        return rec
+
+    def baseline_rows(self, method: str, n_clusters: int = 4):
+        """A baseline's test row. Full fine-tuning chooses its lr on val from FT_LR_GRID; EWC takes the lr
+        chosen for ``ft_rl`` and chooses lambda on val from EWC_LAMBDA_GRID (the best val PDMS; the first
+        grid value wins a tie). The row records the grid's val PDMS."""
         def fn(out: Path) -> list[dict]:
             from r2se.refine import baselines as B
 
+            if method != "dynamic":
+                if method == "ewc":
+                    lr = self.baseline_rows("ft_rl")[0]["lr"]
+                    grid = [(lr, lam) for lam in EWC_LAMBDA_GRID]
+                else:
+                    grid = [(lr, 0.0) for lr in FT_LR_GRID]
+                recs = [self._finetune_candidate(out, method, lr, lam) for lr, lam in grid]
+                best = max(recs, key=lambda r: r["val_PDMS"])  # max keeps the first of equal values
+                val_grid = {(f"lambda {r['ewc_lambda']:g}" if method == "ewc" else f"lr {r['lr']:g}"): r["val_PDMS"]
+                            for r in recs}
+                log.info("experiments: %s chose %s on val (val PDMS %s)", method,
+                         f"lambda {best['ewc_lambda']:g}" if method == "ewc" else f"lr {best['lr']:g}",
+                         ", ".join(f"{k} {v:.4f}" for k, v in val_grid.items()))
+                return [{**best["row"], "val_grid": val_grid, "chosen_on": "val"}]
             fs, scores = self.r.features("train"), self.r.train_scores()
             rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
             t0 = time.perf_counter()
-            if method != "dynamic":
-                planner, hist = B.finetune(method, self.r.cfg.refine, self.r.generalist_path, fs, rl, scores, hard,
-                                           lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
-                return [self._row({"ft_imitation": "full FT, imitation", "ft_rl": "full FT, RL objective",
-                                   "ewc": f"EWC (lambda {ewc_lambda:g})"}[method], self._choices(planner, self.test),
-                                  B.trainable_parameters(planner), time.perf_counter() - t0,
-                                  {"lr": lr, "last_epoch": hist[-1]})]
             from r2se.planner.imitation import load_planner
             from r2se.refine.trainer import load_ensemble, refine
 
@@ -407,6 +448,13 @@ def write_markdown(results: list[dict], out: Path) -> None:
     method_names = [n for n in names if not any(n.startswith(f"{k} = ") for k in ("eps", "rank", "k"))
                     and n not in tta and n not in inc]
     lines += [line(n) for n in method_names]
+    tuned = [n for n in method_names if all("val_grid" in p[n] for p in per)]
+    if tuned:
+        lines += ["", "Settings chosen on val (val PDMS x100 of each grid value; the best one is used on test):", ""]
+        for n in tuned:
+            for seed, p in zip(seeds, per):
+                grid = ", ".join(f"{k}: {100 * v:.2f}" for k, v in p[n]["val_grid"].items())
+                lines.append(f"* {n}, seed {seed}: {grid}")
     if tta:
         lines += ["", "## Test-time adaptation (on the ID4 specialist; no privileged scorer at test time)", "",
                   "| variant | PDMS | hard PDMS | forget | HIR | HFR | remaining hard | ms / scene | extra ms / scene |",

@@ -83,6 +83,28 @@ def test_rerun_skips_finished_and_rebuilds_broken(smoke):
     assert again["scenes"] == man["scenes"]
 
 
+def test_a_complete_benchmark_keeps_its_manifest_bytes(smoke, tmp_path):
+    """`r2se data build` on a complete benchmark must not rewrite manifest.json: runs record its hash, and a
+    rewrite (other build statistics) would make every run on it redo all its stages."""
+    import shutil
+
+    out, _ = smoke
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("derived"))
+    before = (copy / "manifest.json").read_bytes()
+    again = build("smoke", copy, seed=0, workers=2, progress=False)
+    assert (copy / "manifest.json").read_bytes() == before and again["built_now"]["shards"] == 0
+    assert {k: v for k, v in again.items() if k != "built_now"} == {k: v for k, v in json.loads(before).items()
+                                                                      if k != "built_now"}
+    (copy / "manifest.json").write_text((copy / "manifest.json").read_text().replace('"smoke"', '"smoke" ', 1))
+    build("smoke", copy, seed=0, workers=1, progress=False)  # same content, other bytes: kept as it is
+    assert (copy / "manifest.json").read_bytes() != before
+    m = json.loads((copy / "manifest.json").read_text())
+    m["scenes"]["train"] += 1  # a manifest that disagrees with the shards is rewritten
+    (copy / "manifest.json").write_text(json.dumps(m))
+    assert build("smoke", copy, seed=0, workers=1, progress=False)["scenes"] == json.loads(before)["scenes"]
+
+
 def test_hard_rule_flags_some_but_not_all(smoke):
     out, _ = smoke
     hard = [bool(s.meta["hard"]) for s in iter_scenes(out, "test")]

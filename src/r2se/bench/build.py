@@ -179,7 +179,17 @@ def build(preset_name: str = "default", out: str | Path | None = None, seed: int
                 "shards": shards, "built_now": {"shards": len(built), "scenes": n_new, "wall_s": round(wall, 2),
                                                 "scenes_per_s": round(n_new / wall, 1) if built and wall > 0 else None,
                                                 "workers": workers}}
-    atomic_write_bytes(out / "manifest.json", json.dumps(manifest, indent=2).encode())
+    mp = out / "manifest.json"
+    if not built and mp.exists():  # a complete benchmark: its manifest is kept byte for byte (runs record its hash)
+        try:
+            old = json.loads(mp.read_text())
+        except ValueError:
+            old = None
+        if isinstance(old, dict) and {k: v for k, v in old.items() if k != "built_now"} == \
+                json.loads(json.dumps({k: v for k, v in manifest.items() if k != "built_now"})):
+            log.info("benchmark complete: nothing to build; totals %s", counts)
+            return {**old, "built_now": manifest["built_now"]}  # this call's statistics, not written
+    atomic_write_bytes(mp, json.dumps(manifest, indent=2).encode())
     log.info("built %d new scenes in %.1f s; totals %s", n_new, wall, counts)
     return manifest
 
