@@ -43,13 +43,13 @@ def latency_ms(planner, fs, batch, repeats):
     return 1000 * statistics.median(times)
 
 
-def pdms_of(planner, fs, scenes):
-    from r2se.sim.scorer import score_plans
+def pdms_of(planner, fs, data, split):
+    """Sub-scores and PDMS (x100) of the planner's chosen plans, scored as `r2se evaluate` scores them."""
+    from r2se.eval.benchmark import evaluate_baselines, summarize
 
-    plans = plan_all(planner, fs)
-    tabs = [score_plans(scenes[str(t)], p[None]) for t, p in zip(fs.tokens, plans)]
-    return {k: round(100 * float(np.mean([getattr(t, k)[0] for t in tabs])), 2) for k in ("NC", "DAC", "TTC", "C", "EP",
-                                                                                          "PDMS")}
+    plans = dict(zip((str(t) for t in fs.tokens), plan_all(planner, fs)))
+    s = summarize(evaluate_baselines(data, [], split, learned={"p": plans}))["p"]["all"]
+    return {k: round(100 * s[k], 2) for k in ("NC", "DAC", "TTC", "C", "EP", "PDMS")}
 
 
 def main():
@@ -81,19 +81,17 @@ def main():
         print(json.dumps(r), flush=True)
     scored = []
     if args.diffusion or args.generalist:
-        from r2se.bench.build import iter_scenes
-
         fs_s = pipeline.features(args.data, args.split, 0, progress=False)
-        scenes = {s.token: s for s in iter_scenes(args.data, args.split)}
         for path in args.diffusion:
             p, _ = load_planner(path)
-            scored.append({"planner": "diffusion", "checkpoint": path, **pdms_of(p, fs_s, scenes)})
+            scored.append({"planner": "diffusion", "checkpoint": path, **pdms_of(p, fs_s, args.data, args.split)})
             print(json.dumps(scored[-1]), flush=True)
         for path in args.generalist:
             p, _ = load_planner(path)
             for sel in ("hydra", "imi"):
                 p.cfg = dataclasses.replace(p.cfg, selection=sel)
-                scored.append({"planner": f"generalist ({sel} selection)", "checkpoint": path, **pdms_of(p, fs_s, scenes)})
+                scored.append({"planner": f"generalist ({sel} selection)", "checkpoint": path,
+                               **pdms_of(p, fs_s, args.data, args.split)})
                 print(json.dumps(scored[-1]), flush=True)
     if args.json:
         with open(args.json, "w") as f:

@@ -20,7 +20,6 @@ Speed-up = (1-thread or 1-worker wall) / (2-thread or 2-worker wall).
 import argparse
 import dataclasses
 import json
-import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -32,25 +31,10 @@ from r2se.config import from_dict
 
 
 def pretrain_rate(r, threads, steps=8):
-    from r2se.planner.imitation import build_planner, pretrain_loss
+    from bench_planner import train_rate  # the planner benchmark's training step (this folder is on sys.path)
 
     torch.set_num_threads(threads)
-    cfg = r.cfg.pretrain
-    fs, scores = r.features("train"), r.train_scores()
-    planner = build_planner("generalist", r.vocab().poses, cfg.model, 0)
-    opt = torch.optim.AdamW(planner.parameters(), lr=cfg.lr)
-    rng = np.random.default_rng(0)
-    times = []
-    for s in range(steps + 2):
-        idx = np.sort(rng.choice(len(fs), cfg.batch_size, replace=False))
-        t0 = time.perf_counter()
-        loss, _ = pretrain_loss(planner, fs, idx, cfg, scores)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if s >= 2:
-            times.append(time.perf_counter() - t0)
-    return cfg.batch_size / statistics.median(times)
+    return train_rate(r.cfg.data_dir, r.cfg.pretrain, steps)["samples_per_s"]
 
 
 def mine_rate(r, threads):

@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from r2se.config import ModelConfig
 from r2se.planner.base import PLAN_STEPS, POSE_DIM, Observation, Planner, PlannerOutput
-from r2se.planner.model import BOX_SCALE, BEVEncoder, DecoderLayer, _conv, _mlp
+from r2se.planner.model import DecoderLayer, Generalist, _mlp, add_perception
 
 T_TRAIN = 1000  # noise levels of the schedule (diffusers' num_train_timesteps)
 PLAN_DIM = PLAN_STEPS * POSE_DIM  # 24 numbers per plan
@@ -119,12 +119,7 @@ class DiffusionGeneralist(Planner):
         self.register_buffer("abar", scaled_linear_alphas_cumprod().float())  # [1000]
         g = torch.Generator().manual_seed(0)
         self.register_buffer("eval_noise", torch.randn(len(anchors), PLAN_DIM, generator=g))  # [A, 24]
-        self.register_buffer("box_scale", torch.tensor(BOX_SCALE))
-        self.encoder = BEVEncoder(in_channels, size_px, ego_dim, d)
-        self.seg_head = nn.Sequential(_conv(64, 32, 1), nn.Conv2d(32, n_semantic, 1))
-        self.det_queries = nn.Parameter(torch.randn(cfg.n_detection_queries, d) * 0.02)
-        self.det_layer = DecoderLayer(d, cfg.n_heads, cfg.d_ffn, self_attention=False)
-        self.det_out = _mlp(d, d, 7)
+        add_perception(self, cfg, in_channels, size_px, ego_dim, n_semantic)
         self.traj_embed = _mlp(PLAN_DIM, cfg.d_ffn, d)
         self.time_embed = _mlp(d, d, d)
         self.status_to_query = nn.Linear(d, d)
@@ -146,13 +141,7 @@ class DiffusionGeneralist(Planner):
         x = x.unflatten(-1, (PLAN_STEPS, POSE_DIM))
         return (x + 1) / 2 * (self.norm_hi - self.norm_lo) + self.norm_lo
 
-    def encode(self, obs: Observation) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        b = obs.batch_size
-        tokens, f4, ego = self.encoder(obs.bev, obs.ego_status)
-        semantic = F.interpolate(self.seg_head(f4), scale_factor=4, mode="bilinear", align_corners=False)
-        det = self.det_out(self.det_layer(self.det_queries.expand(b, -1, -1), tokens))
-        aux = {"semantic_logits": semantic, "det_boxes": det[..., :6] * self.box_scale, "det_logits": det[..., 6]}
-        return tokens, ego, aux
+    encode = Generalist.encode  # BEV tokens [B, T, d], ego embedding [B, d], perception predictions
 
     def denoise(self, x_t: Tensor, t: Tensor, tokens: Tensor, ego: Tensor) -> tuple[Tensor, Tensor]:
         """x0_hat [B, A, 24] and logits [B, A] from noisy modes x_t [B, A, 24] at levels t [B].

@@ -75,6 +75,19 @@ class DecoderLayer(nn.Module):
         return q + self.ffn(self.norm_ff(q))
 
 
+def add_perception(module: nn.Module, cfg: ModelConfig, in_channels: int, size_px: int, ego_dim: int,
+                   n_semantic: int) -> None:
+    """The BEV encoder and the perception heads (segmentation, detection), as attributes of ``module``
+    (shared by the vocabulary and the diffusion generalist; :meth:`Generalist.encode` runs them)."""
+    d = cfg.d_model
+    module.register_buffer("box_scale", torch.tensor(BOX_SCALE))
+    module.encoder = BEVEncoder(in_channels, size_px, ego_dim, d)
+    module.seg_head = nn.Sequential(_conv(64, 32, 1), nn.Conv2d(32, n_semantic, 1))
+    module.det_queries = nn.Parameter(torch.randn(cfg.n_detection_queries, d) * 0.02)
+    module.det_layer = DecoderLayer(d, cfg.n_heads, cfg.d_ffn, self_attention=False)
+    module.det_out = _mlp(d, d, 7)  # 6 box numbers + objectness logit
+
+
 class Generalist(Planner):
     """BEV encoder + perception heads + vocabulary planning head (categorical over M entries)."""
 
@@ -87,13 +100,7 @@ class Generalist(Planner):
         d = cfg.d_model
         self.register_buffer("vocabulary", torch.as_tensor(vocabulary, dtype=torch.float32))  # [M, 8, 3]
         self.register_buffer("vocab_scale", self.vocabulary.reshape(-1, 3).std(0).clamp_min(0.05))  # [3]
-        self.register_buffer("box_scale", torch.tensor(BOX_SCALE))
-        self.encoder = BEVEncoder(in_channels, size_px, ego_dim, d)
-        # perception heads
-        self.seg_head = nn.Sequential(_conv(64, 32, 1), nn.Conv2d(32, n_semantic, 1))
-        self.det_queries = nn.Parameter(torch.randn(cfg.n_detection_queries, d) * 0.02)
-        self.det_layer = DecoderLayer(d, cfg.n_heads, cfg.d_ffn, self_attention=False)
-        self.det_out = _mlp(d, d, 7)  # 6 box numbers + objectness logit
+        add_perception(self, cfg, in_channels, size_px, ego_dim, n_semantic)
         # planning head
         self.vocab_embed = _mlp(8 * 3, cfg.d_ffn, d)
         self.status_to_query = nn.Linear(d, d)
