@@ -134,6 +134,15 @@ class PretrainConfig:
         check_device_name(self.device, "pretrain.device")
 
 
+def refine_key(cfg: "RefineConfig") -> dict:
+    """``to_dict(cfg)`` as it enters a refinement's resume key: the diffusion settings are left out at
+    their defaults, so checkpoints made before they existed keep their keys."""
+    d = to_dict(cfg)
+    if d.get("diffusion") == to_dict(DiffusionRefineConfig()):
+        d.pop("diffusion")
+    return d
+
+
 def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
@@ -336,6 +345,24 @@ class AdapterConfig:
 
 
 @dataclass(frozen=True)
+class DiffusionRefineConfig:
+    """Refinement of the diffusion generalist (``planner: diffusion``; r2se.refine.diffusion)."""
+
+    eta: float = 1.0  # DDIM eta of the sampling chain (the policy's step noise; 0 would be deterministic)
+    w_plan: float = 1.0  # weight of the chain (plan) policy gradient beside the dense mode term
+    samples: int = 4  # G: chains drawn per member and RL scene; the plan term's group is a mode's G samples
+
+    def __post_init__(self) -> None:
+        if self.samples < 2:
+            raise ConfigError(f"refine.diffusion.samples = {self.samples}: the plan term compares a mode's samples "
+                              "with each other (intra-anchor GRPO); use >= 2")
+        if not 0 < self.eta <= 1:
+            raise ConfigError(f"refine.diffusion.eta = {self.eta}: in (0, 1] (the step noise of DDIM; 1 is DDPM's)")
+        if self.w_plan < 0:
+            raise ConfigError(f"refine.diffusion.w_plan = {self.w_plan}: must be >= 0")
+
+
+@dataclass(frozen=True)
 class RefineConfig:
     """Reinforced fine-tuning (Eq. 11, Algorithm 1): GRPO over G sampled candidates per RL scene."""
 
@@ -363,11 +390,14 @@ class RefineConfig:
     threads: int = 2
     device: str = "cpu"  # cpu, cuda, cuda:N or auto (r2se.planner.device)
     amp: bool = False  # bfloat16 autocast of the forward passes, on CUDA only
+    diffusion: DiffusionRefineConfig = field(default_factory=DiffusionRefineConfig)
 
     def __post_init__(self) -> None:
         check_device_name(self.device, "refine.device")
         if isinstance(self.adapters, dict):
             object.__setattr__(self, "adapters", from_dict(AdapterConfig, self.adapters))
+        if isinstance(self.diffusion, dict):
+            object.__setattr__(self, "diffusion", from_dict(DiffusionRefineConfig, self.diffusion))
         if self.group_size < 2:
             raise ConfigError(f"refine.group_size = {self.group_size}: group-relative advantages need G >= 2")
         if self.epochs < 1 or self.batch_size < 1 or self.inner_steps < 1:

@@ -58,6 +58,10 @@ class Experiments:
             raise FileNotFoundError(f"{self.run_dir}: not a finished r2se run (no report/done.json)")
         cfg = from_dict(RunConfig, json.loads((self.run_dir / "report" / "config.json").read_text()))
         self.r = Run(cfg, self.run_dir, progress=False)
+        if self.r.own_plans:
+            raise ValueError(f"{self.run_dir}: a run of the {cfg.planner} planner; the experiments (baselines, test-time "
+                             "adaptation, incremental expansion, sweeps) read the vocabulary score cache and are built "
+                             "for vocabulary planners only (docs/diffusion.md)")
         self.progress = progress
         self.out = self.run_dir / "experiments"
         self.test, self.val = self.r.features("test"), self.r.features("val")

@@ -236,12 +236,20 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
     order = np.argsort(d0, kind="stable")
     picks = [("improved", i) for i in order[::-1][:3] if d0[i] > 0] + [("degraded", i) for i in order[:3] if d0[i] < 0]
     gen_plans = {r["token"]: r for r in csv.DictReader(open(run.out / "evaluate" / "gate.csv", newline=""))}
-    voc = run.vocab().poses
+    pf = run.out / "evaluate" / "plans.npz"
+    if pf.exists():  # the plans themselves (a planner with its own plans has no vocabulary choice)
+        with np.load(pf) as z:
+            row = {str(t): j for j, t in enumerate(z["tokens"])}
+            g_pl, s_pl = z["ID1"], z["ID4"]
+        plan_of = lambda t, gr: np.stack([g_pl[row[t]], s_pl[row[t]]])  # noqa: E731
+    else:  # an evaluation written before plans.npz existed
+        voc = run.vocab().poses
+        plan_of = lambda t, gr: np.stack([voc[int(gr["generalist_choice"])], voc[int(gr["specialist_choice"])]])  # noqa: E731
     for n, (what, i) in enumerate(picks):
         t = tokens[i]
         scene = find_scene(run.cfg.data_dir, t)
         gr = gen_plans[t]
-        plans = np.stack([voc[int(gr["generalist_choice"])], voc[int(gr["specialist_choice"])]])
+        plans = plan_of(t, gr)
         pd = np.array([s1["PDMS"][i], s4["PDMS"][i]])
         title = (f"{what}: {t}\ngeneralist PDMS {pd[0]:.2f} vs specialist {pd[1]:.2f}; "
                  f"gate {'specialist' if gr['use_specialist'] == '1' else 'generalist'} (U = {float(gr['uncertainty']):.3g})")

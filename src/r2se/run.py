@@ -49,8 +49,9 @@ class RunConfig:
     # manifest is verified and recorded, and the derived caches go to <out>/derived.
     data: str = ""
     data_seed: int = 0  # seed of the benchmark the data stage builds itself
-    # the planner that is pretrained, mined, refined and gated: generalist, ego_mlp, or a user's class as
-    # module:Class categorical over the vocabulary (not diffusion: its own plans need online scoring) (e.g. examples.my_planner:PooledBevPlanner; see r2se.planner.registry)
+    # the planner that is pretrained, mined, refined and gated: generalist, ego_mlp, diffusion (its own plans,
+    # scored online: r2se.eval.online), or a user's class as module:Class categorical over the vocabulary
+    # (e.g. examples.my_planner:PooledBevPlanner; see r2se.planner.registry)
     planner: str = "generalist"
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     mine: MineConfig = field(default_factory=MineConfig)
@@ -67,11 +68,6 @@ class RunConfig:
                 object.__setattr__(self, name, from_dict(cls, getattr(self, name), name))
         object.__setattr__(self, "sigma_sweep", tuple(float(s) for s in self.sigma_sweep))
         check_spec(self.planner, "planner")
-        if self.planner == "diffusion":
-            raise ConfigError("planner = 'diffusion': r2se run's mining, refinement and gate read the vocabulary score "
-                              "cache, and a diffusion planner's plans are its own (online scoring is not built yet); "
-                              "pretrain it with `r2se pretrain --planner diffusion` and score it with `r2se evaluate "
-                              "--checkpoint` or `r2se closedloop --checkpoint` (docs/diffusion.md)")
         if self.preset not in ("smoke", "default", "large"):
             raise ConfigError(f"preset = {self.preset!r}: smoke, default or large")
         if not all(0 <= s <= 1 for s in self.sigma_sweep):
@@ -96,7 +92,7 @@ class RunConfig:
 def _keyed(cfg) -> dict:
     """A training config as it enters a stage key: the device fields are left out at their CPU defaults,
     and the diffusion head's at theirs, so the runs made before these fields existed keep their keys."""
-    from r2se.config import DiffusionConfig
+    from r2se.config import DiffusionConfig, DiffusionRefineConfig
 
     d = to_dict(cfg)
     for name, default in (("device", "cpu"), ("amp", False)):
@@ -104,6 +100,8 @@ def _keyed(cfg) -> dict:
             d.pop(name, None)
     if isinstance(d.get("model"), dict) and d["model"].get("diffusion") == to_dict(DiffusionConfig()):
         d["model"].pop("diffusion")  # nor the diffusion head's settings at their defaults (added later)
+    if d.get("diffusion") == to_dict(DiffusionRefineConfig()):
+        d.pop("diffusion")  # nor the diffusion refinement's (added later)
     return d
 
 
@@ -347,8 +345,15 @@ class Run:
 
     @property
     def planner_folder(self) -> str:
-        """``pretrain/<folder>``: ``generalist``, ``ego_mlp``, or ``planner`` for a user's ``module:Class``."""
-        return self.cfg.planner if self.cfg.planner in ("generalist", "ego_mlp") else "planner"
+        """``pretrain/<folder>``: ``generalist``, ``ego_mlp``, ``diffusion``, or ``planner`` for a user's
+        ``module:Class``."""
+        return self.cfg.planner if self.cfg.planner in ("generalist", "ego_mlp", "diffusion") else "planner"
+
+    @property
+    def own_plans(self) -> bool:
+        """The planner proposes its own plans per scene (diffusion): mining, refinement, the gate and the
+        evaluation score them online instead of reading the vocabulary score cache."""
+        return self.cfg.planner == "diffusion"
 
     @property
     def generalist_path(self) -> Path:
@@ -410,6 +415,43 @@ class Run:
                                                     derived=self.derived_dir)
         return self._cache[key]
 
+    def planner_candidates(self, split: str) -> dict[str, np.ndarray]:
+        """The planner's own plans of a split (``own_plans``): candidates [N, A, 8, 3], log_probs [N, A]
+        and their PDM scores [N, A, 7], scored online (r2se.eval.online), kept for the run's lifetime."""
+        from r2se.eval.online import score_candidates
+        from r2se.planner.imitation import load_planner, observation
+
+        key = f"own_{split}"
+        if key not in self._cache:
+            fs = self.features(split)
+            planner, _ = load_planner(self.generalist_path)
+            planner.to(self.device).eval()
+            cand, lps = [], []
+            with torch.no_grad():
+                for s in range(0, len(fs), 256):
+                    out = planner(observation(fs, np.arange(s, min(s + 256, len(fs)))).to(self.device))
+                    cand.append(out.candidates.double().cpu().numpy())
+                    lps.append(out.log_probs.double().cpu().numpy())
+            cand, lp = np.concatenate(cand), np.concatenate(lps)
+            tokens = [str(t) for t in fs.tokens]
+            sc = score_candidates(self.cfg.data_dir, split, dict(zip(tokens, cand)), self.workers, self.progress)
+            self._cache[key] = {"candidates": cand, "log_probs": lp, "scores": np.stack([sc[t] for t in tokens])}
+        return self._cache[key]
+
+    def pair_pdms(self, split: str, o: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """PDMS [N] of the generalist's and the specialist's plans of :meth:`members_outputs` ``o`` on a
+        split: read from the vocabulary score cache, or scored online for a planner with its own plans."""
+        if not self.own_plans:
+            sv, n = self.split_scores(split), np.arange(len(o["generalist_choice"]))
+            return sv[n, o["generalist_choice"], 6], sv[n, o["specialist_choice"], 6]
+        from r2se.eval.online import score_candidates
+
+        tokens = [str(t) for t in self.features(split).tokens]
+        plans = {t: np.stack([o["generalist_plan"][i], o["specialist_plan"][i]]) for i, t in enumerate(tokens)}
+        sc = score_candidates(self.cfg.data_dir, split, plans, self.workers, self.progress)
+        pd = np.stack([sc[t][:, 6] for t in tokens])  # [N, 2]
+        return pd[:, 0].astype(np.float64), pd[:, 1].astype(np.float64)
+
     def difficulty(self, split: str) -> dict[str, np.ndarray]:
         """The generalist's F_X on a split and what it is made of: F, F_per, F_ent, PDMS (of its
         chosen plan), ceiling (best-of-M PDMS), log_probs [N, M] and the hard cases by the mining rule."""
@@ -418,15 +460,22 @@ class Run:
 
         fs, scores = self.features(split), self.split_scores(split)
         planner, _ = load_planner(self.generalist_path)
-        planner.to(self.device)
+        planner.to(self.device).eval()
         lps, per = [], []
         with torch.no_grad():
             for s in range(0, len(fs), 256):
                 idx = np.arange(s, min(s + 256, len(fs)))
-                lps.append(planner(observation(fs, idx).to(self.device)).log_probs.double().cpu().numpy())
+                if not self.own_plans:
+                    lps.append(planner(observation(fs, idx).to(self.device)).log_probs.double().cpu().numpy())
                 per.append(perception_error(planner, fs, idx))
-        lp, per = np.concatenate(lps), np.concatenate(per)
-        pdms = scores[np.arange(len(fs)), lp.argmax(1), 6]
+        per = np.concatenate(per)
+        if self.own_plans:  # the planner's own modes, scored online; the ceiling stays the vocabulary's (the scene's)
+            own = self.planner_candidates(split)
+            lp = own["log_probs"]
+            pdms = own["scores"][np.arange(len(fs)), lp.argmax(1), 6].astype(np.float64)
+        else:
+            lp = np.concatenate(lps)
+            pdms = scores[np.arange(len(fs)), lp.argmax(1), 6]
         mc = self.cfg.mine
         d = case_difficulty(pdms, per, normalized_entropy(lp), mc.beta_per, mc.beta_ent)
         d["ceiling"] = ceiling(scores[..., 6])
@@ -486,10 +535,24 @@ class Run:
         man = self.manifest()
         fs, scores = self.features("train"), self.train_scores()
         variants = VARIANTS if self.cfg.ablations else {"ID4": {}}
+        rl, hard = np.asarray(man["rl_index"]), np.asarray(man["hard_index"])
+        if self.own_plans:  # the diffusion planner: its sampled plans scored online (r2se.refine.diffusion)
+            from r2se.eval.online import OnlineScorer
+            from r2se.planner.imitation import load_planner
+            from r2se.refine.diffusion import refine_diffusion
+
+            scorer = OnlineScorer.for_tokens(self.cfg.data_dir, "train", [str(fs.tokens[i]) for i in np.unique(rl)])
+            voc = self.vocab().poses
+            for name, over in variants.items():
+                planner, _ = load_planner(self.generalist_path)
+                refine_diffusion(replace(self.cfg.refine, **over), planner, fs, rl, scorer, voc, scores, hard,
+                                 progress=self.progress, out_dir=self.out / "refine" / name,
+                                 planner_path=self.generalist_path)
+            return {"plans_scored_online": scorer.plans_scored}
         for name, over in variants.items():
             cfg = replace(self.cfg.refine, **over)
-            refine(cfg, self.generalist_path, fs, np.asarray(man["rl_index"]), scores, self.out / "refine" / name,
-                   progress=self.progress, hard_index=np.asarray(man["hard_index"]))
+            refine(cfg, self.generalist_path, fs, rl, scores, self.out / "refine" / name,
+                   progress=self.progress, hard_index=hard)
         return {}
 
     def ensemble(self, variant: str):
@@ -502,6 +565,10 @@ class Run:
         from r2se.expansion.uncertainty import ensemble_uncertainty
         from r2se.planner.imitation import observation
 
+        if self.own_plans:  # plans, not vocabulary choices (r2se.refine.diffusion.members_plans)
+            from r2se.refine.diffusion import members_plans
+
+            return members_plans(ens, fs)
         gen, spec, u = [], [], []
         dev = self.device
         ens.to(dev)
@@ -556,10 +623,8 @@ class Run:
             tails[kind] = t = fit_tail(u, kind, gc.u0)
             t.save(out / f"tail_{kind}.json")
             fits[kind] = t.params if kind not in ("percentile", "kde") else {"n": t.n}
-        # sigma on the validation split: PDMS of the gated plan per grid value, read from the val score cache
-        sv = self.split_scores("val")
-        n = np.arange(len(val))
-        g, sp = sv[n, ov["generalist_choice"], 6], sv[n, ov["specialist_choice"], 6]
+        # sigma on the validation split: PDMS of the gated plan per grid value (the val score cache, or online)
+        g, sp = self.pair_pdms("val", ov)
         p = tails[gc.tail].cdf(ov["uncertainty"])  # the gate's tail, fitted above
         sweep = sigma_sweep(p, sp, g, tuple(gc.sigma_grid) + (gc.sigma,), gc.specialist_when)
         chosen = choose_sigma([r for r in sweep if r["sigma"] in gc.sigma_grid]) if gc.choose_sigma else gc.sigma
@@ -596,9 +661,10 @@ class Run:
         for v in variants:
             o = self.members_outputs(self.ensemble(v), fs)  # row 0: the refined planner itself (ID1)
             per_scene[v] = o
-            learned[v] = dict(zip(tokens, voc[o["specialist_choice"]]))
+            learned[v] = dict(zip(tokens, o["specialist_plan"] if self.own_plans else voc[o["specialist_choice"]]))
         o4 = per_scene["ID4"]
-        learned["ID1"] = dict(zip(tokens, voc[o4["generalist_choice"]]))
+        g_plans = o4["generalist_plan"] if self.own_plans else voc[o4["generalist_choice"]]
+        learned["ID1"] = dict(zip(tokens, g_plans))
         tail = TailModel.load(self.out / "calibrate" / f"tail_{self.cfg.gate.tail}.json")
         p = tail.cdf(o4["uncertainty"])
         use = decide(p, self.gate_sigma(), self.cfg.gate.specialist_when)
@@ -615,6 +681,11 @@ class Run:
             w.writerow([t, f"{o4['uncertainty'][i]:.8g}", f"{p[i]:.6f}", int(use[i]), int(o4["generalist_choice"][i]),
                         int(o4["specialist_choice"][i])])
         atomic_write_bytes(out / "gate.csv", buf.getvalue().encode())
+        # the two plans of every test scene (ID1, ID4) [N, 8, 3], for the report's pictures
+        pb = io.BytesIO()
+        np.savez(pb, tokens=np.array(tokens), ID1=np.stack([learned["ID1"][t] for t in tokens]),
+                 ID4=np.stack([learned["ID4"][t] for t in tokens]))
+        atomic_write_bytes(out / "plans.npz", pb.getvalue())
         return {"specialist_share": float(use.mean())}
 
     def stage_report(self) -> dict:

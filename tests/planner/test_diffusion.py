@@ -9,8 +9,9 @@ import torch
 
 from r2se.config import ConfigError, DiffusionConfig, ModelConfig, PretrainConfig
 from r2se.planner.base import check_planner
-from r2se.planner.diffusion import (DiffusionGeneralist, anchors_from_vocabulary, ddim_step, ddim_timesteps, q_sample,
-                                    scaled_linear_alphas_cumprod, sigmoid_focal_loss)
+from r2se.planner.diffusion import (DiffusionGeneralist, anchors_from_vocabulary, ddim_posterior, ddim_step,
+                                    ddim_timesteps, gaussian_log_prob, q_sample, scaled_linear_alphas_cumprod,
+                                    sigmoid_focal_loss)
 from r2se.planner.imitation import load_planner, pretrain, pretrain_loss
 from tests.planner.conftest import make_obs, make_vocab
 
@@ -36,6 +37,54 @@ def test_q_sample_and_ddim_step_by_hand():
     # eps_hat = (2 - 0.8 * 1) / 0.6 = 2; x_next = sqrt(0.36) * 1 + sqrt(0.64) * 2 = 2.2
     assert float(ddim_step(x_t, x0, abar, torch.tensor(0.36))) == pytest.approx(2.2)
     assert float(ddim_step(x_t, x0, abar, torch.tensor(1.0))) == pytest.approx(1.0)  # to t = 0: x0 itself
+
+
+def test_ddim_posterior_by_hand():
+    # abar_t 0.36 -> abar_next 0.64; x0 = 1, x_t = 0.6 * 1 + 0.8 * 2 = 2.2, so eps_hat = 2
+    x0, x_t, a_t, a_n = torch.tensor(1.0), torch.tensor(2.2), torch.tensor(0.36), torch.tensor(0.64)
+    mean, std = ddim_posterior(x_t, x0, a_t, a_n, eta=1.0)
+    # std^2 = (0.36 / 0.64) (1 - 0.36 / 0.64) = 0.5625 * 0.4375; mean = 0.8 + sqrt(1 - 0.64 - std^2) * 2
+    assert float(std) ** 2 == pytest.approx(0.5625 * 0.4375)
+    assert float(mean) == pytest.approx(0.8 + 0.3375 * 2)
+    mean0, std0 = ddim_posterior(x_t, x0, a_t, a_n, eta=0.0)  # eta 0: the deterministic DDIM step
+    assert float(std0) == 0.0 and float(mean0) == pytest.approx(float(ddim_step(x_t, x0, a_t, a_n)))
+
+
+def test_gaussian_log_prob_by_hand():
+    # log N([1, 2]; 0, I) = -(1 + 4) / 2 - log(2 pi)
+    lp = gaussian_log_prob(torch.tensor([1.0, 2.0]), torch.zeros(2), torch.tensor(1.0))
+    assert float(lp) == pytest.approx(-2.5 - math.log(2 * math.pi))
+    # std 2: each dimension -x^2 / 8 - log(2) - log(2 pi) / 2
+    lp2 = gaussian_log_prob(torch.tensor([[2.0]]), torch.zeros(1, 1), torch.tensor(2.0))
+    assert lp2.shape == (1,) and float(lp2) == pytest.approx(-0.5 - math.log(2) - 0.5 * math.log(2 * math.pi))
+
+
+def test_sample_chain_is_seeded_and_its_log_prob_reaches_the_heads():
+    torch.manual_seed(0)
+    p = DiffusionGeneralist(torch.as_tensor(make_vocab(32)), SMALL).eval()
+    obs = make_obs(3)
+    a = p.sample_chain(obs, torch.Generator().manual_seed(5))
+    b = p.sample_chain(obs, torch.Generator().manual_seed(5))
+    c = p.sample_chain(obs, torch.Generator().manual_seed(6))
+    assert a[0].shape == (3, 6, 8, 3) and a[1].shape == (3, 6) and a[2].shape == (3, 6)
+    assert all(torch.equal(x, y) for x, y in zip(a, b)) and not torch.equal(a[0], c[0])
+    assert bool(torch.isfinite(a[2]).all())
+    a[2].sum().backward()  # the score function of the plans flows into the denoiser's regression head
+    assert p.reg_head[-1].weight.grad is not None and float(p.reg_head[-1].weight.grad.abs().sum()) > 0
+
+
+def test_weighted_imitation_is_the_plain_loss_at_unit_weights():
+    torch.manual_seed(0)
+    p = DiffusionGeneralist(torch.as_tensor(make_vocab(32)), SMALL)
+    obs = make_obs(4)
+    expert = obs.privileged["expert"]
+    tokens, ego, _ = p.encode(obs)
+    plain = p.imitation_from(tokens, ego, expert, torch.Generator().manual_seed(1)).aux["imitation_loss"]
+    ones = p.imitation_from(tokens, ego, expert, torch.Generator().manual_seed(1),
+                            weights=torch.ones(4)).aux["imitation_loss"]
+    zeros = p.imitation_from(tokens, ego, expert, torch.Generator().manual_seed(1),
+                             weights=torch.zeros(4)).aux["imitation_loss"]
+    assert float(ones.detach()) == pytest.approx(float(plain.detach()), rel=1e-5) and float(zeros.detach()) == 0.0
 
 
 def test_ddim_timesteps():
@@ -81,10 +130,11 @@ def test_bad_diffusion_config_is_named():
         DiffusionConfig(n_anchors=1)
     with pytest.raises(ConfigError, match="steps"):
         DiffusionConfig(start_t=2, steps=3)
-    with pytest.raises(ConfigError, match="planner = 'diffusion'"):
-        from r2se.run import RunConfig
+    from r2se.run import RunConfig
 
-        RunConfig(planner="diffusion")
+    assert RunConfig(planner="diffusion").planner == "diffusion"  # r2se run refines it (online scoring)
+    with pytest.raises(ConfigError, match="eta"):
+        RunConfig(refine={"diffusion": {"eta": 0.0}})
 
 
 def test_imitation_loss_trains_towards_the_expert():

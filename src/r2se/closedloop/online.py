@@ -114,6 +114,9 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
     run_dir = Path(run_dir)
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     r = Run(cfg, run_dir, progress=progress)
+    if r.own_plans:
+        raise ValueError(f"{run_dir}: a run of the {cfg.planner} planner; online refinement in closed loop reads the "
+                         "vocabulary score cache and is built for vocabulary planners only (docs/diffusion.md)")
     gen, _ = load_planner(r.generalist_path)
     scenes, records = collect(contract_planner(gen), per_ability, cfg.seed)
     out = run_dir / "refine_online"

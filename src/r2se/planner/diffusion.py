@@ -57,19 +57,39 @@ def ddim_step(x_t: Tensor, x0_hat: Tensor, abar_t: Tensor, abar_next: Tensor) ->
     return abar_next.sqrt() * x0_hat + (1.0 - abar_next).sqrt() * eps_hat
 
 
+def ddim_posterior(x_t: Tensor, x0_hat: Tensor, abar_t: Tensor, abar_next: Tensor, eta: float
+                   ) -> tuple[Tensor, Tensor]:
+    """Mean and std of the stochastic DDIM step x_next ~ N(mean, std^2 I) (Song et al., Eq. 12):
+    std = eta sqrt((1 - abar_next) / (1 - abar_t)) sqrt(1 - abar_t / abar_next),
+    mean = sqrt(abar_next) x0_hat + sqrt(1 - abar_next - std^2) eps_hat; eta = 0 is :func:`ddim_step`."""
+    eps_hat = (x_t - abar_t.sqrt() * x0_hat) / (1.0 - abar_t).sqrt()
+    std = eta * ((1.0 - abar_next) / (1.0 - abar_t) * (1.0 - abar_t / abar_next)).sqrt()
+    mean = abar_next.sqrt() * x0_hat + (1.0 - abar_next - std ** 2).clamp_min(0.0).sqrt() * eps_hat
+    return mean, std
+
+
+def gaussian_log_prob(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """log N(x; mean, std^2 I) summed over the last axis: [..., D] -> [...]."""
+    var = std ** 2
+    return (-0.5 * (x - mean) ** 2 / var - 0.5 * torch.log(2 * math.pi * var)).sum(-1)
+
+
 def ddim_timesteps(start_t: int, steps: int) -> list[int]:
     """The noise levels visited from ``start_t`` down in ``steps`` steps (e.g. 8, 2 -> [8, 4]); the
     last step predicts x0 directly."""
     return [int(round(start_t * (steps - i) / steps)) for i in range(steps)]
 
 
-def sigmoid_focal_loss(logits: Tensor, target: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
-    """Mean over the batch of the summed per-mode focal loss (RetinaNet; DiffusionDrive's classification)."""
+def sigmoid_focal_loss(logits: Tensor, target: Tensor, alpha: float = 0.25, gamma: float = 2.0,
+                       reduction: str = "mean") -> Tensor:
+    """Mean over the batch of the summed per-mode focal loss (RetinaNet; DiffusionDrive's classification);
+    ``reduction="none"``: the per-sample sums [B]."""
     p = logits.sigmoid()
     ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     p_t = p * target + (1 - p) * (1 - target)
     a_t = alpha * target + (1 - alpha) * (1 - target)
-    return (a_t * (1 - p_t) ** gamma * ce).sum(-1).mean()
+    per = (a_t * (1 - p_t) ** gamma * ce).sum(-1)
+    return per if reduction == "none" else per.mean()
 
 
 def timestep_embedding(t: Tensor, dim: int) -> Tensor:
@@ -168,6 +188,36 @@ class DiffusionGeneralist(Planner):
                 x = ddim_step(x, x0, self.abar[t], self.abar[ts[i + 1]])
         return x0, logits
 
+    def sample_chain(self, obs: Observation, generator: torch.Generator, eta: float = 1.0
+               ) -> tuple[Tensor, Tensor, Tensor]:
+        """The policy of the RL term: the same chain with every step stochastic (DDIM with ``eta``),
+        the last one to level 0 (abar_0 < 1, diffusers' ``set_alpha_to_one=False``), as DDPO.
+
+        Returns plans [B, A, 8, 3] (the level-0 samples), logits [B, A] (of the last denoiser pass)
+        and chain_log_prob [B, A] = sum over the steps of log N(x_next; mean_theta, std^2), whose
+        gradient is the score function of the plans; the initial noise draw is not a parameter of the
+        policy. ``generator`` draws the initial and the step noise (on the CPU)."""
+        tokens, ego, _ = self.encode(obs)
+        return self.sample_chain_from(tokens, ego, generator, eta)
+
+    def sample_chain_from(self, tokens: Tensor, ego: Tensor, generator: torch.Generator, eta: float = 1.0
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`sample_chain` from the encoder's output (tokens [B, T, d], ego [B, d]), e.g. precomputed once
+        per scene for refinement, where only the denoiser carries adapters."""
+        dc = self.cfg.diffusion
+        b, dev = tokens.shape[0], tokens.device
+        ts = ddim_timesteps(dc.start_t, dc.steps) + [0]
+        noise = torch.randn(b, self.m, PLAN_DIM, generator=generator).to(dev)
+        x = q_sample(self.normalise(self.anchors)[None], noise, self.abar[ts[0]]).clamp(-1, 1)
+        logp = torch.zeros(b, self.m, device=dev)
+        for i, t in enumerate(ts[:-1]):
+            x0, logits = self.denoise(x, torch.full((b,), t, device=dev), tokens, ego)
+            mean, std = ddim_posterior(x, x0, self.abar[t], self.abar[ts[i + 1]], eta)
+            nxt = (mean + std * torch.randn(mean.shape, generator=generator).to(dev)).detach()
+            logp = logp + gaussian_log_prob(nxt, mean, std)
+            x = nxt
+        return self.denormalise(x), logits, logp
+
     def forward(self, obs: Observation, expert: Tensor | None = None,
                 generator: torch.Generator | None = None) -> PlannerOutput:
         """The planner's output; with ``expert`` [B, 8, 3], the training step of :meth:`imitation_loss`
@@ -193,18 +243,31 @@ class DiffusionGeneralist(Planner):
 
         ``expert`` [B, 8, 3]; ``generator`` draws the noise levels and the noise (seeded per step by
         r2se.planner.imitation, so a resumed run is bit-identical)."""
-        dc = self.cfg.diffusion
         tokens, ego, aux = self.encode(obs)
-        b, dev = obs.batch_size, tokens.device
+        return self.imitation_from(tokens, ego, expert, generator, aux=aux)
+
+    def imitation_from(self, tokens: Tensor, ego: Tensor, expert: Tensor, generator: torch.Generator | None = None,
+                       weights: Tensor | None = None, aux: dict | None = None) -> PlannerOutput:
+        """:meth:`imitation_loss` from the encoder's output; ``weights`` [B] (refinement's imitation
+        masks): the loss is then mean_b weights_b (w_cls focal_b + w_reg L1_b)."""
+        dc = self.cfg.diffusion
+        aux = aux or {}
+        b, dev = tokens.shape[0], tokens.device
         t = torch.randint(0, dc.train_t_max, (b,), generator=generator).to(dev)
         noise = torch.randn(b, self.m, PLAN_DIM, generator=generator).to(dev)
         x_t = q_sample(self.normalise(self.anchors)[None], noise, self.abar[t][:, None, None]).clamp(-1, 1)
         x0, logits = self.denoise(x_t, t, tokens, ego)
         pos = (self.anchors[None, :, :, :2] - expert[:, None, :, :2]).norm(dim=-1).mean(-1).argmin(1)  # [B]
-        cls = sigmoid_focal_loss(logits, F.one_hot(pos, self.m).float())
         pred = self.denormalise(x0[torch.arange(b, device=dev), pos])  # [B, 8, 3]
-        reg = (pred - expert).abs().mean()
-        loss = dc.w_cls * cls + dc.w_reg * reg
+        if weights is None:
+            cls = sigmoid_focal_loss(logits, F.one_hot(pos, self.m).float())
+            reg = (pred - expert).abs().mean()
+            loss = dc.w_cls * cls + dc.w_reg * reg
+        else:
+            cls_b = sigmoid_focal_loss(logits, F.one_hot(pos, self.m).float(), reduction="none")  # [B]
+            reg_b = (pred - expert).abs().mean(dim=(1, 2))  # [B]
+            loss = (weights * (dc.w_cls * cls_b + dc.w_reg * reg_b)).mean()
+            cls, reg = cls_b.mean(), reg_b.mean()
         return PlannerOutput(candidates=self.denormalise(x0), log_probs=F.log_softmax(logits, dim=1),
                              aux={"cls_logits": logits, **aux, "imitation_loss": loss, "focal": cls.detach(),
                                   "l1": reg.detach()})

@@ -24,7 +24,7 @@ import torch
 
 from r2se.adapters.generic import GenericEnsemble
 from r2se.adapters.lora import adapter_view, stacked
-from r2se.config import RefineConfig, from_dict, to_dict, to_json_dict
+from r2se.config import RefineConfig, from_dict, refine_key, to_dict, to_json_dict
 from r2se.planner.base import Planner
 from r2se.planner.checkpoint import compute_platform, read_checkpoint, save_checkpoint
 from r2se.planner.features import FeatureSet
@@ -98,7 +98,7 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
         out_dir.mkdir(parents=True, exist_ok=True)
         weights = hashlib.sha256(b"".join(v.detach().numpy().tobytes() for v in planner.state_dict().values()
                                           if isinstance(v, torch.Tensor))).hexdigest()[:16]
-        key = to_json_dict({"refine": to_dict(cfg), "planner": weights, "targets": ens.targets,
+        key = to_json_dict({"refine": refine_key(cfg), "planner": weights, "targets": ens.targets,
                             "rl": _digest(rl_index), "data": fs.fingerprint, "sigma": sigma,
                             "hard": None if hard_index is None else _digest(np.asarray(hard_index, dtype=np.int64))})
         start, history = resume_adapters(out_dir / "last.safetensors", key, view, opt, cfg.epochs,

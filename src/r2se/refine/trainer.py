@@ -28,7 +28,7 @@ import torch
 
 from r2se.adapters.ensemble import AdapterEnsemble
 from r2se.adapters.lora import adapter_view, stacked
-from r2se.config import ConfigError, PretrainConfig, RefineConfig, from_dict, to_dict, to_json_dict
+from r2se.config import ConfigError, PretrainConfig, RefineConfig, from_dict, refine_key, to_dict, to_json_dict
 from r2se.planner.checkpoint import compute_platform, optimizer_state, read_checkpoint, same_kernels, save_checkpoint
 from r2se.planner.device import module_device
 from r2se.planner.features import FeatureSet
@@ -165,7 +165,7 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                           f"(batch_size {s_b}, {len(rl_index)} RL scenes); use fewer processes")
     # what a resumable checkpoint must match, as it reads back from JSON: the config, the generalist's
     # exact weights (a retrained generalist, e.g. on another CPU, invalidates the adapters), the RL set, the data
-    key = to_json_dict({"refine": to_dict(cfg),
+    key = to_json_dict({"refine": refine_key(cfg),
                         "generalist": hashlib.sha256(Path(generalist_path).read_bytes()).hexdigest()[:16],
                         "rl": hashlib.sha256(np.asarray(rl_index, dtype=np.int64).tobytes()).hexdigest()[:16],
                         "data": fs.fingerprint,

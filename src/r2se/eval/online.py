@@ -1,0 +1,96 @@
+"""Online scoring: the PDM scores of plans a planner proposes itself, for planners without a fixed vocabulary.
+
+A vocabulary planner's candidates are the same in every scene, so their scores are computed once
+(the score cache, :mod:`r2se.bench.score_cache`). A diffusion planner's candidates are its own
+per scene (and change as it is refined), so mining, refinement, the gate and the report score
+them when they are made:
+
+* :func:`score_candidates` scores a batch of plans per scene over a benchmark split, one task per
+  shard in the engine's pool (the same tasks as the score cache's);
+* :class:`OnlineScorer` keeps each scene's :class:`r2se.sim.scorer.MetricCache` (its map layers,
+  its reference and its agents) in memory, so the refinement loop scores a member's plans of a
+  scene many times at the cost of the simulation alone.
+
+Scores come back as float32 [A, 7] in the score cache's column order (NC, DAC, DDC, TTC, EP, C,
+PDMS), and each plan's score is independent of the other plans of its scene (EP is normalised
+against the scene's reference, as NAVSIM's ``pdm_score``), so online and cached scores of the same
+plan agree exactly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from r2se.data.scene import Scene
+from r2se.sim.pdms import SUBSCORES
+from r2se.sim.scorer import MetricCache
+
+
+def _table(cache: MetricCache, plans: np.ndarray) -> np.ndarray:
+    t = cache.score(np.asarray(plans, dtype=np.float64))
+    return np.stack([getattr(t, k) for k in SUBSCORES], axis=1).astype(np.float32)  # [A, 7]
+
+
+def _score_shard(path: str) -> dict[str, np.ndarray]:
+    from r2se.data.io import load_bulk
+    from r2se.parallel import shared
+
+    plans = shared()["plans"]  # token -> plans [A, 8, 3]
+    return {s.token: _table(MetricCache(s), plans[s.token]) for s in load_bulk(path) if s.token in plans}
+
+
+def score_candidates(benchmark: str | Path, split: str, plans: dict[str, np.ndarray], workers: int | None = None,
+                     progress: bool = False) -> dict[str, np.ndarray]:
+    """{token: scores [A, 7]} of ``plans`` ({token: [A, 8, 3]}, ego frame) on the scenes of ``split``.
+
+    Raises ValueError naming a token of ``plans`` that the split does not hold."""
+    from r2se.bench.build import load_manifest
+    from r2se.parallel import run_tasks
+
+    man = load_manifest(benchmark)
+    jobs = [str(Path(benchmark) / sh["path"]) for sh in man["shards"] if sh["split"] == split]
+    out: dict[str, np.ndarray] = {}
+    for part in run_tasks(_score_shard, jobs, workers, desc=f"online scores {split}", progress=progress,
+                          shared={"plans": plans}):
+        out.update(part)
+    missing = [t for t in plans if t not in out]
+    if missing:
+        raise ValueError(f"{benchmark}: split {split!r} has no scene {missing[0]!r} ({len(missing)} of {len(plans)} "
+                         "tokens missing); score plans on the split the features were made from")
+    return out
+
+
+class OnlineScorer:
+    """Scores plans of a fixed set of scenes, keeping each scene's MetricCache (built on first use)."""
+
+    def __init__(self, scenes: Iterable[Scene]):
+        self.scenes = {s.token: s for s in scenes}
+        self._caches: dict[str, MetricCache] = {}
+        self.plans_scored = 0
+
+    @classmethod
+    def for_tokens(cls, benchmark: str | Path, split: str, tokens: Iterable[str]) -> "OnlineScorer":
+        """The scenes of ``tokens`` read from a built benchmark's ``split`` (ValueError naming a missing one)."""
+        from r2se.bench.build import iter_scenes
+
+        want = {str(t) for t in tokens}
+        sc = cls(s for s in iter_scenes(benchmark, split) if s.token in want)
+        missing = sorted(want - set(sc.scenes))
+        if missing:
+            raise ValueError(f"{benchmark}: split {split!r} has no scene {missing[0]!r} ({len(missing)} missing)")
+        return sc
+
+    def score(self, token: str, plans: np.ndarray) -> np.ndarray:
+        """Scores [A, 7] of ``plans`` [A, 8, 3] in the scene ``token``."""
+        cache = self._caches.get(token)
+        if cache is None:
+            cache = self._caches[token] = MetricCache(self.scenes[token])
+        self.plans_scored += len(plans)
+        return _table(cache, plans)
+
+    def score_batch(self, tokens: Iterable[str], plans: np.ndarray) -> np.ndarray:
+        """Scores [B, A, 7] of plans [B, A, 8, 3], row b in the scene ``tokens[b]``."""
+        return np.stack([self.score(t, p) for t, p in zip(tokens, plans)])
