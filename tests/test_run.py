@@ -324,3 +324,27 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     assert "## Refinement methods" in md and "## The paper's claims, here" in md and "R2SE improves the generalist" in md
     assert "## Test-time adaptation" in md and "## Incremental expansion" in md
     assert (run / "experiments" / "experiments.png").stat().st_size > 1000
+
+
+def test_run_refines_the_diffusion_planner_end_to_end(smoke_data, tmp_path):
+    """planner: diffusion runs every stage with its own plans scored online; a rerun skips them all."""
+    import numpy as np
+
+    from r2se.planner.checkpoint import read_checkpoint
+
+    out = tmp_path / "diffusion-s0"
+    args = ["run", "--config", str(CONFIG), "--set", f"data={smoke_data}", "--set", "planner=diffusion",
+            "--set", "ablations=false", "--set", "pretrain.model.diffusion.n_anchors=8", "--out", str(out),
+            "--no-progress"]
+    assert main(args) == 0
+    s = json.loads((out / "report" / "summary.json").read_text())
+    assert {"ID0", "ID1", "ID4"} <= set(s) and 0 <= s["ID0"]["test"]["PDMS"] <= 1
+    meta = read_checkpoint(out / "refine" / "ID4" / "adapters.safetensors")[2]
+    assert meta["objective"] == "diffusion" and meta["history"][-1]["epoch"] == 2
+    assert json.loads((out / "refine" / "done.json").read_text())["plans_scored_online"] > 0
+    with np.load(out / "evaluate" / "plans.npz") as z:
+        assert z["ID1"].shape == z["ID4"].shape == (len(z["tokens"]), 8, 3)
+    assert (out / "pretrain" / "diffusion" / "model.safetensors").exists()
+    stamps = {st: (out / st / "done.json").stat().st_mtime_ns for st in STAGES}
+    assert main(args) == 0
+    assert {st: (out / st / "done.json").stat().st_mtime_ns for st in STAGES} == stamps

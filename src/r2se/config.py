@@ -351,6 +351,7 @@ class DiffusionRefineConfig:
     eta: float = 1.0  # DDIM eta of the sampling chain (the policy's step noise; 0 would be deterministic)
     w_plan: float = 1.0  # weight of the chain (plan) policy gradient beside the dense mode term
     samples: int = 4  # G: chains drawn per member and RL scene; the plan term's group is a mode's G samples
+    plan_modes: int = 4  # T: the member's T likeliest modes get all G draws scored (the plan term); the rest one
 
     def __post_init__(self) -> None:
         if self.samples < 2:
@@ -358,6 +359,8 @@ class DiffusionRefineConfig:
                               "with each other (intra-anchor GRPO); use >= 2")
         if not 0 < self.eta <= 1:
             raise ConfigError(f"refine.diffusion.eta = {self.eta}: in (0, 1] (the step noise of DDIM; 1 is DDPM's)")
+        if self.plan_modes < 1:
+            raise ConfigError(f"refine.diffusion.plan_modes = {self.plan_modes}: the plan term needs >= 1 mode per scene")
         if self.w_plan < 0:
             raise ConfigError(f"refine.diffusion.w_plan = {self.w_plan}: must be >= 0")
 

@@ -236,25 +236,30 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
     order = np.argsort(d0, kind="stable")
     picks = [("improved", i) for i in order[::-1][:3] if d0[i] > 0] + [("degraded", i) for i in order[:3] if d0[i] < 0]
     gen_plans = {r["token"]: r for r in csv.DictReader(open(run.out / "evaluate" / "gate.csv", newline=""))}
-    pf = run.out / "evaluate" / "plans.npz"
-    if pf.exists():  # the plans themselves (a planner with its own plans has no vocabulary choice)
-        with np.load(pf) as z:
-            row = {str(t): j for j, t in enumerate(z["tokens"])}
-            g_pl, s_pl = z["ID1"], z["ID4"]
-        plan_of = lambda t, gr: np.stack([g_pl[row[t]], s_pl[row[t]]])  # noqa: E731
-    else:  # an evaluation written before plans.npz existed
-        voc = run.vocab().poses
-        plan_of = lambda t, gr: np.stack([voc[int(gr["generalist_choice"])], voc[int(gr["specialist_choice"])]])  # noqa: E731
+    plans_of = _test_plans(run, gen_plans)
     for n, (what, i) in enumerate(picks):
         t = tokens[i]
         scene = find_scene(run.cfg.data_dir, t)
         gr = gen_plans[t]
-        plans = plan_of(t, gr)
+        plans = plans_of[t]
         pd = np.array([s1["PDMS"][i], s4["PDMS"][i]])
         title = (f"{what}: {t}\ngeneralist PDMS {pd[0]:.2f} vs specialist {pd[1]:.2f}; "
                  f"gate {'specialist' if gr['use_specialist'] == '1' else 'generalist'} (U = {float(gr['uncertainty']):.3g})")
         draw_scene(scene, out / f"scene_{what}_{n}.png", candidates=plans, pdms=pd, title=title,
                    labels=["generalist (ID1)", "specialist (ID4)"])
+
+
+def _test_plans(run, gate_rows: dict[str, dict]) -> dict[str, np.ndarray]:
+    """{token: [2, 8, 3]} the generalist's (ID1) and the specialist's (ID4) test plans: from
+    ``evaluate/plans.npz`` (a planner with its own plans has no vocabulary choice), else, for an
+    evaluation written before that file existed, the vocabulary entries of ``gate.csv``."""
+    pf = run.out / "evaluate" / "plans.npz"
+    if pf.exists():
+        with np.load(pf) as z:
+            return {str(t): np.stack([g, s]) for t, g, s in zip(z["tokens"], z["ID1"], z["ID4"])}
+    voc = run.vocab().poses
+    return {t: np.stack([voc[int(r["generalist_choice"])], voc[int(r["specialist_choice"])]])
+            for t, r in gate_rows.items()}
 
 
 def _table(rows: dict[str, dict], keys=KEYS) -> list[str]:

@@ -541,13 +541,16 @@ class Run:
             from r2se.planner.imitation import load_planner
             from r2se.refine.diffusion import refine_diffusion
 
-            scorer = OnlineScorer.for_tokens(self.cfg.data_dir, "train", [str(fs.tokens[i]) for i in np.unique(rl)])
+            import os
+
             voc = self.vocab().poses
-            for name, over in variants.items():
-                planner, _ = load_planner(self.generalist_path)
-                refine_diffusion(replace(self.cfg.refine, **over), planner, fs, rl, scorer, voc, scores, hard,
-                                 progress=self.progress, out_dir=self.out / "refine" / name,
-                                 planner_path=self.generalist_path)
+            with OnlineScorer.for_tokens(self.cfg.data_dir, "train", [str(fs.tokens[i]) for i in np.unique(rl)],
+                                         workers=self.workers or os.cpu_count() or 1) as scorer:
+                for name, over in variants.items():
+                    planner, _ = load_planner(self.generalist_path)
+                    refine_diffusion(replace(self.cfg.refine, **over), planner, fs, rl, scorer, voc, scores, hard,
+                                     progress=self.progress, out_dir=self.out / "refine" / name,
+                                     planner_path=self.generalist_path)
             return {"plans_scored_online": scorer.plans_scored}
         for name, over in variants.items():
             cfg = replace(self.cfg.refine, **over)

@@ -38,3 +38,15 @@ def test_missing_tokens_are_named(smoke_data, smoke_cache):
         score_candidates(smoke_data, "val", {tokens[0]: voc[:2], "nope": voc[:2]}, workers=1)
     with pytest.raises(ValueError, match="no scene 'nope'"):
         OnlineScorer.for_tokens(smoke_data, "train", ["nope"])
+
+
+def test_a_pool_of_workers_scores_the_same(smoke_data, smoke_cache):
+    voc, tokens, scores = smoke_cache
+    rows = [tokens[i] for i in (0, 1, 2, 1, 4)]
+    plans = np.stack([voc[:4]] * len(rows))
+    one = OnlineScorer.for_tokens(smoke_data, "val", set(rows))
+    with OnlineScorer.for_tokens(smoke_data, "val", set(rows), workers=2) as pool:
+        got = pool.score_batch(rows, plans)
+        assert pool.plans_scored == len(rows) * 4
+    np.testing.assert_array_equal(got, one.score_batch(rows, plans))
+    np.testing.assert_array_equal(got[2], scores[2][:4])

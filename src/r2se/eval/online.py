@@ -64,16 +64,26 @@ def score_candidates(benchmark: str | Path, split: str, plans: dict[str, np.ndar
 
 
 class OnlineScorer:
-    """Scores plans of a fixed set of scenes, keeping each scene's MetricCache (built on first use)."""
+    """Scores plans of a fixed set of scenes, keeping each scene's MetricCache (built on first use).
+
+    With ``workers`` > 1 (from :meth:`for_tokens`), :meth:`score_batch` splits its rows over a pool of
+    processes that each read the scenes once and keep their own caches; the scores are the same as
+    in one process (the scorer is deterministic). Close the pool with :meth:`close` (or ``with``)."""
 
     def __init__(self, scenes: Iterable[Scene]):
         self.scenes = {s.token: s for s in scenes}
         self._caches: dict[str, MetricCache] = {}
         self.plans_scored = 0
+        self._pool = None
+        self._workers = 1
 
     @classmethod
-    def for_tokens(cls, benchmark: str | Path, split: str, tokens: Iterable[str]) -> "OnlineScorer":
-        """The scenes of ``tokens`` read from a built benchmark's ``split`` (ValueError naming a missing one)."""
+    def for_tokens(cls, benchmark: str | Path, split: str, tokens: Iterable[str], workers: int = 1) -> "OnlineScorer":
+        """The scenes of ``tokens`` read from a built benchmark's ``split`` (ValueError naming a missing one);
+        ``workers`` processes score :meth:`score_batch`'s rows (the start method of r2se.parallel)."""
+        import multiprocessing as mp
+        import os
+
         from r2se.bench.build import iter_scenes
 
         want = {str(t) for t in tokens}
@@ -81,6 +91,11 @@ class OnlineScorer:
         missing = sorted(want - set(sc.scenes))
         if missing:
             raise ValueError(f"{benchmark}: split {split!r} has no scene {missing[0]!r} ({len(missing)} missing)")
+        if workers > 1:
+            method = os.environ.get("R2SE_START_METHOD") or "fork"
+            sc._pool = mp.get_context(method).Pool(workers, initializer=_init_worker,
+                                                   initargs=(str(benchmark), split, sorted(want)))
+            sc._workers = workers
         return sc
 
     def score(self, token: str, plans: np.ndarray) -> np.ndarray:
@@ -93,4 +108,37 @@ class OnlineScorer:
 
     def score_batch(self, tokens: Iterable[str], plans: np.ndarray) -> np.ndarray:
         """Scores [B, A, 7] of plans [B, A, 8, 3], row b in the scene ``tokens[b]``."""
-        return np.stack([self.score(t, p) for t, p in zip(tokens, plans)])
+        tokens = list(tokens)
+        if self._pool is None or len(tokens) < 2:
+            return np.stack([self.score(t, p) for t, p in zip(tokens, plans)])
+        cuts = np.linspace(0, len(tokens), self._workers + 1).astype(int)
+        parts = self._pool.starmap(_score_rows, [(tokens[a:b], plans[a:b]) for a, b in zip(cuts[:-1], cuts[1:]) if b > a])
+        self.plans_scored += int(np.prod(plans.shape[:2]))
+        return np.concatenate(parts)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> "OnlineScorer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+_WORKER: OnlineScorer | None = None  # a pool worker's own scorer, made in the worker by _init_worker
+
+
+def _init_worker(benchmark: str, split: str, tokens: list[str]) -> None:
+    global _WORKER
+    import os
+
+    os.environ["OMP_NUM_THREADS"] = "1"
+    _WORKER = OnlineScorer.for_tokens(benchmark, split, tokens)
+
+
+def _score_rows(tokens: list[str], plans: np.ndarray) -> np.ndarray:
+    return _WORKER.score_batch(tokens, plans)

@@ -4,19 +4,21 @@ The paper: for a diffusion policy "the RL objective is used to optimize the cond
 with pi_theta(y^0 | z) = int p(y^T) prod_i pi_theta(y^{i-1} | y^i, z). Here, per member k and RL
 scene, G stochastic chains (:meth:`DiffusionGeneralist.sample_chain_from`, DDIM with eta) give
 G x A plans y_ga (one per anchor a and draw g), their logits and their chain log-probabilities
-log pi_k(y_ga | z) (a sum of Gaussian step densities). Every plan is scored by the PDM scorer in log
-replay (:class:`r2se.eval.online.OnlineScorer`): R = PDMS, C = the cost of r2se.refine.grpo.
+log pi_k(y_ga | z) (a sum of Gaussian step densities). Plans are scored by the PDM scorer in log
+replay (:class:`r2se.eval.online.OnlineScorer`): R = PDMS, C = the cost of r2se.refine.grpo. Draw 0
+is scored for every mode; draws 1 .. G-1 only for the member's T likeliest modes (``plan_modes``;
+scoring is most of the step's time, and the modes a member is unlikely to play matter least).
 
 Two terms, as DiffusionDriveV2 splits them:
 
 * the choice among the modes, dense over the A anchors as for the vocabulary planner, with each
-  mode's reward the mean over its G draws:
+  mode's reward the mean over its scored draws:
   L_mode = - sum_a softmax(logits)_a A_a,   A_a = w_reward (Rbar_a - mean Rbar) / (std Rbar + eps) - lam (Cbar_a - mean Cbar)
-* the plans themselves, GRPO within each anchor (intra-anchor: the G draws of one mode form the
-  group, so the advantage says which perturbation of *this* mode scored better, not which mode
-  is better; across modes the advantage is mostly the anchor's, and pushing a mode's plan towards
-  its own random draw because the mode is good is noise):
-  L_plan = - mean_{a, g} A_ga s^2 log pi_k(y_ga | z)   (on-policy: IS = 1),
+* the plans themselves, GRPO within each of the T anchors (intra-anchor: the G draws of one mode
+  form the group, so the advantage says which perturbation of *this* mode scored better, not which
+  mode is better; across modes the advantage is mostly the anchor's, and pushing a mode's plan
+  towards its own random draw because the mode is good is noise):
+  L_plan = - mean_{a in T, g} A_ga s^2 log pi_k(y_ga | z)   (on-policy: IS = 1),
   A_ga = w_reward (R_ga - mean_g R_.a) / (std_g R_.a + eps) - lam (C_ga - mean_g C_.a)
 
     L = K (L_mode + w_plan L_plan + alpha mean_b w_b L_imitation,b)
@@ -34,8 +36,6 @@ LoRA layers' member-major layout; block 0 is the frozen planner, unused).
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 from pathlib import Path
 
@@ -44,14 +44,13 @@ import torch
 
 from r2se.adapters.generic import GenericEnsemble
 from r2se.adapters.lora import adapter_view, stacked
-from r2se.config import RefineConfig, refine_key, to_dict, to_json_dict
+from r2se.config import RefineConfig
 from r2se.eval.online import OnlineScorer
-from r2se.planner.checkpoint import compute_platform, save_checkpoint
 from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import observation
-from r2se.refine.generic import FORMAT, _digest
+from r2se.refine.generic import end_epoch, resume_or_start, save_adapters
 from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, grpo_loss
-from r2se.refine.trainer import expert_target_pdms, gradient_shares, imitation_weights, member_orders, resume_adapters
+from r2se.refine.trainer import expert_target_pdms, gradient_shares, imitation_weights, member_orders
 
 log = logging.getLogger("r2se.refine")
 
@@ -115,15 +114,8 @@ def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.nd
 
     start, history, key = 0, [], None
     if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        weights = hashlib.sha256(b"".join(v.detach().numpy().tobytes() for v in planner.state_dict().values()
-                                          if isinstance(v, torch.Tensor))).hexdigest()[:16]
-        key = to_json_dict({"refine": refine_key(cfg), "planner": weights, "targets": ens.targets, "objective": "diffusion",
-                            "rl": _digest(rl_index), "data": fs.fingerprint,
-                            "hard": None if hard_index is None else _digest(np.asarray(hard_index, dtype=np.int64))})
-        start, history = resume_adapters(out_dir / "last.safetensors", key, view, opt, cfg.epochs,
-                                         "refinement of the diffusion planner")
+        out_dir, start, history, key = resume_or_start(out_dir, cfg, planner, ens, fs, rl_index, hard_index, view, opt,
+                                                       "refinement of the diffusion planner", objective="diffusion")
     rl_w = w_imi[rl_index]
     log.info("refine diffusion: %d RL scenes, imitation kept on %d (%.0f %%), adapters on %s, eta %.2f", len(rl_index),
              int(rl_w.sum()), 100 * rl_w.mean(), ens.targets, cfg.diffusion.eta)
@@ -151,19 +143,31 @@ def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.nd
                 imi = ens.planner.imitation_from(tok_all[b_rows], ego_all[b_rows], torch.from_numpy(fs.expert[blocks]),
                                                  gen, weights=w_rows).aux["imitation_loss"] * (k + 1) / k
             m0 = s * g_n  # member rows [K S G, A, ...] after block 0
-            plans_m, logits_m, logp_m = plans[m0:], logits[m0:], logp[m0:]
-            a_n = logits_m.shape[1]
-            sc = torch.from_numpy(scorer.score_batch([str(fs.tokens[i]) for i in np.repeat(flat, g_n)],
-                                                     plans_m.detach().double().numpy()))  # [K S G, A, 7]
-            r_ga = sc[..., PDMS_COL].float().reshape(-1, g_n, a_n)  # [K S, G, A]
-            c_ga = cost(sc[..., list(COST_COLS)].float()).reshape(-1, g_n, a_n)
-            lsm = torch.log_softmax(logits_m, dim=1)  # [K S G, A]
-            r_bar, c_bar = r_ga.mean(1).repeat_interleave(g_n, 0), c_ga.mean(1).repeat_interleave(g_n, 0)  # [K S G, A]
+            a_n = logits.shape[1]
+            plans_m = plans[m0:].detach().reshape(-1, g_n, a_n, *plans.shape[2:])  # [K S, G, A, 8, 3]
+            logp_m = logp[m0:].reshape(-1, g_n, a_n)  # [K S, G, A]
+            lsm = torch.log_softmax(logits[m0:], dim=1)  # [K S G, A]
+            # draw 0: every mode scored (the mode term); draws 1 .. G-1: only the member's T likeliest modes
+            t_n = min(cfg.diffusion.plan_modes, a_n)
+            sel = lsm.detach().reshape(-1, g_n, a_n)[:, 0].topk(t_n, dim=1).indices  # [K S, T]
+            ar = torch.arange(len(sel))[:, None]
+            extra = plans_m[:, 1:][ar[:, None], torch.arange(g_n - 1)[None, :, None], sel[:, None]]  # [K S, G-1, T, 8, 3]
+            todo = torch.cat([plans_m[:, 0], extra.flatten(1, 2)], dim=1)  # [K S, A + (G-1) T, 8, 3]
+            sc = torch.from_numpy(scorer.score_batch([str(fs.tokens[i]) for i in flat], todo.double().numpy()))
+            r_all, c_all = sc[..., PDMS_COL].float(), cost(sc[..., list(COST_COLS)].float())
+            r0, c0 = r_all[:, :a_n], c_all[:, :a_n]  # [K S, A]
+            r_grp = torch.cat([r0[ar, sel][:, None], r_all[:, a_n:].reshape(-1, g_n - 1, t_n)], dim=1)  # [K S, G, T]
+            c_grp = torch.cat([c0[ar, sel][:, None], c_all[:, a_n:].reshape(-1, g_n - 1, t_n)], dim=1)
+            lp_grp = logp_m[ar[:, None], torch.arange(g_n)[None, :, None], sel[:, None]]  # [K S, G, T]
+            # each mode's reward for the mode term: the mean of its scored draws
+            r_bar, c_bar = r0.clone(), c0.clone()
+            r_bar[ar, sel], c_bar[ar, sel] = r_grp.mean(1), c_grp.mean(1)
+            r_bar, c_bar = r_bar.repeat_interleave(g_n, 0), c_bar.repeat_interleave(g_n, 0)  # [K S G, A]
 
-            def plan_term(w_reward: float, lam: float):  # intra-anchor GRPO: groups [K S A, G]
-                lp = (scale2 * logp_m).reshape(-1, g_n, a_n).transpose(1, 2).reshape(-1, g_n)
-                return grpo_loss(lp, lp.detach(), r_ga.transpose(1, 2).reshape(-1, g_n),
-                                 c_ga.transpose(1, 2).reshape(-1, g_n), w_reward, lam, is_clip=float("inf"))
+            def plan_term(w_reward: float, lam: float):  # intra-anchor GRPO: groups [K S T, G]
+                lp = (scale2 * lp_grp).transpose(1, 2).reshape(-1, g_n)
+                return grpo_loss(lp, lp.detach(), r_grp.transpose(1, 2).reshape(-1, g_n),
+                                 c_grp.transpose(1, 2).reshape(-1, g_n), w_reward, lam, is_clip=float("inf"))
 
             l_mode, st = dense_loss(lsm, r_bar, c_bar, cfg.w_reward, cfg.lam)
             l_plan, st2 = plan_term(cfg.w_reward, cfg.lam)
@@ -179,25 +183,15 @@ def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.nd
             loss.backward()
             opt.step()
             for n, v in {"loss": float(loss.detach()), "mode": float(l_mode.detach()), "plan": float(l_plan.detach()),
-                         "imitation": float(imi.detach()), "reward_mean": float(r_ga.mean()),
-                         "reward_best": float(r_ga.mean(1).max(1).values.mean()), **st,
+                         "imitation": float(imi.detach()), "reward_mean": float(r0.mean()),
+                         "reward_best": float(r_bar.max(1).values.mean()), **st,
                          "zero_var_frac": st2["zero_var_frac"]}.items():
                 sums[n] = sums.get(n, 0.0) + v
             bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, reward=f"{float(r_ga.mean()):.3f}")
-        rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()},
-               **{n: round(v, 5) for n, v in shares.items()}}
-        history.append(rec)
-        log.info("refine (diffusion) epoch %s", json.dumps(rec))
-        if out_dir is not None:
-            save_checkpoint(out_dir / "last.safetensors", view, {"key": key, "epoch": epoch + 1, "history": history,
-                                                                  "platform": compute_platform()}, opt)
+            bar.set_postfix(epoch=epoch + 1, reward=f"{float(r0.mean()):.3f}")
+        end_epoch(history, epoch, sums, steps, shares, "diffusion", out_dir, view, key, opt)
     bar.close()
-    if out_dir is not None and len(history) == cfg.epochs:
-        save_checkpoint(out_dir / "adapters.safetensors", view,
-                        {"adapter_format": FORMAT, "key": key, "epoch": cfg.epochs, "history": history,
-                         "refine": to_dict(cfg), "targets": list(ens.targets), "planner": str(planner_path or ""),
-                         "objective": "diffusion", "platform": compute_platform()})
+    save_adapters(out_dir, view, cfg, history, key, ens.targets, planner_path, objective="diffusion")
     ens.planner.eval()
     return ens, history
 

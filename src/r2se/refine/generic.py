@@ -94,15 +94,8 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
     start, history = 0, []
     key = None
     if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        weights = hashlib.sha256(b"".join(v.detach().numpy().tobytes() for v in planner.state_dict().values()
-                                          if isinstance(v, torch.Tensor))).hexdigest()[:16]
-        key = to_json_dict({"refine": refine_key(cfg), "planner": weights, "targets": ens.targets,
-                            "rl": _digest(rl_index), "data": fs.fingerprint, "sigma": sigma,
-                            "hard": None if hard_index is None else _digest(np.asarray(hard_index, dtype=np.int64))})
-        start, history = resume_adapters(out_dir / "last.safetensors", key, view, opt, cfg.epochs,
-                                         f"refinement of {name}")
+        out_dir, start, history, key = resume_or_start(out_dir, cfg, planner, ens, fs, rl_index, hard_index, view, opt,
+                                                       f"refinement of {name}", sigma=sigma)
     rl_w = w_imi[rl_index]
     log.info("refine %s: %d RL scenes, imitation kept on %d (%.0f %%), adapters on %s", name, len(rl_index),
              int(rl_w.sum()), 100 * rl_w.mean(), ens.targets)
@@ -146,21 +139,50 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
                 sums[n] = sums.get(n, 0.0) + v
             bar.update(1)
             bar.set_postfix(epoch=epoch + 1, reward=f"{st.get('expected_reward', float(rewards.mean())):.3f}")
-        rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()},
-               **{n: round(v, 5) for n, v in shares.items()}}
-        history.append(rec)
-        log.info("refine (generic) epoch %s", json.dumps(rec))
-        if out_dir is not None:
-            save_checkpoint(out_dir / "last.safetensors", view, {"key": key, "epoch": epoch + 1, "history": history,
-                                                                  "platform": compute_platform()}, opt)
+        end_epoch(history, epoch, sums, steps, shares, "generic", out_dir, view, key, opt)
     bar.close()
-    if out_dir is not None and len(history) == cfg.epochs:
-        save_checkpoint(out_dir / "adapters.safetensors", view,
-                        {"adapter_format": FORMAT, "key": key, "epoch": cfg.epochs, "history": history, "refine": to_dict(cfg),
-                         "targets": list(ens.targets), "planner": str(planner_path or ""),
-                         "platform": compute_platform()})
+    save_adapters(out_dir, view, cfg, history, key, ens.targets, planner_path)
     ens.planner.eval()
     return ens, history
+
+
+def resume_or_start(out_dir, cfg: RefineConfig, planner: Planner, ens: GenericEnsemble, fs: FeatureSet,
+                    rl_index: np.ndarray, hard_index, view, opt, what: str, **key_extra):
+    """(out_dir, first epoch, history, key): the resume key of a refinement (its config, the planner's
+    exact weights, the adapted modules, the RL set, the data and the hard cases, plus ``key_extra``)
+    and the state of ``out_dir/last.safetensors`` when it matches (r2se.refine.trainer.resume_adapters)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    weights = hashlib.sha256(b"".join(v.detach().numpy().tobytes() for v in planner.state_dict().values()
+                                      if isinstance(v, torch.Tensor))).hexdigest()[:16]
+    key = to_json_dict({"refine": refine_key(cfg), "planner": weights, "targets": ens.targets,
+                        "rl": _digest(rl_index), "data": fs.fingerprint, **key_extra,
+                        "hard": None if hard_index is None else _digest(np.asarray(hard_index, dtype=np.int64))})
+    start, history = resume_adapters(out_dir / "last.safetensors", key, view, opt, cfg.epochs, what)
+    return out_dir, start, history, key
+
+
+def end_epoch(history: list[dict], epoch: int, sums: dict[str, float], steps: int, shares: dict[str, float],
+              label: str, out_dir: Path | None, view, key, opt) -> None:
+    """Append the epoch's record (the step means and the gradient shares) to ``history``, log it and
+    write the resumable checkpoint ``last.safetensors``."""
+    rec = {"epoch": epoch + 1, **{n: round(v / steps, 5) for n, v in sums.items()},
+           **{n: round(v, 5) for n, v in shares.items()}}
+    history.append(rec)
+    log.info("refine (%s) epoch %s", label, json.dumps(rec))
+    if out_dir is not None:
+        save_checkpoint(out_dir / "last.safetensors", view, {"key": key, "epoch": epoch + 1, "history": history,
+                                                              "platform": compute_platform()}, opt)
+
+
+def save_adapters(out_dir: Path | None, view, cfg: RefineConfig, history: list[dict], key, targets, planner_path,
+                  **meta) -> None:
+    """``adapters.safetensors`` in the generic adapter format, once every epoch is done."""
+    if out_dir is not None and len(history) == cfg.epochs:
+        save_checkpoint(out_dir / "adapters.safetensors", view,
+                        {"adapter_format": FORMAT, "key": key, "epoch": cfg.epochs, "history": history,
+                         "refine": to_dict(cfg), "targets": list(targets), "planner": str(planner_path or ""),
+                         "platform": compute_platform(), **meta})
 
 
 def load_generic_ensemble(planner: Planner, adapters_path: str | Path) -> tuple[GenericEnsemble, dict]:
