@@ -348,3 +348,8 @@ def test_run_refines_the_diffusion_planner_end_to_end(smoke_data, tmp_path):
     stamps = {st: (out / st / "done.json").stat().st_mtime_ns for st in STAGES}
     assert main(args) == 0
     assert {st: (out / st / "done.json").stat().st_mtime_ns for st in STAGES} == stamps
+    # what is built for vocabulary planners only says so (exit 2), before any work
+    assert main(["refine", "--online", "--run", str(out), "--routes-per-ability", "1", "--no-progress"]) == 2
+    assert main(["experiments", "--preset", "smoke", "--seeds", "0", "--runs", str(tmp_path / "x"),
+                 "--set", "planner=diffusion", "--no-progress"]) == 2
+    assert not (tmp_path / "x").exists()

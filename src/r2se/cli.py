@@ -575,7 +575,12 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         if unknown:
             raise BadInput(f"--run-planners: {unknown[0]!r} is not a planner of {args.run}; it has {', '.join(found)}")
         raw.update({n: p for n, p in found.items() if not args.run_planners or n in args.run_planners})
-    planners = {k: v if v is None or k in rule_based else contract_planner(v) for k, v in raw.items()}
+    device = args.device or "cpu"
+    if device != "cpu":  # a missing GPU is named here, before any route is driven (the workers resolve it again)
+        from r2se.planner.device import resolve_device
+
+        resolve_device(device)
+    planners = {k: v if v is None or k in rule_based else contract_planner(v, device=device) for k, v in raw.items()}
     if not planners:
         raise BadInput("no planners: name --planners, --checkpoint or --run")
     preset = PRESETS[args.preset]
@@ -869,6 +874,8 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--seed", type=int, default=0, help="benchmark seed whose test episodes give the routes")
     pcl.add_argument("--out", help="results folder (default runs/closedloop)")
     pcl.add_argument("--workers", type=int, help="processes (default: one per core)")
+    pcl.add_argument("--device", help="where the learned planners plan: cpu (default), cuda, cuda:N or auto (each "
+                                      "worker moves its copy there; with a GPU, 1-4 workers share it)")
     pcl.add_argument("--fresh", action="store_true",
                      help="drive every route again (default: routes already in <out>/journal.jsonl for the same "
                           "planner weights and code are reused, so a killed run resumes)")

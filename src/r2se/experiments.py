@@ -48,6 +48,16 @@ def _metrics(pdms: np.ndarray, base: np.ndarray, hard: np.ndarray) -> dict:
             **shift_stats(pdms, base)}
 
 
+def check_vocabulary_planner(planner: str, where: str) -> None:
+    """ConfigError for a planner with its own plans (diffusion): the experiments read the vocabulary score cache."""
+    from r2se.config import ConfigError
+
+    if planner == "diffusion":
+        raise ConfigError(f"{where}: planner = 'diffusion'; the experiments (baselines, test-time adaptation, "
+                          "incremental expansion, sweeps) read the vocabulary score cache and are built for "
+                          "vocabulary planners only; r2se run refines the diffusion planner (docs/diffusion.md)")
+
+
 class Experiments:
     def __init__(self, run_dir: str | Path, progress: bool = True):
         from r2se.config import from_dict
@@ -58,10 +68,7 @@ class Experiments:
             raise FileNotFoundError(f"{self.run_dir}: not a finished r2se run (no report/done.json)")
         cfg = from_dict(RunConfig, json.loads((self.run_dir / "report" / "config.json").read_text()))
         self.r = Run(cfg, self.run_dir, progress=False)
-        if self.r.own_plans:
-            raise ValueError(f"{self.run_dir}: a run of the {cfg.planner} planner; the experiments (baselines, test-time "
-                             "adaptation, incremental expansion, sweeps) read the vocabulary score cache and are built "
-                             "for vocabulary planners only (docs/diffusion.md)")
+        check_vocabulary_planner(cfg.planner, str(self.run_dir))
         self.progress = progress
         self.out = self.run_dir / "experiments"
         self.test, self.val = self.r.features("test"), self.r.features("val")
@@ -598,6 +605,7 @@ def run_experiments(preset: str, seeds: list[int], runs_root: str | Path = "runs
     for seed in seeds:
         out = Path(runs_root) / f"{preset}-s{seed}"
         cfg = load_run_config(None, list(overrides), preset, seed)
+        check_vocabulary_planner(cfg.planner, "r2se experiments")  # before any stage runs
         Run(cfg, out, progress=progress).run()  # skips the stages that are done
         results.append(Experiments(out, progress=progress).run_all(baselines, ablations))
     agg = Path(runs_root) / "experiments"

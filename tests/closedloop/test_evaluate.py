@@ -27,6 +27,7 @@ def test_cli_closedloop_writes_routes_and_summary(tmp_path):
                  "--planners", "constant_velocity"]) == 0
     assert len((out / "journal.jsonl").read_text().splitlines()) == len(ABILITIES)  # --fresh: a new journal
     assert main(["closedloop", "--planners", "nonsense", "--out", str(out)]) == 2
+    assert main(["closedloop", "--planners", "expert", "--device", "tpu", "--out", str(out)]) == 2
     assert main(["closedloop", "--duration", "500", "--out", str(out)]) == 2
     assert main(["closedloop", "--run-planners", "generalist", "--out", str(out)]) == 2  # needs --run
 

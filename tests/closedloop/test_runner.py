@@ -1,6 +1,7 @@
 """Closed loop: driving into a stopped car is a collision; a plan that leaves the road is caught."""
 
 import numpy as np
+import pytest
 
 from r2se.closedloop.runner import ClosedLoopConfig, pure_pursuit, run_closed_loop
 from r2se.eval.baselines import constant_velocity
@@ -112,6 +113,30 @@ def test_a_contract_planner_drives_in_closed_loop():
     g = Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=1))
     r = run_closed_loop("highway", 5, contract_planner(g), ClosedLoopConfig(duration_s=3.0))
     assert r.replans == 7 and r.frames == 31  # frames 20, 25, ..., 50 and r.distance_m > 0
+
+
+def test_contract_planner_pickles_and_plans_the_same_on_its_device():
+    import pickle
+
+    import torch
+
+    from r2se.closedloop.runner import contract_planner
+    from r2se.config import ConfigError, ModelConfig
+    from r2se.planner.model import Generalist
+    from tests.planner.conftest import make_vocab
+    from tests.scenes import agent, road_scene
+
+    torch.manual_seed(0)
+    g = Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=1))
+    scene = road_scene([agent("a1", 25.0, 0.0, vx=8.0)])
+    cpu = contract_planner(g)
+    plan = cpu(scene)
+    copy = pickle.loads(pickle.dumps(cpu))  # what a spawned worker gets
+    assert copy._dev is None and np.array_equal(copy(scene), plan) and plan.shape == (8, 3)
+    if not torch.cuda.is_available():  # auto is the CPU here: the same plan
+        np.testing.assert_array_equal(contract_planner(g, device="auto")(scene), plan)
+    with pytest.raises(ConfigError, match="cpu, cuda, cuda:N or auto"):
+        contract_planner(g, device="gpu")
 
 
 def test_speed_law_feeds_back_the_arc_length_lag_by_hand():

@@ -115,8 +115,10 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     r = Run(cfg, run_dir, progress=progress)
     if r.own_plans:
-        raise ValueError(f"{run_dir}: a run of the {cfg.planner} planner; online refinement in closed loop reads the "
-                         "vocabulary score cache and is built for vocabulary planners only (docs/diffusion.md)")
+        from r2se.config import ConfigError
+
+        raise ConfigError(f"{run_dir}: a run of the {cfg.planner} planner; online refinement in closed loop reads the "
+                          "vocabulary score cache and is built for vocabulary planners only (docs/diffusion.md)")
     gen, _ = load_planner(r.generalist_path)
     scenes, records = collect(contract_planner(gen), per_ability, cfg.seed)
     out = run_dir / "refine_online"

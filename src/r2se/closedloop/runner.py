@@ -267,20 +267,41 @@ def _off_road(log: EpisodeLog, closed: slice) -> int:
     return int((~roads.on_map(log.ego[closed, :2])).sum())
 
 
-def contract_planner(planner, sensor_seed: int = 0) -> Callable[[Scene], np.ndarray]:
+class ContractPlanner:
     """A planner of the contract (``r2se.planner.base.Planner``) as scene -> plan [8, 3]: the live
-    scene goes through the sensor model (what the planner may see), then ``planner.mode``."""
-    import torch
+    scene goes through the sensor model (what the planner may see), then ``planner.mode``.
 
-    from r2se.data.sensors import sense
-    from r2se.planner.base import Observation
+    ``device`` (cpu, cuda, cuda:N or auto) is where the network runs. It is resolved, and the
+    network moved there, at the first call, i.e. inside the closed-loop worker that drives the
+    route, so the parent process never opens a CUDA context before its workers start. The object
+    pickles (the ``spawn`` start method and Ray hand it to the workers that way)."""
 
-    planner.eval()
+    def __init__(self, planner, sensor_seed: int = 0, device: str = "cpu"):
+        from r2se.config import check_device_name
 
-    def plan(scene: Scene) -> np.ndarray:
-        frame = sense(scene, seed=sensor_seed)
-        obs = Observation(torch.from_numpy(frame.bev)[None], torch.from_numpy(frame.ego_status)[None])
+        check_device_name(device, "closedloop --device")
+        self.planner, self.sensor_seed, self.device = planner.eval(), sensor_seed, device
+        self._dev = None
+
+    def __call__(self, scene: Scene) -> np.ndarray:
+        import torch
+
+        from r2se.data.sensors import sense
+        from r2se.planner.base import Observation
+        from r2se.planner.device import resolve_device
+
+        if self._dev is None:
+            self._dev = resolve_device(self.device)
+            self.planner.to(self._dev).eval()
+        frame = sense(scene, seed=self.sensor_seed)
+        obs = Observation(torch.from_numpy(frame.bev)[None], torch.from_numpy(frame.ego_status)[None]).to(self._dev)
         with torch.no_grad():
-            return planner.mode(obs)[0].double().numpy()
+            return self.planner.mode(obs)[0].double().cpu().numpy()
 
-    return plan
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_dev": None}  # a worker resolves the device itself
+
+
+def contract_planner(planner, sensor_seed: int = 0, device: str = "cpu") -> ContractPlanner:
+    """:class:`ContractPlanner` of ``planner`` (the closed loop's, the CARLA agent's and online refinement's)."""
+    return ContractPlanner(planner, sensor_seed, device)
