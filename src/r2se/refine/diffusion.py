@@ -89,8 +89,14 @@ def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.nd
     and the data) and write ``adapters.safetensors`` (the generic adapter format)."""
     from tqdm import tqdm
 
+    from r2se.config import ConfigError
+
     if cfg.objective != "dense":
-        raise ValueError(f"refine.objective = {cfg.objective!r}: the diffusion path implements 'dense' only")
+        raise ConfigError(f"refine.objective = {cfg.objective!r}: the diffusion planner's refinement implements "
+                          "'dense' only (the mode term over every mode; the plan term samples its own chains)")
+    if cfg.device != "cpu":
+        raise ConfigError(f"refine.device = {cfg.device!r}: the diffusion planner's refinement runs on the CPU "
+                          "(its plans are scored on the CPU at every step); use refine.device=cpu")
     torch.set_num_threads(cfg.threads)
     k, s_b = cfg.adapters.k, cfg.batch_size
     ens = GenericEnsemble(planner, k, cfg.adapters.rank, cfg.adapters.seed)
