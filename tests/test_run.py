@@ -348,6 +348,26 @@ def test_run_refines_the_diffusion_planner_end_to_end(smoke_data, tmp_path):
     stamps = {st: (out / st / "done.json").stat().st_mtime_ns for st in STAGES}
     assert main(args) == 0
     assert {st: (out / st / "done.json").stat().st_mtime_ns for st in STAGES} == stamps
+    # the run's gated planner (closed loop, CARLA) plays the plans the evaluation scored
+    import csv
+
+    import torch
+
+    from r2se import pipeline
+    from r2se.closedloop.planners import run_planners
+    from r2se.planner.base import check_planner
+    from r2se.planner.imitation import observation
+
+    r2se = run_planners(out)["r2se"]
+    fs = pipeline.features(smoke_data, "test", 0, progress=False)
+    obs = observation(fs, np.arange(len(fs)))
+    assert check_planner(r2se, observation(fs, np.arange(4))).ok
+    with torch.no_grad():
+        played = r2se.eval().mode(obs).double().numpy()
+    use = [r["use_specialist"] == "1" for r in csv.DictReader(open(out / "evaluate" / "gate.csv", newline=""))]
+    with np.load(out / "evaluate" / "plans.npz") as z:
+        want = np.where(np.array(use)[:, None, None], z["ID4"], z["ID1"])
+    np.testing.assert_allclose(played, want, atol=1e-5)
     # what is built for vocabulary planners only says so (exit 2), before any work
     assert main(["refine", "--online", "--run", str(out), "--routes-per-ability", "1", "--no-progress"]) == 2
     assert main(["experiments", "--preset", "smoke", "--seeds", "0", "--runs", str(tmp_path / "x"),

@@ -51,7 +51,8 @@ def test_refine_is_seeded_resumable_and_reloads(setup, tmp_path):
     a, b, c = full.adapter_state(), again.adapter_state(), resumed.adapter_state()
     assert all(torch.equal(a[k], b[k]) for k in a), "same seed, different adapters"
     assert all(torch.equal(a[k], c[k]) for k in a), "resumed adapters differ from the uninterrupted run"
-    assert len(hist) == len(hist_r) == 2 and {"expected_reward", "imitation", "plan", "mode", "gradnorm_reward"} <= set(hist[-1])
+    assert len(hist) == len(hist_r) == 2
+    assert {"expected_reward", "imitation", "plan", "mode", "gradnorm_reward"} <= set(hist[-1])
     assert hist == hist_r
     # the adapters read back onto a fresh copy of the planner give the same plans, in eval mode
     from r2se.refine.generic import load_generic_ensemble

@@ -94,6 +94,14 @@ class GenericEnsemble(nn.Module):
             out = self.planner.forward_from_prefix(prefix.repeat(self.k + 1, *([1] * (prefix.ndim - 1))))
         return out.log_probs.reshape(self.k + 1, b, -1), out.candidates[:b]
 
+    def member_plans(self, obs: Observation) -> tuple[Tensor, Tensor]:
+        """(log_probs [K + 1, B, A], candidates [K + 1, B, A, 8, 3]): every member's own candidates, for a
+        planner whose candidates the adapters change (``own_plans``); row 0 is the frozen planner."""
+        b = obs.batch_size
+        with stacked(self.planner):
+            out = self.planner(repeat_observation(obs, self.k + 1))
+        return out.log_probs.reshape(self.k + 1, b, -1), out.candidates.reshape(self.k + 1, b, *out.candidates.shape[1:])
+
     def members(self, obs: Observation) -> tuple[Tensor, Tensor]:
         """(log_probs [K + 1, B, M], candidates [B, M, 8, 3]); row 0 is the frozen planner."""
         if self.has_prefix:

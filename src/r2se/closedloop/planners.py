@@ -27,7 +27,8 @@ def run_planners(run_dir: str | Path) -> dict:
     if chosen.exists():
         gate = replace(gate, sigma=float(json.loads(chosen.read_text())["sigma"]))
     planner = cfg.get("planner", "generalist")  # the refined planner (a user's module:Class under pretrain/planner)
-    gen = run / "pretrain" / (planner if planner in ("generalist", "ego_mlp") else "planner") / "model.safetensors"
+    folder = planner if planner in ("generalist", "ego_mlp", "diffusion") else "planner"
+    gen = run / "pretrain" / folder / "model.safetensors"
     out = {"ego_mlp": load_planner(run / "pretrain" / "ego_mlp" / "model.safetensors")[0],
            "generalist": load_planner(gen)[0]}
     ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")

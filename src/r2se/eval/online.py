@@ -112,7 +112,8 @@ class OnlineScorer:
         if self._pool is None or len(tokens) < 2:
             return np.stack([self.score(t, p) for t, p in zip(tokens, plans)])
         cuts = np.linspace(0, len(tokens), self._workers + 1).astype(int)
-        parts = self._pool.starmap(_score_rows, [(tokens[a:b], plans[a:b]) for a, b in zip(cuts[:-1], cuts[1:]) if b > a])
+        chunks = [(tokens[a:b], plans[a:b]) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+        parts = self._pool.starmap(_score_rows, chunks)
         self.plans_scored += int(np.prod(plans.shape[:2]))
         return np.concatenate(parts)
 

@@ -57,13 +57,19 @@ class R2SEPlanner(Planner):
         self.ensemble, self.tail, self.cfg = ensemble, tail, cfg
 
     def forward(self, obs: Observation) -> PlannerOutput:
-        lp = self.ensemble.members(obs)[0]  # [K + 1, B, M]
+        base = self.ensemble.generalist if hasattr(self.ensemble, "generalist") else self.ensemble.planner
+        if getattr(base, "own_plans", False):  # the members' own plans: the specialist plays their mean plan
+            lp, cands = self.ensemble.member_plans(obs)  # [K + 1, B, A], [K + 1, B, A, 8, 3]
+        else:
+            lp, cands = self.ensemble.members(obs)[0], None  # [K + 1, B, M]
         spec = ensemble_mean(lp[1:])
         u = ensemble_uncertainty(lp[1:].exp())  # [B]
         p = self.tail.cdf(u.detach().double().numpy())
         use = torch.from_numpy(decide(p, self.cfg.sigma, self.cfg.specialist_when))
         log_probs = torch.where(use[:, None], spec, lp[0])
-        base = self.ensemble.generalist if hasattr(self.ensemble, "generalist") else self.ensemble.planner
-        cand = base.vocabulary.expand(obs.batch_size, -1, -1, -1)
+        if cands is None:
+            cand = base.vocabulary.expand(obs.batch_size, -1, -1, -1)
+        else:
+            cand = torch.where(use[:, None, None, None], cands[1:].mean(0), cands[0])
         return PlannerOutput(cand, log_probs, {"uncertainty": u, "p_tail": torch.from_numpy(p).float(),
                                                "use_specialist": use.float()})

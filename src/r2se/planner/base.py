@@ -57,6 +57,7 @@ class Planner(nn.Module):
 
     name: str = "planner"
     privileged: bool = False  # reads Observation.privileged (a reference row, not a real planner)
+    own_plans: bool = False  # its candidates are its own per scene (diffusion), not a fixed vocabulary
 
     def forward(self, obs: Observation) -> PlannerOutput:  # pragma: no cover - abstract
         raise NotImplementedError

@@ -121,6 +121,7 @@ class DiffusionGeneralist(Planner):
 
     name = "diffusion"
     adapter_targets = ("cls_head.*", "reg_head.*")  # LoRA members of r2se.adapters.generic
+    own_plans = True  # candidates [B, A, 8, 3] are the scene's own denoised modes (one per anchor)
 
     def __init__(self, vocabulary: Tensor, cfg: ModelConfig = ModelConfig(), in_channels: int = 6,
                  size_px: int = 64, ego_dim: int = 6, n_semantic: int = 3):

@@ -5,15 +5,17 @@ with pi_theta(y^0 | z) = int p(y^T) prod_i pi_theta(y^{i-1} | y^i, z). Here, per
 scene, G stochastic chains (:meth:`DiffusionGeneralist.sample_chain_from`, DDIM with eta) give
 G x A plans y_ga (one per anchor a and draw g), their logits and their chain log-probabilities
 log pi_k(y_ga | z) (a sum of Gaussian step densities). Plans are scored by the PDM scorer in log
-replay (:class:`r2se.eval.online.OnlineScorer`): R = PDMS, C = the cost of r2se.refine.grpo. Draw 0
-is scored for every mode; draws 1 .. G-1 only for the member's T likeliest modes (``plan_modes``;
-scoring is most of the step's time, and the modes a member is unlikely to play matter least).
+replay (``scorer``, e.g. :class:`r2se.eval.online.OnlineScorer`): R = PDMS, C = the cost of
+r2se.refine.grpo. Draw 0 is scored for every mode; draws 1 .. G-1 only for the member's T
+likeliest modes (``plan_modes``; scoring is most of the step's time, and the modes a member is
+unlikely to play matter least).
 
 Two terms, as DiffusionDriveV2 splits them:
 
 * the choice among the modes, dense over the A anchors as for the vocabulary planner, with each
   mode's reward the mean over its scored draws:
-  L_mode = - sum_a softmax(logits)_a A_a,   A_a = w_reward (Rbar_a - mean Rbar) / (std Rbar + eps) - lam (Cbar_a - mean Cbar)
+  L_mode = - sum_a softmax(logits)_a A_a,
+  A_a = w_reward (Rbar_a - mean Rbar) / (std Rbar + eps) - lam (Cbar_a - mean Cbar)
 * the plans themselves, GRPO within each of the T anchors (intra-anchor: the G draws of one mode
   form the group, so the advantage says which perturbation of *this* mode scored better, not which
   mode is better; across modes the advantage is mostly the anchor's, and pushing a mode's plan
@@ -38,6 +40,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Iterable, Protocol
 
 import numpy as np
 import torch
@@ -45,7 +48,6 @@ import torch
 from r2se.adapters.generic import GenericEnsemble
 from r2se.adapters.lora import adapter_view, stacked
 from r2se.config import RefineConfig
-from r2se.eval.online import OnlineScorer
 from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import observation
 from r2se.refine.generic import end_epoch, resume_or_start, save_adapters
@@ -53,6 +55,14 @@ from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, grpo_loss
 from r2se.refine.trainer import expert_target_pdms, gradient_shares, imitation_weights, member_orders
 
 log = logging.getLogger("r2se.refine")
+
+
+class PlanScorer(Protocol):
+    """What refinement needs of a scorer (r2se.eval.online.OnlineScorer is one; refinement itself
+    knows nothing of the simulator): scores [B, A, 7] in the score cache's columns of plans
+    [B, A, 8, 3], row b in the scene ``tokens[b]``."""
+
+    def score_batch(self, tokens: Iterable[str], plans: np.ndarray) -> np.ndarray: ...
 
 
 def chain_scale(planner, eta: float) -> float:
@@ -77,7 +87,7 @@ def encode_all(planner, fs: FeatureSet, idx: np.ndarray, batch: int = 256) -> tu
     return torch.cat(toks), torch.cat(egos)
 
 
-def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.ndarray, scorer: OnlineScorer,
+def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.ndarray, scorer: PlanScorer,
                      vocabulary: np.ndarray, mask_scores: np.ndarray, hard_index: np.ndarray | None = None,
                      progress: bool = False, out_dir: str | Path | None = None, planner_path: str | Path | None = None,
                      stop_after_epochs: int | None = None) -> tuple[GenericEnsemble, list[dict]]:
@@ -143,7 +153,8 @@ def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.nd
             blocks = np.concatenate([idx[0], flat])  # K + 1 blocks of S scenes (block 0: the frozen planner)
             rows = torch.from_numpy(row_of[np.repeat(blocks, g_n)])  # each scene G times: K + 1 blocks of S G rows
             with stacked(ens.planner):
-                plans, logits, logp = ens.planner.sample_chain_from(tok_all[rows], ego_all[rows], gen, cfg.diffusion.eta)
+                plans, logits, logp = ens.planner.sample_chain_from(tok_all[rows], ego_all[rows], gen,
+                                                                    cfg.diffusion.eta)
                 b_rows = torch.from_numpy(row_of[blocks])
                 w_rows = torch.cat([torch.zeros(s), torch.from_numpy(w_imi[flat])])
                 imi = ens.planner.imitation_from(tok_all[b_rows], ego_all[b_rows], torch.from_numpy(fs.expert[blocks]),
@@ -157,7 +168,8 @@ def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.nd
             t_n = min(cfg.diffusion.plan_modes, a_n)
             sel = lsm.detach().reshape(-1, g_n, a_n)[:, 0].topk(t_n, dim=1).indices  # [K S, T]
             ar = torch.arange(len(sel))[:, None]
-            extra = plans_m[:, 1:][ar[:, None], torch.arange(g_n - 1)[None, :, None], sel[:, None]]  # [K S, G-1, T, 8, 3]
+            # [K S, G-1, T, 8, 3]: the selected modes of draws 1 .. G-1
+            extra = plans_m[:, 1:][ar[:, None], torch.arange(g_n - 1)[None, :, None], sel[:, None]]
             todo = torch.cat([plans_m[:, 0], extra.flatten(1, 2)], dim=1)  # [K S, A + (G-1) T, 8, 3]
             sc = torch.from_numpy(scorer.score_batch([str(fs.tokens[i]) for i in flat], todo.double().numpy()))
             r_all, c_all = sc[..., PDMS_COL].float(), cost(sc[..., list(COST_COLS)].float())
@@ -210,7 +222,6 @@ def members_plans(ens: GenericEnsemble, fs: FeatureSet, batch: int = 128) -> dic
     plays the members' mean plan of that mode. U is the members' disagreement on the mode policy
     (:func:`r2se.expansion.uncertainty.ensemble_uncertainty`), as for the vocabulary planner."""
     from r2se.adapters.ensemble import ensemble_mean
-    from r2se.adapters.generic import repeat_observation
     from r2se.expansion.uncertainty import ensemble_uncertainty
 
     k = ens.k
@@ -220,10 +231,7 @@ def members_plans(ens: GenericEnsemble, fs: FeatureSet, batch: int = 128) -> dic
         for s0 in range(0, len(fs), batch):
             idx = np.arange(s0, min(s0 + batch, len(fs)))
             b = len(idx)
-            with stacked(ens.planner):
-                out = ens.planner(repeat_observation(observation(fs, idx), k + 1))
-            lp = out.log_probs.reshape(k + 1, b, -1)  # [K + 1, B, A]
-            cand = out.candidates.reshape(k + 1, b, *out.candidates.shape[1:])  # [K + 1, B, A, 8, 3]
+            lp, cand = ens.member_plans(observation(fs, idx))  # [K + 1, B, A], [K + 1, B, A, 8, 3]
             g = lp[0].argmax(1)
             a = ensemble_mean(lp[1:]).argmax(1)
             ar = torch.arange(b)
