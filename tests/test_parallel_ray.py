@@ -2,6 +2,7 @@
 gives the same outputs: the same shard bytes of the benchmark build, the same score cache, the
 same evaluation rows."""
 
+import dataclasses
 import filecmp
 
 import numpy as np
@@ -79,6 +80,29 @@ def test_build_score_cache_and_evaluation_match_the_local_engine(ray_engine, smo
     assert on_ray["scenes_now"] == len(list(iter_scenes(smoke_data, "val"))) and t_ray == t_loc
     assert np.array_equal(s_ray, s_loc)
     assert rows_ray == evaluate_baselines(smoke_data, ["expert", "constant_velocity"], "val", workers=2)
+
+
+def test_mining_forward_pass_matches_the_local_engine(ray_engine, smoke_data, tmp_path):
+    """Mining's forward pass as Ray tasks (one per batch of scenes) gives the local engine's arrays."""
+    import torch
+
+    from r2se import pipeline
+    from r2se.config import ModelConfig
+    from r2se.planner.checkpoint import save_checkpoint
+    from r2se.planner.imitation import planner_forward
+    from r2se.planner.model import Generalist
+
+    voc = pipeline.vocabulary(smoke_data, 32, 0)
+    fs = pipeline.features(smoke_data, "train", 0, progress=False)
+    torch.manual_seed(0)
+    cfg = ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=1, n_detection_queries=8)
+    ck = tmp_path / "model.safetensors"
+    save_checkpoint(ck, Generalist(torch.as_tensor(voc.poses, dtype=torch.float32), cfg),
+                    {"kind": "generalist", "config": {"model": dataclasses.asdict(cfg), "vocab_size": 32}})
+    lp, per = planner_forward(ck, fs, batch=16)
+    lp_r, per_r = planner_forward(ck, fs, batch=16, workers=2, engine="ray")
+    assert lp.shape == (len(fs), 32) and per.shape == (len(fs),) and bool((per > 0).all())
+    assert np.array_equal(lp, lp_r) and np.array_equal(per, per_r)
 
 
 def test_cli_engine_flags(tmp_path, capsys):

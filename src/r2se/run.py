@@ -456,25 +456,17 @@ class Run:
         """The generalist's F_X on a split and what it is made of: F, F_per, F_ent, PDMS (of its
         chosen plan), ceiling (best-of-M PDMS), log_probs [N, M] and the hard cases by the mining rule."""
         from r2se.mining.hard_cases import case_difficulty, ceiling, normalized_entropy, select_hard
-        from r2se.planner.imitation import load_planner, observation, perception_error
+        from r2se.planner.imitation import planner_forward
 
         fs, scores = self.features(split), self.split_scores(split)
-        planner, _ = load_planner(self.generalist_path)
-        planner.to(self.device).eval()
-        lps, per = [], []
-        with torch.no_grad():
-            for s in range(0, len(fs), 256):
-                idx = np.arange(s, min(s + 256, len(fs)))
-                if not self.own_plans:
-                    lps.append(planner(observation(fs, idx).to(self.device)).log_probs.double().cpu().numpy())
-                per.append(perception_error(planner, fs, idx))
-        per = np.concatenate(per)
+        # the forward pass: in this process on the local engine, as tasks over the cluster on Ray
+        lp, per = planner_forward(self.generalist_path, fs, self.cfg.pretrain.device, workers=self.workers,
+                                  progress=self.progress)
         if self.own_plans:  # the planner's own modes, scored online; the ceiling stays the vocabulary's (the scene's)
             own = self.planner_candidates(split)
             lp = own["log_probs"]
             pdms = own["scores"][np.arange(len(fs)), lp.argmax(1), 6].astype(np.float64)
         else:
-            lp = np.concatenate(lps)
             pdms = scores[np.arange(len(fs)), lp.argmax(1), 6]
         mc = self.cfg.mine
         d = case_difficulty(pdms, per, normalized_entropy(lp), mc.beta_per, mc.beta_ent)

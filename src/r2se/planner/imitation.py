@@ -306,3 +306,52 @@ def plan_all(planner: Planner, fs: FeatureSet, batch: int = 256) -> np.ndarray:
             obs = observation(fs, idx, privileged=planner.privileged).to(dev)
             plans.append(planner.mode(obs).double().cpu().numpy())
     return np.concatenate(plans)
+
+
+# ------------------------------------------------------------------ the mining forward pass as engine tasks
+_FORWARD_PLANNERS: dict = {}  # (checkpoint, mtime, size, device) -> planner, filled in each worker by its first task
+
+
+def _forward_chunk(span: tuple[int, int]) -> tuple[int, np.ndarray, np.ndarray]:
+    """One task: (start, log_probs [n, M] float64, perception loss [n]) of scenes start .. stop."""
+    from r2se.parallel import shared
+    from r2se.planner.device import resolve_device
+
+    st = shared()
+    stat = Path(st["checkpoint"]).stat()  # a checkpoint rewritten in place is loaded again
+    key = (st["checkpoint"], stat.st_mtime_ns, stat.st_size, st["device"])
+    if key not in _FORWARD_PLANNERS:
+        _FORWARD_PLANNERS.clear()
+        planner, _ = load_planner(st["checkpoint"])
+        _FORWARD_PLANNERS[key] = planner.to(resolve_device(st["device"])).eval()
+    planner = _FORWARD_PLANNERS[key]
+    saved = torch.get_num_threads()
+    torch.set_num_threads(st["threads"])  # the caller's kernels, so every engine computes the same floats
+    try:
+        fs, idx = st["features"], np.arange(*span)
+        with torch.no_grad():
+            lp = planner(observation(fs, idx).to(module_device(planner))).log_probs.double().cpu().numpy()
+        return span[0], lp, perception_error(planner, fs, idx)
+    finally:
+        torch.set_num_threads(saved)
+
+
+def planner_forward(checkpoint: str | Path, fs: FeatureSet, device: str = "cpu", batch: int = 256,
+                    workers: int | None = None, progress: bool = False, engine: str | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(log_probs [N, M], perception loss [N]) of a checkpoint on every scene of ``fs``: mining's
+    forward pass, one task per ``batch`` scenes.
+
+    On the local engine the tasks run in this process (one forward pass at a time; a GPU is the way
+    to speed it up: ``device``). On Ray (``engine``, or r2se.parallel.configure) they spread over
+    the cluster's workers, each loading the checkpoint once and computing with this process's torch
+    thread count, so the arrays are the same as the local engine's (tested)."""
+    from r2se.parallel import engine_choice, run_tasks
+
+    eng, _ = engine_choice(engine)
+    spans = [(s, min(s + batch, len(fs))) for s in range(0, len(fs), batch)]
+    state = {"checkpoint": str(checkpoint), "device": device, "features": fs, "threads": torch.get_num_threads()}
+    parts = run_tasks(_forward_chunk, spans, workers=workers if eng == "ray" else 1, desc="planner forward",
+                      unit="batch", progress=progress, shared=state, engine=eng)
+    parts.sort(key=lambda p: p[0])
+    return np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
