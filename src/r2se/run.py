@@ -68,6 +68,13 @@ class RunConfig:
                 object.__setattr__(self, name, from_dict(cls, getattr(self, name), name))
         object.__setattr__(self, "sigma_sweep", tuple(float(s) for s in self.sigma_sweep))
         check_spec(self.planner, "planner")
+        if self.planner == "diffusion" and self.refine.objective != "dense":  # before any stage runs
+            raise ConfigError(f"refine.objective = {self.refine.objective!r}: the diffusion planner's refinement "
+                              "implements 'dense' only (a mode term over every mode, a plan term over its own chains)")
+        if self.planner == "diffusion" and self.refine.device != "cpu":
+            raise ConfigError(f"refine.device = {self.refine.device!r}: the diffusion planner's refinement runs on the "
+                              "CPU (its plans are scored there at every step); for a GPU elsewhere set pretrain.device "
+                              "alone (--set pretrain.device=cuda, not --device)")
         if self.preset not in ("smoke", "default", "large"):
             raise ConfigError(f"preset = {self.preset!r}: smoke, default or large")
         if not all(0 <= s <= 1 for s in self.sigma_sweep):

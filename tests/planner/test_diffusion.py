@@ -135,6 +135,10 @@ def test_bad_diffusion_config_is_named():
     assert RunConfig(planner="diffusion").planner == "diffusion"  # r2se run refines it (online scoring)
     with pytest.raises(ConfigError, match="eta"):
         RunConfig(refine={"diffusion": {"eta": 0.0}})
+    with pytest.raises(ConfigError, match="'dense' only"):
+        RunConfig(planner="diffusion", refine={"objective": "sampled"})
+    with pytest.raises(ConfigError, match="runs on the CPU"):
+        RunConfig(planner="diffusion", refine={"device": "cuda"})
 
 
 def test_imitation_loss_trains_towards_the_expert():
