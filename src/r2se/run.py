@@ -570,7 +570,7 @@ class Run:
         if self.own_plans:  # plans, not vocabulary choices (r2se.refine.diffusion.members_plans)
             from r2se.refine.diffusion import members_plans
 
-            return members_plans(ens, fs)
+            return members_plans(ens.to(self.device), fs)
         gen, spec, u = [], [], []
         dev = self.device
         ens.to(dev)

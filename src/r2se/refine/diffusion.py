@@ -224,14 +224,17 @@ def members_plans(ens: GenericEnsemble, fs: FeatureSet, batch: int = 128) -> dic
     from r2se.adapters.ensemble import ensemble_mean
     from r2se.expansion.uncertainty import ensemble_uncertainty
 
-    k = ens.k
+    from r2se.planner.device import module_device
+
     gp, sp, gc, sc, u = [], [], [], [], []
     ens.planner.eval()
+    dev = module_device(ens.planner)  # the ensemble's device (the run's pretraining device); results on the CPU
     with torch.no_grad():
         for s0 in range(0, len(fs), batch):
             idx = np.arange(s0, min(s0 + batch, len(fs)))
             b = len(idx)
-            lp, cand = ens.member_plans(observation(fs, idx))  # [K + 1, B, A], [K + 1, B, A, 8, 3]
+            lp, cand = ens.member_plans(observation(fs, idx).to(dev))  # [K + 1, B, A], [K + 1, B, A, 8, 3]
+            lp, cand = lp.cpu(), cand.cpu()
             g = lp[0].argmax(1)
             a = ensemble_mean(lp[1:]).argmax(1)
             ar = torch.arange(b)
