@@ -423,26 +423,21 @@ class Run:
         return self._cache[key]
 
     def planner_candidates(self, split: str) -> dict[str, np.ndarray]:
-        """The planner's own plans of a split (``own_plans``): candidates [N, A, 8, 3], log_probs [N, A]
-        and their PDM scores [N, A, 7], scored online (r2se.eval.online), kept for the run's lifetime."""
+        """The planner's own plans of a split (``own_plans``): candidates [N, A, 8, 3], log_probs [N, A],
+        perception loss [N] (one forward pass, :func:`r2se.planner.imitation.planner_forward`) and the
+        plans' PDM scores [N, A, 7], scored online (r2se.eval.online); kept for the run's lifetime."""
         from r2se.eval.online import score_candidates
-        from r2se.planner.imitation import load_planner, observation
+        from r2se.planner.imitation import planner_forward
 
         key = f"own_{split}"
         if key not in self._cache:
             fs = self.features(split)
-            planner, _ = load_planner(self.generalist_path)
-            planner.to(self.device).eval()
-            cand, lps = [], []
-            with torch.no_grad():
-                for s in range(0, len(fs), 256):
-                    out = planner(observation(fs, np.arange(s, min(s + 256, len(fs)))).to(self.device))
-                    cand.append(out.candidates.double().cpu().numpy())
-                    lps.append(out.log_probs.double().cpu().numpy())
-            cand, lp = np.concatenate(cand), np.concatenate(lps)
+            lp, per, cand = planner_forward(self.generalist_path, fs, self.cfg.pretrain.device, workers=self.workers,
+                                            progress=self.progress, candidates=True)
             tokens = [str(t) for t in fs.tokens]
             sc = score_candidates(self.cfg.data_dir, split, dict(zip(tokens, cand)), self.workers, self.progress)
-            self._cache[key] = {"candidates": cand, "log_probs": lp, "scores": np.stack([sc[t] for t in tokens])}
+            self._cache[key] = {"candidates": cand, "log_probs": lp, "perception": per,
+                                "scores": np.stack([sc[t] for t in tokens])}
         return self._cache[key]
 
     def pair_pdms(self, split: str, o: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -467,13 +462,13 @@ class Run:
 
         fs, scores = self.features(split), self.split_scores(split)
         # the forward pass: in this process on the local engine, as tasks over the cluster on Ray
-        lp, per = planner_forward(self.generalist_path, fs, self.cfg.pretrain.device, workers=self.workers,
-                                  progress=self.progress)
         if self.own_plans:  # the planner's own modes, scored online; the ceiling stays the vocabulary's (the scene's)
             own = self.planner_candidates(split)
-            lp = own["log_probs"]
+            lp, per = own["log_probs"], own["perception"]
             pdms = own["scores"][np.arange(len(fs)), lp.argmax(1), 6].astype(np.float64)
         else:
+            lp, per = planner_forward(self.generalist_path, fs, self.cfg.pretrain.device, workers=self.workers,
+                                      progress=self.progress)
             pdms = scores[np.arange(len(fs)), lp.argmax(1), 6]
         mc = self.cfg.mine
         d = case_difficulty(pdms, per, normalized_entropy(lp), mc.beta_per, mc.beta_ent)
@@ -536,11 +531,11 @@ class Run:
         variants = VARIANTS if self.cfg.ablations else {"ID4": {}}
         rl, hard = np.asarray(man["rl_index"]), np.asarray(man["hard_index"])
         if self.own_plans:  # the diffusion planner: its sampled plans scored online (r2se.refine.diffusion)
+            import os
+
             from r2se.eval.online import OnlineScorer
             from r2se.planner.imitation import load_planner
             from r2se.refine.diffusion import refine_diffusion
-
-            import os
 
             voc = self.vocab().poses
             with OnlineScorer.for_tokens(self.cfg.data_dir, "train", [str(fs.tokens[i]) for i in np.unique(rl)],

@@ -106,7 +106,5 @@ class GenericEnsemble(nn.Module):
         """(log_probs [K + 1, B, M], candidates [B, M, 8, 3]); row 0 is the frozen planner."""
         if self.has_prefix:
             return self.members_from_prefix(self.prefix(obs))
-        b = obs.batch_size
-        with stacked(self.planner):
-            out = self.planner(repeat_observation(obs, self.k + 1))
-        return out.log_probs.reshape(self.k + 1, b, -1), out.candidates[:b]
+        lp, cand = self.member_plans(obs)
+        return lp, cand[0]

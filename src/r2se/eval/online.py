@@ -135,9 +135,6 @@ _WORKER: OnlineScorer | None = None  # a pool worker's own scorer, made in the w
 
 def _init_worker(benchmark: str, split: str, tokens: list[str]) -> None:
     global _WORKER
-    import os
-
-    os.environ["OMP_NUM_THREADS"] = "1"
     _WORKER = OnlineScorer.for_tokens(benchmark, split, tokens)
 
 

@@ -312,8 +312,9 @@ def plan_all(planner: Planner, fs: FeatureSet, batch: int = 256) -> np.ndarray:
 _FORWARD_PLANNERS: dict = {}  # (checkpoint, mtime, size, device) -> planner, filled in each worker by its first task
 
 
-def _forward_chunk(span: tuple[int, int]) -> tuple[int, np.ndarray, np.ndarray]:
-    """One task: (start, log_probs [n, M] float64, perception loss [n]) of scenes start .. stop."""
+def _forward_chunk(span: tuple[int, int]) -> tuple:
+    """One task: (start, log_probs [n, M] float64, perception loss [n], candidates [n, M, 8, 3] float64
+    or None) of scenes start .. stop."""
     from r2se.parallel import shared
     from r2se.planner.device import resolve_device
 
@@ -330,17 +331,19 @@ def _forward_chunk(span: tuple[int, int]) -> tuple[int, np.ndarray, np.ndarray]:
     try:
         fs, idx = st["features"], np.arange(*span)
         with torch.no_grad():
-            lp = planner(observation(fs, idx).to(module_device(planner))).log_probs.double().cpu().numpy()
-        return span[0], lp, perception_error(planner, fs, idx)
+            out = planner(observation(fs, idx).to(module_device(planner)))
+        cand = out.candidates.double().cpu().numpy() if st["candidates"] else None
+        return span[0], out.log_probs.double().cpu().numpy(), perception_error(planner, fs, idx), cand
     finally:
         torch.set_num_threads(saved)
 
 
 def planner_forward(checkpoint: str | Path, fs: FeatureSet, device: str = "cpu", batch: int = 256,
-                    workers: int | None = None, progress: bool = False, engine: str | None = None
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    workers: int | None = None, progress: bool = False, engine: str | None = None,
+                    candidates: bool = False) -> tuple[np.ndarray, ...]:
     """(log_probs [N, M], perception loss [N]) of a checkpoint on every scene of ``fs``: mining's
-    forward pass, one task per ``batch`` scenes.
+    forward pass, one task per ``batch`` scenes; with ``candidates``, the candidates [N, M, 8, 3] as
+    a third item (a planner with its own plans per scene).
 
     On the local engine the tasks run in this process (one forward pass at a time; a GPU is the way
     to speed it up: ``device``). On Ray (``engine``, or r2se.parallel.configure) they spread over
@@ -350,8 +353,10 @@ def planner_forward(checkpoint: str | Path, fs: FeatureSet, device: str = "cpu",
 
     eng, _ = engine_choice(engine)
     spans = [(s, min(s + batch, len(fs))) for s in range(0, len(fs), batch)]
-    state = {"checkpoint": str(checkpoint), "device": device, "features": fs, "threads": torch.get_num_threads()}
+    state = {"checkpoint": str(checkpoint), "device": device, "features": fs, "threads": torch.get_num_threads(),
+             "candidates": candidates}
     parts = run_tasks(_forward_chunk, spans, workers=workers if eng == "ray" else 1, desc="planner forward",
                       unit="batch", progress=progress, shared=state, engine=eng)
     parts.sort(key=lambda p: p[0])
-    return np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
+    out = (np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts]))
+    return out + (np.concatenate([p[3] for p in parts]),) if candidates else out
