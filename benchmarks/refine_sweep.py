@@ -7,6 +7,10 @@ specialist of the run's generalist with the ``refine.*`` overrides (into <run>/s
 scores the generalist (ID1), the specialist always on (ID4) and the per-scene oracle gate on the
 val split, from the val score cache (every vocabulary candidate scored once by the PDM scorer).
 Prints and appends one JSON line to <run>/sweep/results.jsonl.
+
+The gate (ID0) is judged on val without scoring it in-sample: the GPD is fitted on the val hard
+cases' U as the calibrate stage does, and sigma is chosen on one half of val (random, seeded) and
+scored on the other, both ways ("2-fold cross-fit"), for each forgetting budget (none, 5 %, 2 %).
 """
 
 import argparse
@@ -17,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from r2se.config import MineConfig, RefineConfig, apply_overrides, from_dict, to_dict
+from r2se.config import MineConfig
+from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
+from r2se.expansion.gpd import fit_tail, RefineConfig, apply_overrides, from_dict, to_dict
 from r2se.mining.hard_cases import rl_set
 from r2se.refine.trainer import load_ensemble, refine
 from r2se.run import Run, RunConfig
@@ -54,6 +60,21 @@ def main():
     g, s = sv[n, o["generalist_choice"], 6], sv[n, o["specialist_choice"], 6]
     fail = g < 0.5
     last = meta["history"][-1]
+    gc = r.cfg.gate
+    tail = fit_tail(o["uncertainty"][r.difficulty("val")["hard"]], gc.tail, gc.u0)
+    p = tail.cdf(o["uncertainty"])
+    fold = np.random.default_rng(0).permutation(len(val)) % 2  # two halves of val
+    gate_cv = {}
+    for budget in (None, 0.05, 0.02):
+        grid = gate_grid(gc.sigma_grid, budget, gc.specialist_when)
+        gated = np.empty(len(val))
+        for f in (0, 1):
+            fit, ev = fold == f, fold != f
+            sigma = choose_sigma(sigma_sweep(p[fit], s[fit], g[fit], grid, gc.specialist_when), budget)
+            gated[ev] = np.where(decide(p[ev], sigma, gc.specialist_when), s[ev], g[ev])
+        gate_cv["none" if budget is None else f"{budget:g}"] = {
+            "val_ID0": float(gated.mean()), "forget_rate": float(np.mean(gated < g - 1e-9)),
+            "fixed": int((fail & (gated >= 0.5)).sum())}
     res = {"name": name, "overrides": args.set, "hard": int(len(hard)), "rl": int(len(rl["index"])),
            "hard_train_pdms": float(d["F_plan"][hard].mean()), "hard_ceiling": float(d["ceiling"][hard].mean()),
            "val_ID1": float(g.mean()), "val_ID4": float(s.mean()), "val_oracle": float(np.maximum(g, s).mean()),
@@ -64,7 +85,7 @@ def main():
            "changed_share": float(np.mean(o["generalist_choice"] != o["specialist_choice"])),
            "u_val_mean": float(o["uncertainty"].mean()), "u_val_failures": float(o["uncertainty"][fail].mean()),
            "gradnorms_last_epoch": {k: v for k, v in last.items() if k.startswith("gradnorm_")},
-           "refine_seconds": round(seconds, 1)}
+           "gate_cv": gate_cv, "refine_seconds": round(seconds, 1)}
     print(json.dumps(res))
     with open(run_dir / "sweep" / "results.jsonl", "a") as f:
         f.write(json.dumps(res) + "\n")

@@ -135,11 +135,14 @@ class PretrainConfig:
 
 
 def refine_key(cfg: "RefineConfig") -> dict:
-    """``to_dict(cfg)`` as it enters a refinement's resume key: the diffusion settings are left out at
-    their defaults, so checkpoints made before they existed keep their keys."""
+    """``to_dict(cfg)`` as it enters a refinement's resume key: the diffusion settings and the trust
+    region are left out at their defaults, so checkpoints made before they existed keep their keys."""
     d = to_dict(cfg)
     if d.get("diffusion") == to_dict(DiffusionRefineConfig()):
         d.pop("diffusion")
+    if d.get("beta") == 0.0 and d.get("beta_on_hard") is True:  # no trust region: the keys of before it existed
+        d.pop("beta")
+        d.pop("beta_on_hard")
     return d
 
 
@@ -388,6 +391,10 @@ class RefineConfig:
     # imitation target (the vocabulary entry nearest the expert) scores <= imitation_min_pdms
     imitation_on_hard: bool = False
     imitation_min_pdms: float = 0.8
+    # GRPO's KL to the reference policy, here the frozen generalist: beta * KL(pi_k || pi_gen) on the
+    # RL scenes (a trust region against forgetting); beta_on_hard: false keeps it off the hard cases
+    beta: float = 0.0
+    beta_on_hard: bool = True
     bootstrap: bool = True  # each member trains on its own bootstrap resample of the RL set
     seed: int = 0
     threads: int = 2
@@ -411,8 +418,8 @@ class RefineConfig:
             raise ConfigError(f"refine.tau = {self.tau}: the target temperature must be > 0")
         if not 0 <= self.imitation_min_pdms <= 1:
             raise ConfigError(f"refine.imitation_min_pdms = {self.imitation_min_pdms}: a PDMS in [0, 1]")
-        if min(self.w_reward, self.lam, self.alpha_pretrain) < 0:
-            raise ConfigError("refine: w_reward, lam and alpha_pretrain must be >= 0")
+        if min(self.w_reward, self.lam, self.alpha_pretrain, self.beta) < 0:
+            raise ConfigError("refine: w_reward, lam, alpha_pretrain and beta must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -447,6 +454,9 @@ class GateConfig:
     # choose sigma on the validation split (the grid value with the best val PDMS; ties: the larger
     # sigma, i.e. fewer specialist plans); false: use ``sigma`` as given
     choose_sigma: bool = True
+    # with choose_sigma: only the sigmas whose val forget rate (share of val scenes whose PDMS drops against
+    # the generalist) is <= forget_budget compete, 1.0 (the gate closed) among them; None: no budget
+    forget_budget: float | None = None
     sigma_grid: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.9, 0.95)
 
     def __post_init__(self) -> None:
@@ -463,3 +473,6 @@ class GateConfig:
             raise ConfigError("gate.sigma_grid: one or more probabilities in [0, 1]")
         if self.u0 not in ("zero", "min"):
             raise ConfigError(f"gate.u0 = {self.u0!r}: 'zero' or 'min'")
+        if self.forget_budget is not None and not 0 <= self.forget_budget <= 1:
+            raise ConfigError(f"gate.forget_budget = {self.forget_budget}: a share of scenes in [0, 1], or null "
+                              "for no budget")

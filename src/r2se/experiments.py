@@ -98,7 +98,7 @@ class Experiments:
 
     def _ensemble_rows(self, name: str, ens, params: int, seconds: float) -> list[dict]:
         """ID4 (always on) and ID0 (gated: GPD on the val hard cases, sigma chosen on val) of an ensemble."""
-        from r2se.expansion.gate import choose_sigma, decide, sigma_sweep
+        from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
         from r2se.expansion.gpd import fit_tail
 
         gc = self.r.cfg.gate
@@ -108,7 +108,9 @@ class Experiments:
             hv = np.argsort(-ov["uncertainty"], kind="stable")[:3]
         tail = fit_tail(ov["uncertainty"][hv], gc.tail, gc.u0)
         g, sp = self._pdms(ov["generalist_choice"], "val"), self._pdms(ov["specialist_choice"], "val")
-        sigma = choose_sigma(sigma_sweep(tail.cdf(ov["uncertainty"]), sp, g, tuple(gc.sigma_grid), gc.specialist_when))
+        sigma = choose_sigma(sigma_sweep(tail.cdf(ov["uncertainty"]), sp, g,
+                                         gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when),
+                                         gc.specialist_when), gc.forget_budget)
         use = decide(tail.cdf(ot["uncertainty"]), sigma, gc.specialist_when)
         gated = np.where(use, ot["specialist_choice"], ot["generalist_choice"])
         return [self._row(f"{name} ID4", ot["specialist_choice"], params, seconds),
@@ -322,7 +324,7 @@ class Experiments:
         the ensemble of all members so far is scored (ID4) and gated (ID0, GPD on val) after every step."""
         def fn(out: Path) -> list[dict]:
             from r2se.adapters.ensemble import ensemble_mean
-            from r2se.expansion.gate import choose_sigma, decide, sigma_sweep
+            from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
             from r2se.expansion.gpd import fit_tail
             from r2se.expansion.uncertainty import ensemble_uncertainty
             from r2se.mining.hard_cases import rl_set, select_hard
@@ -376,8 +378,9 @@ class Experiments:
                 h = hv if len(hv) >= 3 else np.argsort(-uv, kind="stable")[:3]
                 tail = fit_tail(uv[h], gc.tail, gc.u0)
                 sigma = choose_sigma(sigma_sweep(tail.cdf(uv), self._pdms(spec_v, "val"),
-                                                 self._pdms(gv.argmax(1).numpy(), "val"), tuple(gc.sigma_grid),
-                                                 gc.specialist_when))
+                                                 self._pdms(gv.argmax(1).numpy(), "val"),
+                                                 gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when),
+                                                 gc.specialist_when), gc.forget_budget)
                 use = decide(tail.cdf(ut), sigma, gc.specialist_when)
                 gated = np.where(use, spec_t, gt.argmax(1).numpy())
                 extra = {"step": j + 1, "train_scenes_seen": int(seen.sum()), "hard_cases": int(len(hard)),

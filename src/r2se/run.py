@@ -71,6 +71,9 @@ class RunConfig:
         if self.planner == "diffusion" and self.refine.objective != "dense":  # before any stage runs
             raise ConfigError(f"refine.objective = {self.refine.objective!r}: the diffusion planner's refinement "
                               "implements 'dense' only (a mode term over every mode, a plan term over its own chains)")
+        if self.planner == "diffusion" and self.refine.beta > 0:
+            raise ConfigError(f"refine.beta = {self.refine.beta}: the KL to the generalist is built for vocabulary "
+                              "planners; the diffusion planner's refinement has no trust region yet (set refine.beta=0)")
         if self.planner == "diffusion" and self.refine.device != "cpu":
             raise ConfigError(f"refine.device = {self.refine.device!r}: the diffusion planner's refinement runs on the "
                               "CPU (its plans are scored there at every step); for a GPU elsewhere set pretrain.device "
@@ -109,6 +112,17 @@ def _keyed(cfg) -> dict:
         d["model"].pop("diffusion")  # nor the diffusion head's settings at their defaults (added later)
     if d.get("diffusion") == to_dict(DiffusionRefineConfig()):
         d.pop("diffusion")  # nor the diffusion refinement's (added later)
+    if d.get("beta") == 0.0 and d.get("beta_on_hard") is True:
+        d.pop("beta")  # nor the refinement's trust region when it is off (added later)
+        d.pop("beta_on_hard")
+    return d
+
+
+def _gate_keyed(gate) -> dict:
+    """The gate config as it enters a stage key: no forgetting budget is left out (added later)."""
+    d = to_dict(gate)
+    if d.get("forget_budget") is None:
+        d.pop("forget_budget", None)
     return d
 
 
@@ -198,7 +212,7 @@ class Run:
         c = self.cfg
         parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [_keyed(c.pretrain), c.planner],
                  "mine": [to_dict(c.mine)], "refine": [_keyed(c.refine), c.ablations],
-                 "calibrate": [to_dict(c.gate)], "evaluate": [to_dict(c.gate), c.sigma_sweep], "report": [1]}
+                 "calibrate": [_gate_keyed(c.gate)], "evaluate": [_gate_keyed(c.gate), c.sigma_sweep], "report": [1]}
         return parts[stage]
 
     def _marker(self, stage: str) -> dict | None:
@@ -585,7 +599,7 @@ class Run:
         ``gate.fit_on = "val"``: the hard cases are the validation scenes that the mining rule (same F,
         eps and ceiling filter) selects for the generalist, held out from refinement; "train": the mined
         training hard cases themselves (in-sample: the adapters were fitted on them)."""
-        from r2se.expansion.gate import choose_sigma, sigma_sweep
+        from r2se.expansion.gate import choose_sigma, gate_grid, sigma_sweep
         from r2se.expansion.gpd import TAILS, fit_tail
         from r2se.report import plot_gpd
 
@@ -623,10 +637,12 @@ class Run:
         # sigma on the validation split: PDMS of the gated plan per grid value (the val score cache, or online)
         g, sp = self.pair_pdms("val", ov)
         p = tails[gc.tail].cdf(ov["uncertainty"])  # the gate's tail, fitted above
-        sweep = sigma_sweep(p, sp, g, tuple(gc.sigma_grid) + (gc.sigma,), gc.specialist_when)
-        chosen = choose_sigma([r for r in sweep if r["sigma"] in gc.sigma_grid]) if gc.choose_sigma else gc.sigma
+        grid = gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when)
+        sweep = sigma_sweep(p, sp, g, grid + (gc.sigma,), gc.specialist_when)
+        chosen = choose_sigma([r for r in sweep if r["sigma"] in grid], gc.forget_budget) if gc.choose_sigma \
+            else gc.sigma
         gate = {"format": "r2se.gate/1", "sigma": chosen, "chosen_on": "val" if gc.choose_sigma else "config",
-                "tail": gc.tail, "fit_on": gc.fit_on, "n_hard": int(len(u)), "val_ID1": float(g.mean()),
+                "tail": gc.tail, "fit_on": gc.fit_on, "forget_budget": gc.forget_budget, "n_hard": int(len(u)), "val_ID1": float(g.mean()),
                 "val_ID4": float(sp.mean()), "val_oracle": float(np.maximum(g, sp).mean()), "val_sweep": sweep,
                 "hard_val_index": hard_val.tolist() if gc.fit_on == "val" else None}
         _write_json(out / "gate.json", gate)

@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy import stats
 
-from r2se.expansion.gate import choose_sigma, decide, sigma_sweep
+from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
 from r2se.expansion.gpd import TAILS, TailModel, fit_tail
 from r2se.expansion.uncertainty import ensemble_uncertainty
 
@@ -81,3 +81,22 @@ def test_sigma_sweep_and_choice_hand_values():
     assert [r["specialist_share"] for r in sweep] == [1.0, 2 / 3, 1 / 3, 0.0]
     assert choose_sigma(sweep) == 0.6  # best 2/3 at sigma 0 and 0.6: the larger wins
     assert choose_sigma([{"sigma": 0.2, "PDMS": 0.5}, {"sigma": 0.7, "PDMS": 0.5}]) == 0.7  # tie: fewer specialist
+
+
+def test_forget_budget_hand_values():
+    p = np.array([0.1, 0.5, 0.9, 0.95])
+    gen = np.array([0.9, 0.9, 0.2, 0.5])
+    spec = np.array([0.8, 1.0, 1.0, 0.4])  # gains on scenes 1, 2; drops on 0 and 3
+    grid = gate_grid((0.0, 0.3, 0.6), 0.3)
+    assert grid == (0.0, 0.3, 0.6, 1.0)  # the closed gate joins the grid under a budget
+    assert gate_grid((0.0, 0.3), None) == (0.0, 0.3) and gate_grid((0.0,), 0.1, "cdf_below") == (0.0,)
+    sweep = sigma_sweep(p, spec, gen, grid)
+    # sigma 0: all specialist, forget 2/4; 0.3: scenes 1-3, forget 1/4; 0.6: scenes 2, 3, forget 1/4; 1.0: none, 0
+    assert [r["forget"] for r in sweep] == [0.5, 0.25, 0.25, 0.0]
+    pd = [r["PDMS"] for r in sweep]
+    assert pd == pytest.approx([0.8, 0.825, 0.8, 0.625])
+    assert choose_sigma(sweep) == 0.3  # no budget: the best PDMS
+    assert choose_sigma(sweep, 0.25) == 0.3  # within budget
+    assert choose_sigma(sweep, 0.1) == 1.0  # only the closed gate forgets <= 10 %
+    no_closed = [r for r in sweep if r["sigma"] < 1.0]
+    assert choose_sigma(no_closed, 0.1) == 0.3  # nothing within budget: the least forgetting (0.3, 0.6), best PDMS

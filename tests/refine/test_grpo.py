@@ -2,9 +2,11 @@
 
 import math
 
+import pytest
 import torch
 
-from r2se.refine.grpo import advantages, cost, dense_loss, group_advantages, grpo_loss, target_loss
+from r2se.refine.grpo import (advantages, cost, dense_loss, group_advantages, grpo_loss, reference_kl,
+                             target_loss)
 
 
 def test_group_advantages_hand_values():
@@ -88,3 +90,18 @@ def test_target_loss_hand_values():
     assert abs(st["target_reward"] - 0.9) < 1e-6 and abs(st["expected_reward"] - 0.5) < 1e-6
     loss.backward()
     assert torch.allclose(logits.grad[0], torch.tensor([0.5 - 0.9, 0.5 - 0.1]), atol=1e-6)
+
+
+def test_reference_kl_hand_values_and_gradient():
+    # p = (1/2, 1/2), q = (1/4, 3/4): KL(p || q) = 1/2 ln 2 + 1/2 ln(2/3) = 0.143841...
+    lp = torch.log(torch.tensor([[0.5, 0.5], [0.25, 0.75]])).requires_grad_(True)
+    lq = torch.log(torch.tensor([[0.25, 0.75], [0.25, 0.75]]))
+    kl = reference_kl(lp, lq)
+    assert kl[0].item() == pytest.approx(0.5 * math.log(2) + 0.5 * math.log(2 / 3), abs=1e-6)
+    assert kl[1].item() == pytest.approx(0.0, abs=1e-7)  # the reference itself: no divergence
+    # d KL / d log p_m = p_m (log p_m - log q_m + 1); at p = q it is p_m (the normalisation's direction)
+    kl.sum().backward()
+    g = lp.grad
+    assert g[0, 0].item() == pytest.approx(0.5 * (math.log(2) + 1), abs=1e-6)
+    assert g[0, 1].item() == pytest.approx(0.5 * (math.log(2 / 3) + 1), abs=1e-6)
+    assert g[1].tolist() == pytest.approx([0.25, 0.75], abs=1e-6)

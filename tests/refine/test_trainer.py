@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from r2se import pipeline
-from r2se.config import AdapterConfig, ModelConfig, PretrainConfig, RefineConfig
+from r2se.config import AdapterConfig, ConfigError, ModelConfig, PretrainConfig, RefineConfig
 from r2se.planner.imitation import load_planner, pretrain
 from r2se.refine.trainer import imitation_weights, load_ensemble, refine
 
@@ -78,3 +78,37 @@ def test_dense_objective_refines_and_logs_gradient_shares(setup):
     refine(off, path, fs, rl, scores, out / "dense0", progress=False, tensorboard=False)
     h0 = load_ensemble(path, out / "dense0" / "adapters.safetensors")[1]["history"][-1]
     assert h0["gradnorm_reward"] == 0.0 and h0["gradnorm_cost"] == 0.0
+
+
+def _mean_kl_to_generalist(path, adapters, fs, idx):
+    """Mean over the K members and the scenes ``idx`` of KL(pi_k || pi_gen)."""
+    from r2se.planner.imitation import observation
+
+    ens, _ = load_ensemble(path, adapters)
+    with torch.no_grad():
+        lp = ens.members(observation(fs, idx))[0]  # [K + 1, B, M]
+    return float((lp[1:].exp() * (lp[1:] - lp[:1])).sum(-1).mean())
+
+
+def test_trust_region_keeps_members_near_the_generalist(setup):
+    out, fs, scores, rl = setup
+    path = out / "gen" / "model.safetensors"
+    base = dict(adapters=AdapterConfig(k=2, rank=4), epochs=3, batch_size=8, objective="dense", lr=5e-2, threads=1)
+    refine(RefineConfig(**base), path, fs, rl, scores, out / "tr0", progress=False, tensorboard=False)
+    refine(RefineConfig(**base, beta=20.0), path, fs, rl, scores, out / "tr5", progress=False, tensorboard=False)
+    kl0 = _mean_kl_to_generalist(path, out / "tr0" / "adapters.safetensors", fs, rl)
+    kl5 = _mean_kl_to_generalist(path, out / "tr5" / "adapters.safetensors", fs, rl)
+    assert 0 < kl5 < 0.7 * kl0, (kl0, kl5)  # measured: about half
+    h = load_ensemble(path, out / "tr5" / "adapters.safetensors")[1]["history"][-1]
+    assert h["gradnorm_reference_kl"] > 0 and h["reference_kl"] > 0
+    h0 = load_ensemble(path, out / "tr0" / "adapters.safetensors")[1]["history"][-1]
+    assert h0["gradnorm_reference_kl"] == 0.0
+
+
+def test_trust_region_config():
+    with pytest.raises(ConfigError, match="beta"):
+        RefineConfig(beta=-1.0)
+    from r2se.config import refine_key
+
+    assert "beta" not in refine_key(RefineConfig())  # off: the resume keys of before it existed
+    assert refine_key(RefineConfig(beta=0.5))["beta"] == 0.5

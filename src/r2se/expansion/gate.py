@@ -31,19 +31,37 @@ def decide(p_tail: np.ndarray, sigma: float, specialist_when: str = "cdf_above")
 
 def sigma_sweep(p_tail: np.ndarray, pdms_specialist: np.ndarray, pdms_generalist: np.ndarray,
                 grid: tuple[float, ...], specialist_when: str = "cdf_above") -> list[dict]:
-    """Per sigma of ``grid``: the mean PDMS of the gated plan and the specialist's share (arrays [N])."""
+    """Per sigma of ``grid``: the mean PDMS of the gated plan, the specialist's share and the forget
+    rate (the share of scenes whose gated PDMS is below the generalist's); arrays [N]."""
     out = []
     for sigma in sorted(set(float(x) for x in grid)):
         use = decide(p_tail, sigma, specialist_when)
-        out.append({"sigma": sigma, "PDMS": float(np.where(use, pdms_specialist, pdms_generalist).mean()),
-                    "specialist_share": float(use.mean())})
+        pd = np.where(use, pdms_specialist, pdms_generalist)
+        out.append({"sigma": sigma, "PDMS": float(pd.mean()), "specialist_share": float(use.mean()),
+                    "forget": float(np.mean(pd < np.asarray(pdms_generalist) - 1e-9))})
     return out
 
 
-def choose_sigma(sweep: list[dict]) -> float:
-    """The sigma with the best PDMS; among ties the largest (the fewest specialist plans)."""
-    best = max(r["PDMS"] for r in sweep)
-    return max(r["sigma"] for r in sweep if r["PDMS"] >= best - 1e-12)
+def choose_sigma(sweep: list[dict], forget_budget: float | None = None) -> float:
+    """The sigma with the best PDMS; among ties the largest (the fewest specialist plans). With a
+    ``forget_budget``, only the sigmas whose forget rate is <= the budget compete; if none is, the
+    one that forgets least (then the best PDMS, then the largest sigma)."""
+    rows = sweep
+    if forget_budget is not None:
+        rows = [r for r in sweep if r["forget"] <= forget_budget + 1e-12]
+        if not rows:
+            least = min(r["forget"] for r in sweep)
+            rows = [r for r in sweep if r["forget"] <= least + 1e-12]
+    best = max(r["PDMS"] for r in rows)
+    return max(r["sigma"] for r in rows if r["PDMS"] >= best - 1e-12)
+
+
+def gate_grid(grid: tuple[float, ...], forget_budget: float | None, specialist_when: str = "cdf_above") -> tuple:
+    """The sigmas the gate chooses among: ``grid``, plus 1.0 (the gate closed: the generalist everywhere)
+    when a forgetting budget may need it and the specialist plays above sigma."""
+    if forget_budget is not None and specialist_when == "cdf_above":
+        return tuple(sorted(set(grid) | {1.0}))
+    return tuple(grid)
 
 
 class R2SEPlanner(Planner):

@@ -30,7 +30,7 @@ from r2se.planner.checkpoint import compute_platform, read_checkpoint, save_chec
 from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import observation
 from r2se.planner.losses import kl_divergence, soft_target
-from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss
+from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, reference_kl
 from r2se.refine.trainer import (expert_target_pdms, gradient_shares, imitation_weights, member_orders,
                                  resume_adapters)
 
@@ -68,6 +68,7 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
     if hard_index is not None:
         is_hard[np.asarray(hard_index, dtype=np.int64)] = True
     w_imi = imitation_weights(expert_target_pdms(vocabulary, fs.expert, scores), is_hard, cfg)
+    w_ref = np.where(is_hard & (not cfg.beta_on_hard), 0.0, 1.0).astype(np.float32)  # the trust region's mask
     rl_index = np.asarray(rl_index, dtype=np.int64)
     s_b = cfg.batch_size
     steps = int(np.ceil(len(rl_index) / s_b))
@@ -126,15 +127,23 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
             l_rl, st = dense_loss(lp_m, rewards, costs, cfg.w_reward, cfg.lam)
             target = soft_target(voc, torch.from_numpy(fs.expert[flat]), sigma)  # [K S, M]
             l_kl = (torch.from_numpy(w_imi[flat]) * kl_divergence(target, lp_m)).mean()
-            loss = k * (l_rl + cfg.alpha_pretrain * l_kl)
+            l_ref = torch.zeros(())
+            if cfg.beta > 0:  # GRPO's KL to the frozen planner (outside ``stacked`` the LoRA layers are off)
+                with torch.no_grad():
+                    ref = (ens.planner.forward_from_prefix(pre[torch.from_numpy(row_of[flat])]) if pre is not None
+                           else ens.planner(observation(fs, flat))).log_probs  # [K S, M]
+                l_ref = (torch.from_numpy(w_ref[flat]) * reference_kl(lp_m, ref)).mean()
+            loss = k * (l_rl + cfg.alpha_pretrain * l_kl + cfg.beta * l_ref)
             if step == 0:  # each term's share of the adapters' gradient, once per epoch
                 shares = gradient_shares({"reward": k * dense_loss(lp_m, rewards, costs, cfg.w_reward, 0.0)[0],
                                           "cost": k * dense_loss(lp_m, rewards, costs, 0.0, cfg.lam)[0],
-                                          "imitation_kl": k * cfg.alpha_pretrain * l_kl}, params)
+                                          "imitation_kl": k * cfg.alpha_pretrain * l_kl,
+                                          "reference_kl": k * cfg.beta * l_ref}, params)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             for n, v in {"loss": float(loss.detach()), "rl": float(l_rl.detach()), "kl": float(l_kl.detach()),
+                         "reference_kl": float(l_ref.detach()),
                          "reward_mean": float(rewards.mean()), **st}.items():
                 sums[n] = sums.get(n, 0.0) + v
             bar.update(1)

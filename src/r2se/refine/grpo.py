@@ -27,6 +27,11 @@ over the M candidates, and the member is fitted to it by cross-entropy (as AWR /
 gradient pi - pi* moves probability to good candidates that the generalist rates unlikely, which
 the exact policy gradient (proportional to pi) barely does.
 
+``reference_kl`` is GRPO's beta term with the frozen generalist as the reference policy:
+KL(pi_k || pi_gen) = sum_m pi_m (log pi_m - log pi_gen,m), exact over the M candidates (TRL estimates
+it per sampled completion). Weighted by ``refine.beta`` it is a trust region that keeps the member
+near the generalist where the reward does not pay for a change.
+
 Group statistics as TRL's GRPO (unbiased std over the G rewards); a group whose rewards are all
 equal has zero reward advantage (and counts in the logged "zero-variance" fraction). The cost is
 centred within the group so that it acts as a constraint on the relative choice, not a uniform
@@ -85,6 +90,11 @@ def target_loss(log_probs: Tensor, log_probs_gen: Tensor, rewards: Tensor, costs
              "target_reward": float((target * rewards).sum(1).mean()),
              "zero_var_frac": float((rewards.std(dim=1) < 1e-6).float().mean())}
     return loss, stats
+
+
+def reference_kl(log_probs: Tensor, log_probs_ref: Tensor) -> Tensor:
+    """KL(pi || pi_ref) per scene [S] for log-probs [S, M] over the same M candidates (pi_ref is not trained)."""
+    return (log_probs.exp() * (log_probs - log_probs_ref.detach())).sum(dim=1)
 
 
 def grpo_loss(logp_new: Tensor, logp_old: Tensor, rewards: Tensor, costs: Tensor, w_reward: float = 1.0,

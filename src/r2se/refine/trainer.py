@@ -7,9 +7,11 @@ policy (one gradient step per batch); with "sampled", G candidates drawn from it
 (``torch.Generator`` seeded by (seed, epoch, step)) and ``inner_steps`` gradient steps of
 
     L = L_RL (GRPO, :mod:`r2se.refine.grpo`) + alpha_pretrain * (m_imi KL(pi_exp || pi_k) + sub-score BCE)
+        + beta * m_ref KL(pi_k || pi_gen)
 
 on its adapters only. m_imi is AlgEngine's imitation mask (``imitation_weights``): off on the hard
-cases and where the imitation target itself fails. Once per epoch the gradient norm of each term
+cases and where the imitation target itself fails; m_ref keeps GRPO's KL to the frozen generalist
+off the hard cases when ``beta_on_hard`` is false. Once per epoch the gradient norm of each term
 (reward, cost, imitation KL, sub-score BCE) is logged, so the history shows what drives the update. The generalist (encoder, heads, base weights) is frozen; the perception
 loss has no gradient with respect to planning-head adapters and is therefore not recomputed.
 One batched head pass evaluates all members. Checkpoint after every epoch (resumable).
@@ -35,7 +37,7 @@ from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import load_planner, observation
 from r2se.planner.losses import CACHE_TO_HEADS, kl_divergence, soft_target, subscore_loss
 from r2se.planner.model import Generalist
-from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, grpo_loss, target_loss
+from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, grpo_loss, reference_kl, target_loss
 
 log = logging.getLogger("r2se.refine")
 
@@ -185,7 +187,8 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     row_of[uniq] = np.arange(len(uniq))
     pre_tokens, pre_ego, pre_q = precompute(generalist, fs, uniq)
     pre_lp_gen = None
-    if cfg.objective == "dense_target":  # the generalist's own policy on the RL scenes (adapters still zero)
+    if cfg.objective == "dense_target" or cfg.beta > 0:  # the generalist's own policy on the RL scenes
+        # (outside ``stacked`` the LoRA layers are the generalist alone, also after a resume)
         with torch.no_grad():
             pre_lp_gen = torch.cat([generalist.plan_suffix(None if pre_q is None else pre_q[i:i + 256],
                                                            pre_tokens[i:i + 256], pre_ego[i:i + 256])[0]
@@ -197,6 +200,9 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
         is_hard[np.asarray(hard_index, dtype=np.int64)] = True
     w_imi = imitation_weights(expert_target_pdms(vocab.numpy(), fs.expert, scores), is_hard, cfg)  # [N]
     rl_w = w_imi[np.asarray(rl_index)]
+    w_ref = np.ones(len(fs), dtype=np.float32)  # the trust region's mask: off the hard cases unless beta_on_hard
+    if not cfg.beta_on_hard:
+        w_ref[is_hard] = 0.0
     log.info("refine: %d RL scenes, imitation kept on %d (%.0f %%)", len(rl_index), int(rl_w.sum()), 100 * rl_w.mean())
     inner_steps = 1 if cfg.objective != "sampled" else cfg.inner_steps  # no sampling: one step per batch
     bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=f"refine K={k}", unit="step",
@@ -261,18 +267,24 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                 l_kl = (kl_w * kl_divergence(target, imi)).mean()
                 l_sc = subscore_loss(heads["subscore_logits"][s:], sc_t, w_sc) if "subscore_logits" in heads \
                     else torch.zeros(())
-                loss = l_rl + cfg.alpha_pretrain * k * (l_kl + l_sc)
+                l_ref = torch.zeros(())
+                if cfg.beta > 0:  # GRPO's KL to the reference policy (the frozen generalist), exact over M
+                    ref_w = torch.from_numpy(w_ref[flat]).to(dev)  # [K S]
+                    l_ref = (ref_w * reference_kl(lp_m, pre_lp_gen[rows])).mean()
+                loss = l_rl + cfg.alpha_pretrain * k * (l_kl + l_sc) + cfg.beta * k * l_ref
                 if step == 0 and inner == 0:  # each term's share of the adapters' gradient, once per epoch
                     shares = gradient_shares({"reward": rl_terms(cfg.w_reward, 0.0)[0] * k,
                                               "cost": rl_terms(0.0, cfg.lam)[0] * k,
                                               "imitation_kl": cfg.alpha_pretrain * k * l_kl,
-                                              "subscore_bce": cfg.alpha_pretrain * k * l_sc}, params)
+                                              "subscore_bce": cfg.alpha_pretrain * k * l_sc,
+                                              "reference_kl": cfg.beta * k * l_ref}, params)
                 opt.zero_grad(set_to_none=True)
                 (loss * share if world.distributed else loss).backward()
                 world.sum_gradients(params)  # the gradient of the global batch mean (no-op in one process)
                 opt.step()
             parts = {"loss": float(loss.detach()), "rl": float(l_rl.detach()) / k, "kl": float(l_kl.detach()),
-                     "subscore_bce": float(l_sc.detach()), "reward_mean": float(rewards.mean()),
+                     "subscore_bce": float(l_sc.detach()), "reference_kl": float(l_ref.detach()),
+                     "reward_mean": float(rewards.mean()),
                      **st, **{f"sample_{n}": float(sub[..., c].mean()) for n, c in
                               zip(("NC", "DAC", "DDC", "TTC", "EP", "C"), range(6))}}
             if world.distributed:  # batch means over all processes (gradient norms stay rank 0's own)
