@@ -16,5 +16,7 @@ refine:
   alpha_pretrain: 2.0
   imitation_on_hard: false
   imitation_min_pdms: 0.8
+  beta: 1.0
+  beta_on_hard: false
   adapters: {k: 6, rank: 16}
-gate: {tail: gpd, specialist_when: cdf_above, fit_on: val, choose_sigma: true}
+gate: {tail: gpd, specialist_when: cdf_above, fit_on: val, choose_sigma: true, forget_budget: 0.02}

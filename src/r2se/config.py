@@ -392,9 +392,11 @@ class RefineConfig:
     imitation_on_hard: bool = False
     imitation_min_pdms: float = 0.8
     # GRPO's KL to the reference policy, here the frozen generalist: beta * KL(pi_k || pi_gen) on the
-    # RL scenes (a trust region against forgetting); beta_on_hard: false keeps it off the hard cases
-    beta: float = 0.0
-    beta_on_hard: bool = True
+    # RL scenes (a trust region against forgetting); beta_on_hard: false keeps it off the hard cases.
+    # Chosen on the val splits of seeds 0-2 (0, 0.3, 1, 3; on / off the hard cases; docs/refinement.md).
+    # The diffusion planner's refinement has none (it warns and runs without).
+    beta: float = 1.0
+    beta_on_hard: bool = False
     bootstrap: bool = True  # each member trains on its own bootstrap resample of the RL set
     seed: int = 0
     threads: int = 2
@@ -455,8 +457,9 @@ class GateConfig:
     # sigma, i.e. fewer specialist plans); false: use ``sigma`` as given
     choose_sigma: bool = True
     # with choose_sigma: only the sigmas whose val forget rate (share of val scenes whose PDMS drops against
-    # the generalist) is <= forget_budget compete, 1.0 (the gate closed) among them; None: no budget
-    forget_budget: float | None = None
+    # the generalist) is <= forget_budget compete, 1.0 (the gate closed) among them; None: no budget.
+    # 0.02 is the forgetting target itself; cross-fitted on val (seeds 0-2) it cost 0.06 PDMS (docs/refinement.md)
+    forget_budget: float | None = 0.02
     sigma_grid: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.9, 0.95)
 
     def __post_init__(self) -> None:

@@ -71,9 +71,6 @@ class RunConfig:
         if self.planner == "diffusion" and self.refine.objective != "dense":  # before any stage runs
             raise ConfigError(f"refine.objective = {self.refine.objective!r}: the diffusion planner's refinement "
                               "implements 'dense' only (a mode term over every mode, a plan term over its own chains)")
-        if self.planner == "diffusion" and self.refine.beta > 0:
-            raise ConfigError(f"refine.beta = {self.refine.beta}: the KL to the generalist is built for vocabulary "
-                              "planners; the diffusion planner's refinement has no trust region yet (set refine.beta=0)")
         if self.planner == "diffusion" and self.refine.device != "cpu":
             raise ConfigError(f"refine.device = {self.refine.device!r}: the diffusion planner's refinement runs on the "
                               "CPU (its plans are scored there at every step); for a GPU elsewhere set pretrain.device "

@@ -93,8 +93,9 @@ def _mean_kl_to_generalist(path, adapters, fs, idx):
 def test_trust_region_keeps_members_near_the_generalist(setup):
     out, fs, scores, rl = setup
     path = out / "gen" / "model.safetensors"
-    base = dict(adapters=AdapterConfig(k=2, rank=4), epochs=3, batch_size=8, objective="dense", lr=5e-2, threads=1)
-    refine(RefineConfig(**base), path, fs, rl, scores, out / "tr0", progress=False, tensorboard=False)
+    base = dict(adapters=AdapterConfig(k=2, rank=4), epochs=3, batch_size=8, objective="dense", lr=5e-2, threads=1,
+                beta_on_hard=True)
+    refine(RefineConfig(**base, beta=0.0), path, fs, rl, scores, out / "tr0", progress=False, tensorboard=False)
     refine(RefineConfig(**base, beta=20.0), path, fs, rl, scores, out / "tr5", progress=False, tensorboard=False)
     kl0 = _mean_kl_to_generalist(path, out / "tr0" / "adapters.safetensors", fs, rl)
     kl5 = _mean_kl_to_generalist(path, out / "tr5" / "adapters.safetensors", fs, rl)
@@ -110,5 +111,5 @@ def test_trust_region_config():
         RefineConfig(beta=-1.0)
     from r2se.config import refine_key
 
-    assert "beta" not in refine_key(RefineConfig())  # off: the resume keys of before it existed
+    assert "beta" not in refine_key(RefineConfig(beta=0.0, beta_on_hard=True))  # off: the keys of before it existed
     assert refine_key(RefineConfig(beta=0.5))["beta"] == 0.5

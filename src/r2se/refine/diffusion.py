@@ -39,6 +39,7 @@ LoRA layers' member-major layout; block 0 is the frozen planner, unused).
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import Iterable, Protocol
 
@@ -107,6 +108,10 @@ def refine_diffusion(cfg: RefineConfig, planner, fs: FeatureSet, rl_index: np.nd
     if cfg.device != "cpu":
         raise ConfigError(f"refine.device = {cfg.device!r}: the diffusion planner's refinement runs on the CPU "
                           "(its plans are scored on the CPU at every step); use refine.device=cpu")
+    if cfg.beta > 0:  # validated for the vocabulary planners only (docs/refinement.md)
+        log.warning("refine.beta = %g: the diffusion planner's refinement has no trust region yet; it runs "
+                    "without the KL to the generalist", cfg.beta)
+        cfg = replace(cfg, beta=0.0, beta_on_hard=True)
     torch.set_num_threads(cfg.threads)
     k, s_b = cfg.adapters.k, cfg.batch_size
     ens = GenericEnsemble(planner, k, cfg.adapters.rank, cfg.adapters.seed)
