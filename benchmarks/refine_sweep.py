@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from r2se.config import MineConfig
+from r2se.config import MineConfig, RefineConfig, apply_overrides, from_dict, to_dict
 from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
-from r2se.expansion.gpd import fit_tail, RefineConfig, apply_overrides, from_dict, to_dict
+from r2se.expansion.gpd import fit_tail
 from r2se.mining.hard_cases import rl_set
 from r2se.refine.trainer import load_ensemble, refine
 from r2se.run import Run, RunConfig

@@ -639,7 +639,8 @@ class Run:
         chosen = choose_sigma([r for r in sweep if r["sigma"] in grid], gc.forget_budget) if gc.choose_sigma \
             else gc.sigma
         gate = {"format": "r2se.gate/1", "sigma": chosen, "chosen_on": "val" if gc.choose_sigma else "config",
-                "tail": gc.tail, "fit_on": gc.fit_on, "forget_budget": gc.forget_budget, "n_hard": int(len(u)), "val_ID1": float(g.mean()),
+                "tail": gc.tail, "fit_on": gc.fit_on, "forget_budget": gc.forget_budget, "n_hard": int(len(u)),
+                "val_ID1": float(g.mean()),
                 "val_ID4": float(sp.mean()), "val_oracle": float(np.maximum(g, sp).mean()), "val_sweep": sweep,
                 "hard_val_index": hard_val.tolist() if gc.fit_on == "val" else None}
         _write_json(out / "gate.json", gate)
