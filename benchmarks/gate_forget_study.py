@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se.experiments import Experiments
-from r2se.expansion.gate import decide
+from r2se.expansion.gate import choose_sigma, decide, sigma_sweep
 from r2se.expansion.gpd import fit_tail
 
 BUDGETS = (None, 0.05, 0.02, 0.01)
@@ -32,17 +32,12 @@ def study(run: str) -> list[dict]:
     gv, sv = ex._pdms(ov["generalist_choice"], "val"), ex._pdms(ov["specialist_choice"], "val")
     gt, st = ex._pdms(ot["generalist_choice"]), ex._pdms(ot["specialist_choice"])
     pv, pt = tail.cdf(ov["uncertainty"]), tail.cdf(ot["uncertainty"])
-    grid = sorted(set(gc.sigma_grid) | {1.0})
-    val_rows = []
-    for sigma in grid:
-        use = decide(pv, sigma, gc.specialist_when)
-        pd = np.where(use, sv, gv)
-        val_rows.append({"sigma": sigma, "PDMS": float(pd.mean()), "forget": float(np.mean(pd < gv - 1e-9))})
+    grid = tuple(sorted(set(gc.sigma_grid) | {1.0}))  # 1.0: the gate closed, for every budget row alike
+    val_rows = sigma_sweep(pv, sv, gv, grid, gc.specialist_when)  # the calibrate stage's sweep and choice rule
     out = []
     for budget in BUDGETS:
-        ok = [r for r in val_rows if budget is None or r["forget"] <= budget]
-        best = max(r["PDMS"] for r in ok)
-        sigma = max(r["sigma"] for r in ok if r["PDMS"] >= best - 1e-12)  # ties: fewer specialist plans
+        sigma = choose_sigma(val_rows, budget)
+        best = next(r["PDMS"] for r in val_rows if r["sigma"] == sigma)
         use = decide(pt, sigma, gc.specialist_when)
         pd = np.where(use, st, gt)
         out.append({"run": run, "budget": budget, "sigma": sigma, "val_PDMS": best,

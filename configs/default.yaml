@@ -7,7 +7,7 @@ pretrain:
   lr: 0.002
   sigma: 0.5
   model: {d_model: 64, n_heads: 4, d_ffn: 128, n_decoder_layers: 3, selection: hydra}
-mine: {beta_per: 0.1, beta_ent: 0.01, eps_percent: 5.0, min_ceiling: 0.8, clip_halfwidth: 2, n_normal_clips: 2, retrieval: same_log}
+mine: {beta_per: 0.1, beta_ent: 0.01, eps_percent: 10.0, min_ceiling: 0.8, clip_halfwidth: 2, n_normal_clips: 2, retrieval: same_log}
 refine:
   objective: dense
   epochs: 12

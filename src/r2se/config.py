@@ -305,7 +305,9 @@ class MineConfig:
 
     beta_per: float = 0.1
     beta_ent: float = 0.01
-    eps_percent: float = 5.0  # D_hard = scenes with F_X at or above the (100 - eps) percentile (val: 1, 5, 10)
+    # D_hard = scenes with F_X at or above the (100 - eps) percentile; 10 chosen on the val splits of seeds
+    # 0-2 with the trust region (5, 10, 20 tried; docs/refinement.md); 5 before it (1, 5, 10 tried)
+    eps_percent: float = 10.0
     # a hard case must be fixable: some vocabulary plan scores >= min_ceiling (its best-of-M PDMS, the
     # "ceiling"); 0 keeps every scene eligible (the paper's rule, which on this benchmark mines ties at PDMS 0)
     min_ceiling: float = 0.8
