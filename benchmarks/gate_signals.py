@@ -11,13 +11,17 @@ computed (larger = "let the specialist plan"):
 * ``margin_gen``: log pi_gen(a_spec) - log pi_gen(a_gen), the generalist's view of the same swap;
 * ``pred_spec`` / ``pred_gen``: the predicted PDMS of a_spec minus that of a_gen, from the specialist's
   (members' mean) or the generalist's sub-score head, NC DAC (5 TTC + 2 C + 5 EP) / 12;
+* ``doubt_spec`` / ``doubt_gen``: 1 - the predicted PDMS of the generalist's own plan a_gen, by the
+  specialist's or the generalist's sub-score head (a failure detector: large where the plan looks bad);
 * ``agree``: the share of the K members whose own choice is a_spec;
 * ``entropy_gen``: the generalist's policy entropy; ``disp_end``: the distance (m) between the two
   plans' final poses;
-* ``logistic``: a logistic regression on all of the above (log U), fitted on one half.
+* ``logistic``: a logistic regression on all of the above (log U), fitted on one half;
+* ``U&doubt_spec``, ``U&doubt_gen``: the AND gate of U and a doubt signal, both thresholds chosen
+  together on one half.
 
 Each signal is judged by its AUROC for "the specialist's plan scores higher" among the scenes where
-the two plans differ, and as a gate: the threshold is chosen on one random half of val (best PDMS,
+the two plans differ, by its AUROC for "the generalist fails" (PDMS < 0.5) over all scenes, and as a gate: the threshold is chosen on one random half of val (best PDMS,
 optionally under a 2 % forgetting budget), scored on the other half, both ways, over 5 random
 splits ("cross-fitted"). Test is never read.
 """
@@ -38,7 +42,8 @@ from r2se.planner.imitation import observation
 from r2se.refine.trainer import load_ensemble
 from r2se.run import Run, RunConfig
 
-SIGNALS = ("U", "margin_spec", "margin_gen", "pred_spec", "pred_gen", "agree", "entropy_gen", "disp_end")
+SIGNALS = ("U", "margin_spec", "margin_gen", "pred_spec", "pred_gen", "doubt_spec", "doubt_gen", "agree", "entropy_gen",
+           "disp_end")
 BUDGETS = (None, 0.02)
 
 
@@ -70,6 +75,8 @@ def val_signals(run_dir: Path) -> dict[str, np.ndarray]:
             rows["margin_gen"].append((lp[0][b, s] - lp[0][b, g]).numpy())
             rows["pred_spec"].append((pps[b, s] - pps[b, g]).numpy())
             rows["pred_gen"].append((pp[0][b, s] - pp[0][b, g]).numpy())
+            rows["doubt_spec"].append((1 - pps[b, g]).numpy())
+            rows["doubt_gen"].append((1 - pp[0][b, g]).numpy())
             rows["agree"].append((lp[1:].argmax(2) == s[None]).float().mean(0).numpy())
             rows["entropy_gen"].append(-(lp[0].exp() * lp[0]).sum(1).numpy())
     o = {k: np.concatenate(v) for k, v in rows.items()}
@@ -101,8 +108,22 @@ def logistic_fit(x: np.ndarray, y: np.ndarray, l2: float = 1.0) -> np.ndarray:
     return minimize(f, np.zeros(xa.shape[1]), jac=True, method="L-BFGS-B").x
 
 
+def choose_pair(x1: np.ndarray, x2: np.ndarray, g: np.ndarray, s: np.ndarray, budget: float | None,
+                n: int = 21) -> tuple[float, float]:
+    """Thresholds (t1, t2) of the AND gate "x1 > t1 and x2 > t2": best PDMS under the budget, on a quantile grid."""
+    best = (g.mean(), np.inf, np.inf)
+    q = np.linspace(0, 1, n)
+    for t1 in np.unique(np.quantile(x1, q)):
+        for t2 in np.unique(np.quantile(x2, q)):
+            pd = np.where((x1 > t1) & (x2 > t2), s, g)
+            if budget is None or np.mean(pd < g - 1e-9) <= budget:
+                best = max(best, (pd.mean(), t1, t2))
+    return best[1], best[2]
+
+
 def cross_fit(o: dict, signal: str, budget: float | None, reps: int = 5) -> tuple[float, float]:
-    """Mean over ``reps`` random 2-fold splits of (gated val PDMS, forget rate), threshold chosen on the other half."""
+    """Mean over ``reps`` random 2-fold splits of (gated val PDMS, forget rate), threshold chosen on the other half.
+    ``signal`` is one of SIGNALS, "logistic", or "A&B" (the AND gate of two signals)."""
     g, s = o["pdms_gen"], o["pdms_spec"]
     changed = o["gen"] != o["spec"]
     feats = np.stack([np.log(o["U"] + 1e-8)] + [o[k] for k in SIGNALS[1:]], 1)
@@ -112,6 +133,11 @@ def cross_fit(o: dict, signal: str, budget: float | None, reps: int = 5) -> tupl
         gated = np.empty(len(g))
         for f in (0, 1):
             fit, ev = fold == f, fold != f
+            if "&" in signal:
+                a, b = (o[k].astype(np.float64) for k in signal.split("&"))
+                t1, t2 = choose_pair(a[fit], b[fit], g[fit], s[fit], budget)
+                gated[ev] = np.where((a[ev] > t1) & (b[ev] > t2), s[ev], g[ev])
+                continue
             if signal == "logistic":
                 mu, sd = feats[fit].mean(0), feats[fit].std(0) + 1e-9
                 w = logistic_fit((feats[fit & changed] - mu) / sd, (s > g + 1e-9)[fit & changed])
@@ -130,7 +156,7 @@ def main() -> None:
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--json")
     args = ap.parse_args()
-    table = {k: [] for k in (*SIGNALS, "logistic")}
+    table = {k: [] for k in (*SIGNALS, "logistic", "U&doubt_spec", "U&doubt_gen")}
     head = []
     for run in args.runs:
         o = val_signals(Path(run))
@@ -140,18 +166,20 @@ def main() -> None:
                      "changed": changed.mean(), "better": np.mean(s > g + 1e-9), "worse": np.mean(s < g - 1e-9)})
         print(json.dumps(head[-1]), flush=True)
         for k in table:
-            a = auroc(o[k][changed], (s > g + 1e-9)[changed]) if k != "logistic" else float("nan")
-            row = {"run": run, "signal": k, "auroc": a}
+            a = auroc(o[k][changed], (s > g + 1e-9)[changed]) if k in SIGNALS else float("nan")
+            af = auroc(o[k], g < 0.5) if k in SIGNALS else float("nan")
+            row = {"run": run, "signal": k, "auroc": a, "auroc_fail": af}
             for b in BUDGETS:
                 pd, fr = cross_fit(o, k, b)
                 row[f"gated_{b}"], row[f"forget_{b}"] = pd, fr
             table[k].append(row)
     m = {k: np.mean([[h[c] for c in ("val_ID1", "val_ID4", "val_oracle")] for h in head], 0) for k in ("x",)}["x"]
     print(f"\nval means over {len(head)} runs: ID1 {100 * m[0]:.2f}, ID4 {100 * m[1]:.2f}, oracle gate {100 * m[2]:.2f}")
-    print("signal | AUROC (specialist better, changed scenes) | gated, no budget (forget) | gated, 2 % budget (forget)")
+    print("signal | AUROC: specialist better (changed scenes) | AUROC: generalist fails | gated, no budget (forget) | "
+          "gated, 2 % budget (forget)")
     for k, rows in table.items():
-        v = {c: np.nanmean([r[c] for r in rows]) for c in rows[0] if c not in ("run", "signal")}
-        print(f"{k} | {v['auroc']:.3f} | {100 * v['gated_None']:.2f} ({100 * v['forget_None']:.1f} %) | "
+        v = {c: float(np.mean([r[c] for r in rows])) for c in rows[0] if c not in ("run", "signal")}  # nan: n/a
+        print(f"{k} | {v['auroc']:.3f} | {v['auroc_fail']:.3f} | {100 * v['gated_None']:.2f} ({100 * v['forget_None']:.1f} %) | "
               f"{100 * v['gated_0.02']:.2f} ({100 * v['forget_0.02']:.1f} %)")
     if args.json:
         Path(args.json).write_text(json.dumps({"runs": head, "signals": table}, indent=2, default=float))
