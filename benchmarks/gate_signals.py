@@ -18,7 +18,9 @@ computed (larger = "let the specialist plan"):
   plans' final poses;
 * ``logistic``: a logistic regression on all of the above (log U), fitted on one half;
 * ``U&doubt_spec``, ``U&doubt_gen``: the AND gate of U and a doubt signal, both thresholds chosen
-  together on one half.
+  together on one half;
+* ``gate U`` and ``gate U + doubt``: the calibrate stage's own rule (GPD on the val hard cases' U,
+  sigma over ``gate.sigma_grid`` plus the closed gate), without and with ``gate.doubt_grid`` = DOUBT_GRID.
 
 Each signal is judged by its AUROC for "the specialist's plan scores higher" among the scenes where
 the two plans differ, by its AUROC for "the generalist fails" (PDMS < 0.5) over all scenes, and as a gate: the threshold is chosen on one random half of val (best PDMS,
@@ -37,7 +39,10 @@ from scipy.optimize import minimize
 from r2se.adapters.ensemble import ensemble_mean
 from r2se.config import from_dict
 from r2se.eval.stats import auroc
-from r2se.expansion.uncertainty import ensemble_uncertainty
+from r2se.config import GateConfig
+from r2se.expansion.gate import choose_on_val, decide
+from r2se.expansion.gpd import fit_tail
+from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt
 from r2se.planner.imitation import observation
 from r2se.refine.trainer import load_ensemble
 from r2se.run import Run, RunConfig
@@ -45,6 +50,7 @@ from r2se.run import Run, RunConfig
 SIGNALS = ("U", "margin_spec", "margin_gen", "pred_spec", "pred_gen", "doubt_spec", "doubt_gen", "agree", "entropy_gen",
            "disp_end")
 BUDGETS = (None, 0.02)
+DOUBT_GRID = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)  # the grid gate.doubt_grid is judged with
 
 
 def predicted_pdms(subscore_logits: torch.Tensor) -> torch.Tensor:
@@ -75,12 +81,14 @@ def val_signals(run_dir: Path) -> dict[str, np.ndarray]:
             rows["margin_gen"].append((lp[0][b, s] - lp[0][b, g]).numpy())
             rows["pred_spec"].append((pps[b, s] - pps[b, g]).numpy())
             rows["pred_gen"].append((pp[0][b, s] - pp[0][b, g]).numpy())
-            rows["doubt_spec"].append((1 - pps[b, g]).numpy())
+            rows["doubt_spec"].append(plan_doubt(heads["subscore_logits"][1:], g).numpy())
             rows["doubt_gen"].append((1 - pp[0][b, g]).numpy())
             rows["agree"].append((lp[1:].argmax(2) == s[None]).float().mean(0).numpy())
             rows["entropy_gen"].append(-(lp[0].exp() * lp[0]).sum(1).numpy())
     o = {k: np.concatenate(v) for k, v in rows.items()}
     o["disp_end"] = np.linalg.norm(voc[o["gen"], -1, :2] - voc[o["spec"], -1, :2], axis=-1)
+    gc = r.cfg.gate  # the calibrate stage's own rule: GPD on the val hard cases' U, P_tail(U) over sigma_grid
+    o["p_tail"] = fit_tail(o["U"][r.difficulty("val")["hard"]], gc.tail, gc.u0).cdf(o["U"])
     sv, n = r.split_scores("val"), np.arange(len(fs))
     o["pdms_gen"], o["pdms_spec"] = sv[n, o["gen"], 6].astype(np.float64), sv[n, o["spec"], 6].astype(np.float64)
     return o
@@ -133,6 +141,13 @@ def cross_fit(o: dict, signal: str, budget: float | None, reps: int = 5) -> tupl
         gated = np.empty(len(g))
         for f in (0, 1):
             fit, ev = fold == f, fold != f
+            if signal.startswith("gate"):  # the calibrate stage's choice (r2se.expansion.gate.choose_on_val)
+                gc = GateConfig(forget_budget=budget, doubt_grid=DOUBT_GRID if signal == "gate U + doubt" else ())
+                dv = o["doubt_spec"] if gc.doubt_grid else None
+                sigma, dmin = choose_on_val(o["p_tail"][fit], s[fit], g[fit], gc, None if dv is None else dv[fit])
+                use = decide(o["p_tail"][ev], sigma, gc.specialist_when, None if dv is None else dv[ev], dmin)
+                gated[ev] = np.where(use, s[ev], g[ev])
+                continue
             if "&" in signal:
                 a, b = (o[k].astype(np.float64) for k in signal.split("&"))
                 t1, t2 = choose_pair(a[fit], b[fit], g[fit], s[fit], budget)
@@ -142,7 +157,7 @@ def cross_fit(o: dict, signal: str, budget: float | None, reps: int = 5) -> tupl
                 mu, sd = feats[fit].mean(0), feats[fit].std(0) + 1e-9
                 w = logistic_fit((feats[fit & changed] - mu) / sd, (s > g + 1e-9)[fit & changed])
                 x = np.c_[(feats - mu) / sd, np.ones(len(g))] @ w
-                x[~changed] = -np.inf
+                x[~changed] = -1e9  # never the specialist where the two plans agree
             else:
                 x = o[signal].astype(np.float64)
             t = choose_threshold(x[fit], g[fit], s[fit], budget)
@@ -156,7 +171,7 @@ def main() -> None:
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--json")
     args = ap.parse_args()
-    table = {k: [] for k in (*SIGNALS, "logistic", "U&doubt_spec", "U&doubt_gen")}
+    table = {k: [] for k in (*SIGNALS, "logistic", "U&doubt_spec", "U&doubt_gen", "gate U", "gate U + doubt")}
     head = []
     for run in args.runs:
         o = val_signals(Path(run))

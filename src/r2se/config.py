@@ -463,10 +463,22 @@ class GateConfig:
     # 0.02 is the forgetting target itself; cross-fitted on val (seeds 0-2) it cost 0.06 PDMS (docs/refinement.md)
     forget_budget: float | None = 0.02
     sigma_grid: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.75, 0.8, 0.9, 0.95)
+    # r2se's second condition (not in the paper): the specialist plays only where also D > doubt_min, D = 1 -
+    # the specialist's predicted PDMS of the generalist's own plan (r2se.expansion.uncertainty.plan_doubt).
+    # With choose_sigma, (sigma, doubt_min) are chosen together on val over sigma_grid x doubt_grid; an empty
+    # doubt_grid keeps doubt_min as given. doubt_min = 0 is the paper's gate (always in the choice). Needs a
+    # sub-score head (else the gate warns and uses U alone). Cross-fitted on the val splits of seeds 0-4 under the
+    # 2 % budget: 89.80 against 89.46 for U alone (benchmarks/gate_signals.py, docs/refinement.md)
+    doubt_grid: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+    doubt_min: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.sigma <= 1:
             raise ConfigError(f"gate.sigma = {self.sigma}: a probability in [0, 1]")
+        object.__setattr__(self, "doubt_grid", tuple(float(x) for x in self.doubt_grid))
+        if not all(0 <= x < 1 for x in (*self.doubt_grid, self.doubt_min)):
+            raise ConfigError(f"gate.doubt_grid = {list(self.doubt_grid)}, gate.doubt_min = {self.doubt_min}: doubts "
+                              "in [0, 1) (1 - a predicted PDMS); 0 is the paper's gate")
         if self.tail not in ("gpd", "power_law", "lognormal", "percentile", "kde"):
             raise ConfigError(f"gate.tail = {self.tail!r}: gpd, power_law, lognormal, percentile or kde")
         if self.specialist_when not in ("cdf_above", "cdf_below"):

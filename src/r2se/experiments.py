@@ -97,8 +97,8 @@ class Experiments:
                 "train_s": round(float(seconds), 1), **(extra or {})}
 
     def _ensemble_rows(self, name: str, ens, params: int, seconds: float) -> list[dict]:
-        """ID4 (always on) and ID0 (gated: GPD on the val hard cases, sigma chosen on val) of an ensemble."""
-        from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
+        """ID4 (always on) and ID0 (gated: GPD on the val hard cases, sigma and doubt_min chosen on val) of an ensemble."""
+        from r2se.expansion.gate import choose_on_val, decide
         from r2se.expansion.gpd import fit_tail
 
         gc = self.r.cfg.gate
@@ -108,13 +108,12 @@ class Experiments:
             hv = np.argsort(-ov["uncertainty"], kind="stable")[:3]
         tail = fit_tail(ov["uncertainty"][hv], gc.tail, gc.u0)
         g, sp = self._pdms(ov["generalist_choice"], "val"), self._pdms(ov["specialist_choice"], "val")
-        sigma = choose_sigma(sigma_sweep(tail.cdf(ov["uncertainty"]), sp, g,
-                                         gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when),
-                                         gc.specialist_when), gc.forget_budget)
-        use = decide(tail.cdf(ot["uncertainty"]), sigma, gc.specialist_when)
+        sigma, doubt_min = choose_on_val(tail.cdf(ov["uncertainty"]), sp, g, gc, ov.get("doubt"))
+        use = decide(tail.cdf(ot["uncertainty"]), sigma, gc.specialist_when, ot.get("doubt"), doubt_min)
         gated = np.where(use, ot["specialist_choice"], ot["generalist_choice"])
         return [self._row(f"{name} ID4", ot["specialist_choice"], params, seconds),
-                self._row(f"{name} ID0", gated, params, seconds, {"sigma": sigma, "specialist_share": float(use.mean())})]
+                self._row(f"{name} ID0", gated, params, seconds, {"sigma": sigma, "doubt_min": doubt_min,
+                                                                  "specialist_share": float(use.mean())})]
 
     def _cached(self, name: str, fn) -> list[dict]:
         f = self.out / name / "result.json"
@@ -377,6 +376,7 @@ class Experiments:
                 ut = ensemble_uncertainty(mt_all.exp()).double().numpy()
                 h = hv if len(hv) >= 3 else np.argsort(-uv, kind="stable")[:3]
                 tail = fit_tail(uv[h], gc.tail, gc.u0)
+                # the paper's gate, U alone: the accumulated members' sub-score heads are not kept (no doubt D)
                 sigma = choose_sigma(sigma_sweep(tail.cdf(uv), self._pdms(spec_v, "val"),
                                                  self._pdms(gv.argmax(1).numpy(), "val"),
                                                  gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when),

@@ -122,20 +122,24 @@ def write_report(run) -> dict:
         return d
 
     gc = run.cfg.gate
-    sigma = run.gate_sigma()  # chosen on the val split by the calibrate stage (or the config's)
+    sigma, doubt_min = run.gate_params()  # chosen on the val split by the calibrate stage (or the config's)
+    doubt = None
+    if doubt_min > 0:  # the gate's second condition, D > doubt_min, held at its chosen value in the sweeps below
+        doubt = np.array([float(gate_rows[t].get("doubt", "nan")) for t in tokens])
     summary["tails"] = {}
     for kind in TAILS:
         t = TailModel.load(run.out / "calibrate" / f"tail_{kind}.json")
-        summary["tails"][kind] = mixed(decide(t.cdf(u), sigma, gc.specialist_when))
+        summary["tails"][kind] = mixed(decide(t.cdf(u), sigma, gc.specialist_when, doubt, doubt_min))
     gpd = TailModel.load(run.out / "calibrate" / f"tail_{gc.tail}.json")
     p = gpd.cdf(u)
-    summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when)) for s in run.cfg.sigma_sweep}
+    summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when, doubt, doubt_min))
+                              for s in run.cfg.sigma_sweep}
     summary["oracle_gate"] = mixed(s4["PDMS"] > s1["PDMS"])  # upper bound: the better of the two per scene
     summary["stage_seconds"] = {k: round(v, 1) for k, v in run.seconds.items()}
     summary["platforms"] = {st: json.loads((run.out / st / "done.json").read_text()).get("platform")
                             for st in ("pretrain", "refine")}  # where the learned planners were trained
     summary["mine"] = json.loads((run.out / "mine" / "done.json").read_text())
-    summary["gate"] = {"sigma": sigma, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
+    summary["gate"] = {"sigma": sigma, "doubt_min": doubt_min, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
                        "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
     summary["seed"] = run.cfg.seed
     summary["planner"] = run.cfg.planner
@@ -344,7 +348,8 @@ def markdown(s: dict) -> str:
     lines += ["", DEFINITIONS, "",
               f"Gate: {g['tail']} tail fitted on the {g['fit_on']} hard cases, sigma {g['sigma']} (chosen on "
               f"{g['sigma_chosen_on']}), specialist when the tail CDF of U is {g['specialist_when'].split('_')[1]} "
-              f"sigma; specialist share {100 * s['specialist_share']:.1f}%, fallback share "
+              f"sigma" + (f" and its doubt of the generalist's plan D > {g['doubt_min']:g}" if g.get("doubt_min") else "")
+              + f"; specialist share {100 * s['specialist_share']:.1f}%, fallback share "
               f"{100 * s['fallback_share']:.1f}%.", "", "**tail distributions (same sigma)**", "",
               "| tail | PDMS | hard PDMS | specialist share |", "|---|---|---|---|"]
     for k, v in s["tails"].items():

@@ -120,6 +120,9 @@ def _gate_keyed(gate) -> dict:
     d = to_dict(gate)
     if d.get("forget_budget") is None:
         d.pop("forget_budget", None)
+    if not d.get("doubt_grid") and not d.get("doubt_min"):  # the paper's gate (doubt added later)
+        d.pop("doubt_grid", None)
+        d.pop("doubt_min", None)
     return d
 
 
@@ -570,25 +573,32 @@ class Run:
 
     def members_outputs(self, ens, fs) -> dict[str, np.ndarray]:
         from r2se.adapters.ensemble import ensemble_mean
-        from r2se.expansion.uncertainty import ensemble_uncertainty
+        from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt
         from r2se.planner.imitation import observation
 
         if self.own_plans:  # plans, not vocabulary choices (r2se.refine.diffusion.members_plans)
             from r2se.refine.diffusion import members_plans
 
             return members_plans(ens.to(self.device), fs)
-        gen, spec, u = [], [], []
+        gen, spec, u, doubt = [], [], [], []
         dev = self.device
         ens.to(dev)
         with torch.no_grad():
             for s in range(0, len(fs), 128):
                 idx = np.arange(s, min(s + 128, len(fs)))
-                lp = ens.members(observation(fs, idx).to(dev))[0].cpu()  # [K + 1, B, M]
+                out = ens.members(observation(fs, idx).to(dev))
+                lp = out[0].cpu()  # [K + 1, B, M]
                 gen.append(lp[0].argmax(1).numpy())
                 spec.append(ensemble_mean(lp[1:]).argmax(1).numpy())
                 u.append(ensemble_uncertainty(lp[1:].exp()).double().numpy())
-        return {"generalist_choice": np.concatenate(gen), "specialist_choice": np.concatenate(spec),
-                "uncertainty": np.concatenate(u)}
+                heads = out[1] if isinstance(out[1], dict) else {}  # a generic planner's ensemble gives no heads
+                if "subscore_logits" in heads:  # the plan doubt D of the gate's second condition
+                    doubt.append(plan_doubt(heads["subscore_logits"][1:].cpu(), lp[0].argmax(1)).double().numpy())
+        o = {"generalist_choice": np.concatenate(gen), "specialist_choice": np.concatenate(spec),
+             "uncertainty": np.concatenate(u)}
+        if len(doubt) == len(gen):
+            o["doubt"] = np.concatenate(doubt)
+        return o
 
     def stage_calibrate(self) -> dict:
         """Fit the gate's tail on hard cases' U and (``gate.choose_sigma``) choose sigma on the val split.
@@ -596,7 +606,7 @@ class Run:
         ``gate.fit_on = "val"``: the hard cases are the validation scenes that the mining rule (same F,
         eps and ceiling filter) selects for the generalist, held out from refinement; "train": the mined
         training hard cases themselves (in-sample: the adapters were fitted on them)."""
-        from r2se.expansion.gate import choose_sigma, gate_grid, sigma_sweep
+        from r2se.expansion.gate import choose_gate, gate_grid, sigma_sweep
         from r2se.expansion.gpd import TAILS, fit_tail
         from r2se.report import plot_gpd
 
@@ -635,26 +645,43 @@ class Run:
         g, sp = self.pair_pdms("val", ov)
         p = tails[gc.tail].cdf(ov["uncertainty"])  # the gate's tail, fitted above
         grid = gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when)
-        sweep = sigma_sweep(p, sp, g, grid + (gc.sigma,), gc.specialist_when)
-        chosen = choose_sigma([r for r in sweep if r["sigma"] in grid], gc.forget_budget) if gc.choose_sigma \
-            else gc.sigma
-        gate = {"format": "r2se.gate/1", "sigma": chosen, "chosen_on": "val" if gc.choose_sigma else "config",
+        doubt = ov.get("doubt")
+        doubt_grid = (0.0, *gc.doubt_grid) if gc.choose_sigma else (gc.doubt_min,)
+        if doubt is None and (gc.doubt_grid or gc.doubt_min > 0):
+            if gc.doubt_min > 0:
+                raise ConfigError(f"gate.doubt_min = {gc.doubt_min} needs a planner with a sub-score head; set "
+                                  "gate.doubt_min=0 (the paper's gate)")
+            log.warning("gate: this planner has no sub-score head, so no plan doubt: the gate uses U alone")
+            doubt_grid = (0.0,)
+        sweep = sigma_sweep(p, sp, g, tuple(sorted(set(grid) | {gc.sigma})), gc.specialist_when, doubt, doubt_grid)
+        if gc.choose_sigma:
+            row = choose_gate([r for r in sweep if r["sigma"] in grid], gc.forget_budget)
+            chosen, doubt_min = row["sigma"], row["doubt_min"]
+        else:
+            chosen, doubt_min = gc.sigma, gc.doubt_min
+        gate = {"format": "r2se.gate/1", "sigma": chosen, "doubt_min": doubt_min,
+                "chosen_on": "val" if gc.choose_sigma else "config",
                 "tail": gc.tail, "fit_on": gc.fit_on, "forget_budget": gc.forget_budget, "n_hard": int(len(u)),
                 "val_ID1": float(g.mean()),
                 "val_ID4": float(sp.mean()), "val_oracle": float(np.maximum(g, sp).mean()), "val_sweep": sweep,
                 "hard_val_index": hard_val.tolist() if gc.fit_on == "val" else None}
         _write_json(out / "gate.json", gate)
-        log.info("gate: tail %s on %d %s hard cases, sigma = %.2f (%s); val PDMS ID1 %.4f, ID4 %.4f, gated %.4f",
-                 gc.tail, len(u), gc.fit_on, chosen, gate["chosen_on"], g.mean(), sp.mean(),
-                 next(r["PDMS"] for r in sweep if r["sigma"] == chosen))
+        log.info("gate: tail %s on %d %s hard cases, sigma = %.2f, doubt_min = %.2f (%s); val PDMS ID1 %.4f, ID4 %.4f, "
+                 "gated %.4f", gc.tail, len(u), gc.fit_on, chosen, doubt_min, gate["chosen_on"], g.mean(), sp.mean(),
+                 next(r["PDMS"] for r in sweep if r["sigma"] == chosen and r["doubt_min"] == doubt_min))
         plot_gpd(u, out / "tail_gpd.json", chosen, out / "gpd_fit.png")
         return {"n_hard": int(len(u)), "u_hard_mean": float(u.mean()), "gpd": fits["gpd"], "sigma": chosen}
 
     def gate_sigma(self) -> float:
+        return self.gate_params()[0]
+
+    def gate_params(self) -> tuple[float, float]:
+        """(sigma, doubt_min) as the calibrate stage chose them on val (``calibrate/gate.json``), or the config's."""
         try:
-            return float(json.loads((self.out / "calibrate" / "gate.json").read_text())["sigma"])
+            g = json.loads((self.out / "calibrate" / "gate.json").read_text())
+            return float(g["sigma"]), float(g.get("doubt_min", 0.0))
         except (OSError, KeyError, ValueError):
-            return self.cfg.gate.sigma
+            return self.cfg.gate.sigma, self.cfg.gate.doubt_min
 
     def stage_evaluate(self) -> dict:
         from r2se.eval.benchmark import evaluate_baselines, summarize, write_results
@@ -678,7 +705,8 @@ class Run:
         learned["ID1"] = dict(zip(tokens, g_plans))
         tail = TailModel.load(self.out / "calibrate" / f"tail_{self.cfg.gate.tail}.json")
         p = tail.cdf(o4["uncertainty"])
-        use = decide(p, self.gate_sigma(), self.cfg.gate.specialist_when)
+        sigma, doubt_min = self.gate_params()
+        use = decide(p, sigma, self.cfg.gate.specialist_when, o4.get("doubt"), doubt_min)
         learned["ID0"] = {t: (learned["ID4"][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
         rows = evaluate_baselines(self.cfg.data_dir, ["constant_velocity", "expert", "pdm_closed"], "test",
                                   self.workers, learned=learned)
@@ -687,10 +715,11 @@ class Run:
         write_results(rows, summary, out)
         buf = io.StringIO()
         w = csv.writer(buf)
-        w.writerow(["token", "uncertainty", "p_tail", "use_specialist", "generalist_choice", "specialist_choice"])
+        doubt = o4.get("doubt", np.full(len(tokens), np.nan))
+        w.writerow(["token", "uncertainty", "p_tail", "doubt", "use_specialist", "generalist_choice", "specialist_choice"])
         for i, t in enumerate(tokens):
-            w.writerow([t, f"{o4['uncertainty'][i]:.8g}", f"{p[i]:.6f}", int(use[i]), int(o4["generalist_choice"][i]),
-                        int(o4["specialist_choice"][i])])
+            w.writerow([t, f"{o4['uncertainty'][i]:.8g}", f"{p[i]:.6f}", f"{doubt[i]:.6f}", int(use[i]),
+                        int(o4["generalist_choice"][i]), int(o4["specialist_choice"][i])])
         atomic_write_bytes(out / "gate.csv", buf.getvalue().encode())
         # the two plans of every test scene (ID1, ID4) [N, 8, 3], for the report's pictures
         pb = io.BytesIO()

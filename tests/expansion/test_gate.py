@@ -5,6 +5,7 @@ import pytest
 import torch
 from scipy import stats
 
+from r2se.config import GateConfig
 from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
 from r2se.expansion.gpd import TAILS, TailModel, fit_tail
 from r2se.expansion.uncertainty import ensemble_uncertainty
@@ -100,3 +101,80 @@ def test_forget_budget_hand_values():
     assert choose_sigma(sweep, 0.1) == 1.0  # only the closed gate forgets <= 10 %
     no_closed = [r for r in sweep if r["sigma"] < 1.0]
     assert choose_sigma(no_closed, 0.1) == 0.3  # nothing within budget: the least forgetting (0.3, 0.6), best PDMS
+
+
+def test_predicted_pdms_and_plan_doubt_hand_values():
+    from r2se.expansion.uncertainty import plan_doubt, predicted_pdms
+
+    big = 30.0  # sigmoid(30) = 1 to float precision; sigmoid(0) = 0.5
+    # NC, DAC, TTC, C, EP: all 1 -> 1; EP 0.5 -> (5 + 2 + 2.5) / 12; NC 0.5 -> half of 1
+    logits = torch.tensor([[big, big, big, big, big], [big, big, big, big, 0.0], [0.0, big, big, big, big]])
+    assert torch.allclose(predicted_pdms(logits), torch.tensor([1.0, 9.5 / 12, 0.5]), atol=1e-6)
+    # K = 2 members, B = 1 scene, M = 2 candidates; the generalist chose candidate 1:
+    # member 0 predicts 9.5 / 12 for it, member 1 predicts 0.5 -> mean 0.6458, D = 0.3542
+    m = torch.tensor([[[[big] * 5, [big, big, big, big, 0.0]]], [[[big] * 5, [0.0, big, big, big, big]]]])
+    d = plan_doubt(m, torch.tensor([1]))
+    assert d.shape == (1,) and abs(float(d[0]) - (1 - (9.5 / 12 + 0.5) / 2)) < 1e-6
+
+
+def test_doubt_condition_and_joint_choice_hand_values():
+    from r2se.expansion.gate import choose_gate, choose_on_val
+
+    p = np.array([0.9, 0.9, 0.9, 0.1])
+    doubt = np.array([0.05, 0.4, 0.8, 0.9])
+    assert decide(p, 0.5, doubt=doubt, doubt_min=0.3).tolist() == [False, True, True, False]
+    assert decide(p, 0.5, doubt=doubt, doubt_min=0.0).tolist() == decide(p, 0.5).tolist()  # 0: the paper's gate
+    with pytest.raises(ValueError, match="doubt"):
+        decide(p, 0.5, doubt_min=0.3)
+    # scene 0 is a small loss for the specialist (0.9 -> 0.8) where it barely doubts the generalist's plan;
+    # scenes 1, 2 are fixes (0 -> 1) where it doubts; scene 3 has low U
+    spec, gen = np.array([0.8, 1.0, 1.0, 0.5]), np.array([0.9, 0.0, 0.0, 0.5])
+    sweep = sigma_sweep(p, spec, gen, (0.5, 1.0), doubt=doubt, doubt_grid=(0.0, 0.3, 0.6))
+    by = {(r["sigma"], r["doubt_min"]): r for r in sweep}
+    assert len(sweep) == 6
+    assert abs(by[(0.5, 0.0)]["PDMS"] - (0.8 + 1 + 1 + 0.5) / 4) < 1e-12 and by[(0.5, 0.0)]["forget"] == 0.25
+    assert abs(by[(0.5, 0.3)]["PDMS"] - (0.9 + 1 + 1 + 0.5) / 4) < 1e-12 and by[(0.5, 0.3)]["forget"] == 0.0
+    assert abs(by[(0.5, 0.6)]["PDMS"] - (0.9 + 0 + 1 + 0.5) / 4) < 1e-12
+    assert all(abs(by[(1.0, d)]["PDMS"] - 0.35) < 1e-12 for d in (0.0, 0.3, 0.6))  # the gate closed
+    best = choose_gate(sweep)
+    assert (best["sigma"], best["doubt_min"]) == (0.5, 0.3)
+    assert choose_gate(sweep, forget_budget=0.0)["doubt_min"] == 0.3  # 0.0 forgets scene 0
+    cfg = GateConfig(sigma_grid=(0.5,), forget_budget=None, doubt_grid=(0.3, 0.6))
+    assert choose_on_val(p, spec, gen, cfg, doubt) == (0.5, 0.3)
+    assert choose_on_val(p, spec, gen, cfg, None) == (0.5, 0.0)  # no doubt: U alone
+
+
+def test_r2se_planner_doubt_gates_and_reports_doubt():
+    from r2se.adapters.ensemble import AdapterEnsemble
+    from r2se.adapters.lora import lora_layers
+    from r2se.config import AdapterConfig, ModelConfig
+    from r2se.expansion.gate import R2SEPlanner
+    from r2se.expansion.uncertainty import plan_doubt
+    from r2se.planner.model import Generalist
+    from tests.planner.conftest import make_obs, make_vocab
+
+    torch.manual_seed(0)
+    ens = AdapterEnsemble(Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64)),
+                          AdapterConfig(k=3, rank=4))
+    with torch.no_grad():
+        for m in lora_layers(ens.generalist):
+            m.B.normal_(0, 0.5)
+    obs = make_obs(6)
+    tail = fit_tail(np.array([0.001, 0.002, 0.003, 0.01, 0.02]), "gpd")
+    with torch.no_grad():
+        lp, heads, _ = ens.members(obs)
+        d = plan_doubt(heads["subscore_logits"][1:], lp[0].argmax(-1)).numpy()
+    thr = float(np.median(d))
+    with torch.no_grad():
+        out = R2SEPlanner(ens, tail, GateConfig(sigma=0.0, doubt_min=thr))(obs)
+    assert np.allclose(out.aux["doubt"].numpy(), d, atol=1e-6)
+    assert out.aux["use_specialist"].bool().numpy().tolist() == (d > thr).tolist()  # sigma 0: doubt decides
+
+
+def test_doubt_config_is_validated():
+    from r2se.config import ConfigError
+
+    with pytest.raises(ConfigError, match="doubt"):
+        GateConfig(doubt_grid=(0.2, 1.0))
+    with pytest.raises(ConfigError, match="doubt"):
+        GateConfig(doubt_min=-0.1)

@@ -4,7 +4,13 @@
                    = P_tail(U) <= sigma   (specialist_when = "cdf_below", the reverse, for the ablation)
 
 with U the ensemble disagreement (Eq. 17) and P_tail the CDF of the tail model fitted on the
-hard cases' U. ``decide`` is pure; :class:`R2SEPlanner` applies it inside one batched forward.
+hard cases' U. r2se's optional second condition (``gate.doubt_grid``, not in the paper):
+
+    ... and D > doubt_min,   D = 1 - the specialist's predicted PDMS of the generalist's own plan
+
+(:func:`r2se.expansion.uncertainty.plan_doubt`): the specialist plays only where it also judges the
+generalist's plan poor. doubt_min = 0 leaves the paper's gate (D > 0 always holds). ``decide`` is
+pure; :class:`R2SEPlanner` applies it inside one batched forward.
 """
 
 from __future__ import annotations
@@ -15,37 +21,48 @@ import torch
 from r2se.adapters.ensemble import AdapterEnsemble, ensemble_mean
 from r2se.config import GateConfig
 from r2se.expansion.gpd import TailModel
-from r2se.expansion.uncertainty import ensemble_uncertainty
+from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt
 from r2se.planner.base import Observation, Planner, PlannerOutput
 
 
-def decide(p_tail: np.ndarray, sigma: float, specialist_when: str = "cdf_above") -> np.ndarray:
-    """Boolean [B]: True where the specialist plans."""
+def decide(p_tail: np.ndarray, sigma: float, specialist_when: str = "cdf_above", doubt: np.ndarray | None = None,
+           doubt_min: float = 0.0) -> np.ndarray:
+    """Boolean [B]: True where the specialist plans. ``doubt`` [B] (with ``doubt_min`` > 0): also D > doubt_min."""
     p_tail = np.asarray(p_tail)
     if specialist_when == "cdf_above":
-        return p_tail > sigma
-    if specialist_when == "cdf_below":
-        return p_tail <= sigma
-    raise ValueError(f"specialist_when = {specialist_when!r}: 'cdf_above' or 'cdf_below'")
+        use = p_tail > sigma
+    elif specialist_when == "cdf_below":
+        use = p_tail <= sigma
+    else:
+        raise ValueError(f"specialist_when = {specialist_when!r}: 'cdf_above' or 'cdf_below'")
+    if doubt_min > 0:
+        if doubt is None:
+            raise ValueError(f"decide: doubt_min = {doubt_min} needs the doubt D of every scene")
+        use = use & (np.asarray(doubt) > doubt_min)
+    return use
 
 
 def sigma_sweep(p_tail: np.ndarray, pdms_specialist: np.ndarray, pdms_generalist: np.ndarray,
-                grid: tuple[float, ...], specialist_when: str = "cdf_above") -> list[dict]:
-    """Per sigma of ``grid``: the mean PDMS of the gated plan, the specialist's share and the forget
-    rate (the share of scenes whose gated PDMS is below the generalist's); arrays [N]."""
+                grid: tuple[float, ...], specialist_when: str = "cdf_above", doubt: np.ndarray | None = None,
+                doubt_grid: tuple[float, ...] = (0.0,)) -> list[dict]:
+    """Per sigma of ``grid`` (and per doubt_min of ``doubt_grid``, given ``doubt`` [N]): the mean PDMS of the
+    gated plan, the specialist's share and the forget rate (the share of scenes whose gated PDMS is below
+    the generalist's); arrays [N]. Rows carry "sigma", "doubt_min", "PDMS", "specialist_share", "forget"."""
     out = []
-    for sigma in sorted(set(float(x) for x in grid)):
-        use = decide(p_tail, sigma, specialist_when)
-        pd = np.where(use, pdms_specialist, pdms_generalist)
-        out.append({"sigma": sigma, "PDMS": float(pd.mean()), "specialist_share": float(use.mean()),
-                    "forget": float(np.mean(pd < np.asarray(pdms_generalist) - 1e-9))})
+    for dm in sorted(set(float(x) for x in doubt_grid)) if doubt is not None else [0.0]:
+        for sigma in sorted(set(float(x) for x in grid)):
+            use = decide(p_tail, sigma, specialist_when, doubt, dm)
+            pd = np.where(use, pdms_specialist, pdms_generalist)
+            out.append({"sigma": sigma, "doubt_min": dm, "PDMS": float(pd.mean()),
+                        "specialist_share": float(use.mean()),
+                        "forget": float(np.mean(pd < np.asarray(pdms_generalist) - 1e-9))})
     return out
 
 
-def choose_sigma(sweep: list[dict], forget_budget: float | None = None) -> float:
-    """The sigma with the best PDMS; among ties the largest (the fewest specialist plans). With a
-    ``forget_budget``, only the sigmas whose forget rate is <= the budget compete; if none is, the
-    one that forgets least (then the best PDMS, then the largest sigma)."""
+def choose_gate(sweep: list[dict], forget_budget: float | None = None) -> dict:
+    """The row of ``sweep`` with the best PDMS; among ties the largest sigma, then the largest doubt_min (the
+    fewest specialist plans). With a ``forget_budget``, only the rows whose forget rate is <= the budget
+    compete; if none is, the ones that forget least (then the best PDMS, then as above)."""
     rows = sweep
     if forget_budget is not None:
         rows = [r for r in sweep if r["forget"] <= forget_budget + 1e-12]
@@ -53,7 +70,23 @@ def choose_sigma(sweep: list[dict], forget_budget: float | None = None) -> float
             least = min(r["forget"] for r in sweep)
             rows = [r for r in sweep if r["forget"] <= least + 1e-12]
     best = max(r["PDMS"] for r in rows)
-    return max(r["sigma"] for r in rows if r["PDMS"] >= best - 1e-12)
+    return max((r for r in rows if r["PDMS"] >= best - 1e-12), key=lambda r: (r["sigma"], r.get("doubt_min", 0.0)))
+
+
+def choose_sigma(sweep: list[dict], forget_budget: float | None = None) -> float:
+    """sigma of :func:`choose_gate` (a sweep without doubt)."""
+    return choose_gate(sweep, forget_budget)["sigma"]
+
+
+def choose_on_val(p_val: np.ndarray, pdms_specialist: np.ndarray, pdms_generalist: np.ndarray, cfg: GateConfig,
+                  doubt: np.ndarray | None = None) -> tuple[float, float]:
+    """(sigma, doubt_min) chosen on val arrays [N] by ``cfg`` as the calibrate stage does: over
+    :func:`gate_grid` x (0, *doubt_grid) when ``doubt`` is given, under ``cfg.forget_budget``."""
+    grid = gate_grid(cfg.sigma_grid, cfg.forget_budget, cfg.specialist_when)
+    dg = (0.0, *cfg.doubt_grid) if doubt is not None else (0.0,)
+    row = choose_gate(sigma_sweep(p_val, pdms_specialist, pdms_generalist, grid, cfg.specialist_when, doubt, dg),
+                      cfg.forget_budget)
+    return row["sigma"], row["doubt_min"]
 
 
 def gate_grid(grid: tuple[float, ...], forget_budget: float | None, specialist_when: str = "cdf_above") -> tuple:
@@ -73,21 +106,32 @@ class R2SEPlanner(Planner):
     def __init__(self, ensemble: AdapterEnsemble, tail: TailModel, cfg: GateConfig = GateConfig()):
         super().__init__()
         self.ensemble, self.tail, self.cfg = ensemble, tail, cfg
+        gen = getattr(ensemble, "generalist", None)
+        if cfg.doubt_min > 0 and (not isinstance(ensemble, AdapterEnsemble) or getattr(gen, "score_head", None) is None
+                                  or getattr(gen, "own_plans", False)):
+            raise ValueError(f"gate.doubt_min = {cfg.doubt_min} needs a sub-score head (r2se's generalist); this "
+                             f"planner has none: set gate.doubt_min=0 (the paper's gate)")
 
     def forward(self, obs: Observation) -> PlannerOutput:
         base = self.ensemble.generalist if hasattr(self.ensemble, "generalist") else self.ensemble.planner
+        doubt = None
         if getattr(base, "own_plans", False):  # the members' own plans: the specialist plays their mean plan
             lp, cands = self.ensemble.member_plans(obs)  # [K + 1, B, A], [K + 1, B, A, 8, 3]
         else:
-            lp, cands = self.ensemble.members(obs)[0], None  # [K + 1, B, M]
+            lp, heads, *_ = self.ensemble.members(obs)  # [K + 1, B, M]
+            cands = None
+            if self.cfg.doubt_min > 0:
+                doubt = plan_doubt(heads["subscore_logits"][1:], lp[0].argmax(-1)).detach().double().numpy()
         spec = ensemble_mean(lp[1:])
         u = ensemble_uncertainty(lp[1:].exp())  # [B]
         p = self.tail.cdf(u.detach().double().numpy())
-        use = torch.from_numpy(decide(p, self.cfg.sigma, self.cfg.specialist_when))
+        use = torch.from_numpy(decide(p, self.cfg.sigma, self.cfg.specialist_when, doubt, self.cfg.doubt_min))
         log_probs = torch.where(use[:, None], spec, lp[0])
         if cands is None:
             cand = base.vocabulary.expand(obs.batch_size, -1, -1, -1)
         else:
             cand = torch.where(use[:, None, None, None], cands[1:].mean(0), cands[0])
-        return PlannerOutput(cand, log_probs, {"uncertainty": u, "p_tail": torch.from_numpy(p).float(),
-                                               "use_specialist": use.float()})
+        aux = {"uncertainty": u, "p_tail": torch.from_numpy(p).float(), "use_specialist": use.float()}
+        if doubt is not None:
+            aux["doubt"] = torch.from_numpy(doubt).float()
+        return PlannerOutput(cand, log_probs, aux)

@@ -1,4 +1,4 @@
-"""Ensemble disagreement (Eq. 17): U = sum_m (1/K) sum_k (pi_k,m - pi_mean,m)^2.
+"""Ensemble disagreement (Eq. 17): U = sum_m (1/K) sum_k (pi_k,m - pi_mean,m)^2; and the plan doubt D.
 
 The statistic: the variance across the K members of each candidate's probability, summed over
 the M candidates (the squared distance of the members' distributions to their mean). U is 0 when
@@ -14,3 +14,17 @@ def ensemble_uncertainty(member_probs: Tensor) -> Tensor:
     """U [B] from member probabilities [K, B, M]."""
     mean = member_probs.mean(dim=0, keepdim=True)
     return ((member_probs - mean) ** 2).mean(dim=0).sum(dim=-1)
+
+
+def predicted_pdms(subscore_logits: Tensor) -> Tensor:
+    """PDMS predicted by a sub-score head, NC DAC (5 TTC + 2 C + 5 EP) / 12 with each sub-score its
+    sigmoid probability; logits [..., 5] in the head's order NC, DAC, TTC, C, EP -> [...]."""
+    p = subscore_logits.sigmoid()
+    return p[..., 0] * p[..., 1] * (5 * p[..., 2] + 2 * p[..., 3] + 5 * p[..., 4]) / 12
+
+
+def plan_doubt(member_subscore_logits: Tensor, choice: Tensor) -> Tensor:
+    """D [B] = 1 - the members' mean predicted PDMS of candidate ``choice`` [B] (the generalist's plan), from
+    member sub-score logits [K, B, M, 5]: large where the specialist judges that plan poor."""
+    pred = predicted_pdms(member_subscore_logits).mean(dim=0)  # [B, M]
+    return 1.0 - pred.gather(1, choice.long()[:, None]).squeeze(1)
