@@ -1,0 +1,59 @@
+"""Paired per-route closed-loop differences between two planners over seeds, with bootstrap 95 % intervals.
+
+    .venv/bin/python benchmarks/closedloop_paired.py --pair r2se_online generalist --pair r2se generalist \\
+        runs/closedloop-s0:runs/closedloop-gen-s0 runs/closedloop-s1:runs/closedloop-gen-s1 ...
+
+Each positional argument is one seed: one or more result folders joined by ':' (planners of the
+same seed driven in separate ``r2se closedloop`` calls). Every folder's ``per_route.csv`` is read;
+for each ``--pair A B`` the per-route difference A - B of DS (and RC, IS, success) is taken on the
+routes both drove, [S seeds, N routes], and resampled over routes (``r2se.eval.stats.paired_bootstrap``).
+"""
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from r2se.eval.stats import paired_bootstrap
+
+METRICS = ("DS", "RC", "IS", "success")
+
+
+def seed_rows(spec: str) -> dict[str, dict[str, dict[str, float]]]:
+    """{planner: {route: {metric: value}}} over the folders of one seed."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for folder in spec.split(":"):
+        f = Path(folder) / "per_route.csv"
+        if not f.exists():
+            raise SystemExit(f"{f}: no per_route.csv (run `r2se closedloop --out {folder}` first)")
+        for r in csv.DictReader(f.open()):
+            out.setdefault(r["planner"], {})[r["route"]] = {
+                m: float(r[m] == "True") if m == "success" else float(r[m]) for m in METRICS}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("seeds", nargs="+", help="per seed: folder[:folder...]")
+    ap.add_argument("--pair", nargs=2, action="append", metavar=("A", "B"), required=True)
+    args = ap.parse_args()
+    seeds = [seed_rows(s) for s in args.seeds]
+    print("| difference | " + " | ".join(f"{m} x100" for m in METRICS) + " | DS per seed | routes |")
+    print("|---|" + "---|" * (len(METRICS) + 2))
+    for a, b in args.pair:
+        missing = [i for i, s in enumerate(seeds) if a not in s or b not in s]
+        if missing:
+            raise SystemExit(f"--pair {a} {b}: seed argument(s) {missing} lack one of the two planners")
+        routes = sorted(set.intersection(*[set(s[a]) & set(s[b]) for s in seeds]))
+        cells = []
+        for m in METRICS:
+            d = np.array([[s[a][r][m] - s[b][r][m] for r in routes] for s in seeds])  # [S, N]
+            ci = paired_bootstrap(100 * d)
+            cells.append(f"{ci['mean']:+.1f} [{ci['lo']:+.1f}, {ci['hi']:+.1f}]")
+        per_seed = " / ".join(f"{100 * np.mean([s[a][r]['DS'] - s[b][r]['DS'] for r in routes]):+.1f}" for s in seeds)
+        print(f"| {a} - {b} | " + " | ".join(cells) + f" | {per_seed} | {len(routes)} x {len(seeds)} |")
+
+
+if __name__ == "__main__":
+    main()
