@@ -37,12 +37,11 @@ import torch
 from scipy.optimize import minimize
 
 from r2se.adapters.ensemble import ensemble_mean
-from r2se.config import from_dict
+from r2se.config import GateConfig, from_dict
 from r2se.eval.stats import auroc
-from r2se.config import GateConfig
 from r2se.expansion.gate import choose_on_val, decide
 from r2se.expansion.gpd import fit_tail
-from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt
+from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt, predicted_pdms
 from r2se.planner.imitation import observation
 from r2se.refine.trainer import load_ensemble
 from r2se.run import Run, RunConfig
@@ -51,12 +50,6 @@ SIGNALS = ("U", "margin_spec", "margin_gen", "pred_spec", "pred_gen", "doubt_spe
            "disp_end")
 BUDGETS = (None, 0.02)
 DOUBT_GRID = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)  # the grid gate.doubt_grid is judged with
-
-
-def predicted_pdms(subscore_logits: torch.Tensor) -> torch.Tensor:
-    """NC DAC (5 TTC + 2 C + 5 EP) / 12 from sub-score logits [..., 5] (NC, DAC, TTC, C, EP) -> [...]."""
-    p = torch.sigmoid(subscore_logits)
-    return p[..., 0] * p[..., 1] * (5 * p[..., 2] + 2 * p[..., 3] + 5 * p[..., 4]) / 12
 
 
 def val_signals(run_dir: Path) -> dict[str, np.ndarray]:

@@ -190,9 +190,14 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} = {value!r}: expected a number")
-        if not math.isfinite(value):
-            raise ConfigError(f"{where} = {value!r}: expected a finite number")
-        return float(value)
+        try:
+            x = float(value)  # an integer beyond the float range overflows
+        except OverflowError:
+            x = math.inf
+        if not math.isfinite(x):
+            raise ConfigError(f"{where} = {str(value)[:40]}{'...' if len(str(value)) > 40 else ''}: expected a finite "
+                              "number")
+        return x
     if hint is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where} = {value!r}: expected a string")
