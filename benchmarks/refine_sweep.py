@@ -11,6 +11,8 @@ Prints and appends one JSON line to <run>/sweep/results.jsonl.
 The gate (ID0) is judged on val without scoring it in-sample: the GPD is fitted on the val hard
 cases' U as the calibrate stage does, and sigma is chosen on one half of val (random, seeded) and
 scored on the other, both ways ("2-fold cross-fit"), for each forgetting budget (none, 5 %, 2 %).
+This gate is U alone (the paper's; its tables in docs/refinement.md were made so); the doubt
+condition is judged by benchmarks/gate_signals.py.
 """
 
 import argparse
@@ -22,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se.config import MineConfig, RefineConfig, apply_overrides, from_dict, to_dict
-from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
+from r2se.expansion.gate import choose_on_val, decide
 from r2se.expansion.gpd import fit_tail
 from r2se.mining.hard_cases import rl_set
 from r2se.refine.trainer import load_ensemble, refine
@@ -66,11 +68,10 @@ def main():
     fold = np.random.default_rng(0).permutation(len(val)) % 2  # two halves of val
     gate_cv = {}
     for budget in (None, 0.05, 0.02):
-        grid = gate_grid(gc.sigma_grid, budget, gc.specialist_when)
         gated = np.empty(len(val))
         for f in (0, 1):
             fit, ev = fold == f, fold != f
-            sigma = choose_sigma(sigma_sweep(p[fit], s[fit], g[fit], grid, gc.specialist_when), budget)
+            sigma, _ = choose_on_val(p[fit], s[fit], g[fit], replace(gc, forget_budget=budget))  # U alone
             gated[ev] = np.where(decide(p[ev], sigma, gc.specialist_when), s[ev], g[ev])
         gate_cv["none" if budget is None else f"{budget:g}"] = {
             "val_ID0": float(gated.mean()), "forget_rate": float(np.mean(gated < g - 1e-9)),

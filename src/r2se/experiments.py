@@ -323,7 +323,7 @@ class Experiments:
         the ensemble of all members so far is scored (ID4) and gated (ID0, GPD on val) after every step."""
         def fn(out: Path) -> list[dict]:
             from r2se.adapters.ensemble import ensemble_mean
-            from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
+            from r2se.expansion.gate import choose_on_val, decide
             from r2se.expansion.gpd import fit_tail
             from r2se.expansion.uncertainty import ensemble_uncertainty
             from r2se.mining.hard_cases import rl_set, select_hard
@@ -377,10 +377,8 @@ class Experiments:
                 h = hv if len(hv) >= 3 else np.argsort(-uv, kind="stable")[:3]
                 tail = fit_tail(uv[h], gc.tail, gc.u0)
                 # the paper's gate, U alone: the accumulated members' sub-score heads are not kept (no doubt D)
-                sigma = choose_sigma(sigma_sweep(tail.cdf(uv), self._pdms(spec_v, "val"),
-                                                 self._pdms(gv.argmax(1).numpy(), "val"),
-                                                 gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when),
-                                                 gc.specialist_when), gc.forget_budget)
+                sigma, _ = choose_on_val(tail.cdf(uv), self._pdms(spec_v, "val"),
+                                         self._pdms(gv.argmax(1).numpy(), "val"), gc)
                 use = decide(tail.cdf(ut), sigma, gc.specialist_when)
                 gated = np.where(use, spec_t, gt.argmax(1).numpy())
                 extra = {"step": j + 1, "train_scenes_seen": int(seen.sum()), "hard_cases": int(len(hard)),

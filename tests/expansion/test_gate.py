@@ -45,14 +45,13 @@ def test_uncertainty_statistic_hand_values():
     assert abs(float(ensemble_uncertainty(apart)[0]) - 0.5) < 1e-7  # = 1 - 1/K
 
 
-def test_r2se_planner_passes_contract_and_gates_per_scene():
+def _random_ensemble_and_tail():
+    """A small generalist with K = 3 rank-4 members whose adapters are random (so they disagree), and a GPD tail."""
     from r2se.adapters.ensemble import AdapterEnsemble
     from r2se.adapters.lora import lora_layers
-    from r2se.config import AdapterConfig, GateConfig, ModelConfig
-    from r2se.expansion.gate import R2SEPlanner
-    from r2se.planner.base import check_planner
+    from r2se.config import AdapterConfig, ModelConfig
     from r2se.planner.model import Generalist
-    from tests.planner.conftest import make_obs, make_vocab
+    from tests.planner.conftest import make_vocab
 
     torch.manual_seed(0)
     ens = AdapterEnsemble(Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64)),
@@ -60,8 +59,16 @@ def test_r2se_planner_passes_contract_and_gates_per_scene():
     with torch.no_grad():
         for m in lora_layers(ens.generalist):
             m.B.normal_(0, 0.5)
+    return ens, fit_tail(np.array([0.001, 0.002, 0.003, 0.01, 0.02]), "gpd")
+
+
+def test_r2se_planner_passes_contract_and_gates_per_scene():
+    from r2se.expansion.gate import R2SEPlanner
+    from r2se.planner.base import check_planner
+    from tests.planner.conftest import make_obs
+
+    ens, tail = _random_ensemble_and_tail()
     obs = make_obs(4)
-    tail = fit_tail(np.array([0.001, 0.002, 0.003, 0.01, 0.02]), "gpd")
     for sigma, expect in ((0.0, 1.0), (1.0, 0.0)):  # sigma 0: always the specialist; sigma 1: never
         planner = R2SEPlanner(ens, tail, GateConfig(sigma=sigma))
         assert check_planner(planner, obs, raise_on_failure=True).ok
@@ -145,25 +152,17 @@ def test_doubt_condition_and_joint_choice_hand_values():
 
 
 def test_r2se_planner_doubt_gates_and_reports_doubt():
-    from r2se.adapters.ensemble import AdapterEnsemble
-    from r2se.adapters.lora import lora_layers
-    from r2se.config import AdapterConfig, ModelConfig
     from r2se.expansion.gate import R2SEPlanner
-    from r2se.expansion.uncertainty import plan_doubt
-    from r2se.planner.model import Generalist
-    from tests.planner.conftest import make_obs, make_vocab
+    from r2se.expansion.uncertainty import plan_doubt, predicted_pdms
+    from tests.planner.conftest import make_obs
 
-    torch.manual_seed(0)
-    ens = AdapterEnsemble(Generalist(torch.tensor(make_vocab(16)), ModelConfig(d_model=32, d_ffn=64)),
-                          AdapterConfig(k=3, rank=4))
-    with torch.no_grad():
-        for m in lora_layers(ens.generalist):
-            m.B.normal_(0, 0.5)
+    ens, tail = _random_ensemble_and_tail()
     obs = make_obs(6)
-    tail = fit_tail(np.array([0.001, 0.002, 0.003, 0.01, 0.02]), "gpd")
     with torch.no_grad():
         lp, heads, _ = ens.members(obs)
         d = plan_doubt(heads["subscore_logits"][1:], lp[0].argmax(-1)).numpy()
+        every = 1 - predicted_pdms(heads["subscore_logits"][1:]).mean(0)  # [B, M] D of every candidate
+        assert np.allclose(d, every[torch.arange(6), lp[0].argmax(-1)].numpy(), atol=1e-6)
     thr = float(np.median(d))
     with torch.no_grad():
         out = R2SEPlanner(ens, tail, GateConfig(sigma=0.0, doubt_min=thr))(obs)

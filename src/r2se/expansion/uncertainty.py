@@ -26,5 +26,7 @@ def predicted_pdms(subscore_logits: Tensor) -> Tensor:
 def plan_doubt(member_subscore_logits: Tensor, choice: Tensor) -> Tensor:
     """D [B] = 1 - the members' mean predicted PDMS of candidate ``choice`` [B] (the generalist's plan), from
     member sub-score logits [K, B, M, 5]: large where the specialist judges that plan poor."""
-    pred = predicted_pdms(member_subscore_logits).mean(dim=0)  # [B, M]
-    return 1.0 - pred.gather(1, choice.long()[:, None]).squeeze(1)
+    k, _, _, c = member_subscore_logits.shape
+    idx = choice.long()[None, :, None, None].expand(k, -1, 1, c)  # [K, B, 1, 5]
+    chosen = member_subscore_logits.gather(2, idx).squeeze(2)  # [K, B, 5] the logits of that one candidate
+    return 1.0 - predicted_pdms(chosen).mean(dim=0)
