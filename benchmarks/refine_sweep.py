@@ -76,8 +76,14 @@ def main():
         gate_cv["none" if budget is None else f"{budget:g}"] = {
             "val_ID0": float(gated.mean()), "forget_rate": float(np.mean(gated < g - 1e-9)),
             "fixed": int((fail & (gated >= 0.5)).sum())}
+    # in sample: the mined training hard cases the adapters were fitted on (is the specialist fitting them?)
+    oh = r.members_outputs(ens, fs.subset(np.asarray(hard)))
+    st, nh = r.train_scores(), np.arange(len(hard))
+    gh, shh = st[hard, :, 6][nh, oh["generalist_choice"]], st[hard, :, 6][nh, oh["specialist_choice"]]
     res = {"name": name, "overrides": args.set, "hard": int(len(hard)), "rl": int(len(rl["index"])),
            "hard_train_pdms": float(d["F_plan"][hard].mean()), "hard_ceiling": float(d["ceiling"][hard].mean()),
+           "hard_train_ID4": float(shh.mean()), "hard_train_fixed": int(((gh < 0.5) & (shh >= 0.5)).sum()),
+           "hard_train_failures": int((gh < 0.5).sum()),
            "val_ID1": float(g.mean()), "val_ID4": float(s.mean()), "val_oracle": float(np.maximum(g, s).mean()),
            "val_fail_ID1": float(g[fail].mean()), "val_fail_ID4": float(s[fail].mean()),
            "fixed": int((fail & (s >= 0.5)).sum()), "of_failures": int(fail.sum()),

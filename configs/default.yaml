@@ -10,6 +10,7 @@ pretrain:
 mine: {beta_per: 0.1, beta_ent: 0.01, eps_percent: 10.0, min_ceiling: 0.8, clip_halfwidth: 2, n_normal_clips: 2, retrieval: same_log}
 refine:
   objective: dense
+  rl_temperature: 0.25
   epochs: 12
   lr: 0.02
   lam: 0.5

@@ -143,6 +143,8 @@ def refine_key(cfg: "RefineConfig") -> dict:
     if d.get("beta") == 0.0 and d.get("beta_on_hard") is True:  # no trust region: the keys of before it existed
         d.pop("beta")
         d.pop("beta_on_hard")
+    if d.get("rl_temperature") == 1.0:  # the reward term under the policy itself (the key of before T existed)
+        d.pop("rl_temperature")
     return d
 
 
@@ -385,6 +387,11 @@ class RefineConfig:
     # "dense_target": the KL-regularised optimum over all M candidates, fitted by cross-entropy (tau)
     objective: str = "dense"
     tau: float = 1.0  # dense_target: temperature of pi* = softmax(log pi_gen + A / tau)
+    # dense: the reward and cost terms are taken under softmax(log pi / rl_temperature). The planner acts
+    # by argmax, so T < 1 makes E_pi[A] track the advantage of the plan it picks (T -> 0: the argmax).
+    # Chosen on the val splits of seeds 0-2 (1, 0.5, 0.25, 0.1; docs/refinement.md). Vocabulary planners
+    # only (the generalist and generic planners); the diffusion planner's mode objective ignores it.
+    rl_temperature: float = 0.25
     epochs: int = 12
     batch_size: int = 32  # scenes per step
     group_size: int = 16  # G candidates sampled per scene and member
@@ -425,6 +432,9 @@ class RefineConfig:
             raise ConfigError(f"refine.objective = {self.objective!r}: 'dense', 'dense_target' or 'sampled'")
         if self.tau <= 0:
             raise ConfigError(f"refine.tau = {self.tau}: the target temperature must be > 0")
+        if not self.rl_temperature > 0:
+            raise ConfigError(f"refine.rl_temperature = {self.rl_temperature}: the temperature must be > 0 "
+                              "(1 is the policy itself; 0.25 is sharper)")
         if not 0 <= self.imitation_min_pdms <= 1:
             raise ConfigError(f"refine.imitation_min_pdms = {self.imitation_min_pdms}: a PDMS in [0, 1]")
         if min(self.w_reward, self.lam, self.alpha_pretrain, self.beta) < 0:

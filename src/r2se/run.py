@@ -112,6 +112,8 @@ def _keyed(cfg) -> dict:
     if d.get("beta") == 0.0 and d.get("beta_on_hard") is True:
         d.pop("beta")  # nor the refinement's trust region when it is off (added later)
         d.pop("beta_on_hard")
+    if d.get("rl_temperature") == 1.0:
+        d.pop("rl_temperature")  # nor the reward term's temperature at the policy itself (added later)
     return d
 
 

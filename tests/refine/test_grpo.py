@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from r2se.refine.grpo import (advantages, cost, dense_loss, group_advantages, grpo_loss, reference_kl,
+from r2se.refine.grpo import (advantages, cost, dense_loss, group_advantages, grpo_loss, reference_kl, sharpen,
                              target_loss)
 
 
@@ -63,6 +63,25 @@ def test_dense_loss_value_and_exact_policy_gradient():
     mean_a = 0.75 * a - 0.25 * a
     expected = torch.tensor([-0.75 * (a - mean_a), -0.25 * (-a - mean_a)])
     assert torch.allclose(logits.grad[0], expected, atol=1e-6)
+
+
+def test_dense_loss_temperature_hand_values():
+    """pi = (0.8, 0.2) at T = 0.5 is (0.8^2, 0.2^2) / 0.68 = (16/17, 1/17); the logit gradient is
+    -(1/T) pi_T,j (A_j - sum pi_T A)."""
+    assert torch.allclose(sharpen(torch.log(torch.tensor([[0.8, 0.2]])), 0.5).exp(),
+                          torch.tensor([[16 / 17, 1 / 17]]), atol=1e-6)
+    logits = torch.log(torch.tensor([[0.8, 0.2]])).requires_grad_(True)
+    rewards, costs = torch.tensor([[1.0, 0.0]]), torch.zeros(1, 2)
+    loss, st = dense_loss(torch.log_softmax(logits, 1), rewards, costs, 1.0, 0.5, temperature=0.5)
+    a = 0.5 / (1 / math.sqrt(2) + 1e-4)
+    mean_a = (16 / 17) * a - (1 / 17) * a
+    assert abs(float(loss.detach()) + mean_a) < 1e-6
+    assert abs(st["expected_reward"] - 16 / 17) < 1e-6  # the reward of the sharpened policy
+    loss.backward()
+    expected = -2.0 * torch.tensor([(16 / 17) * (a - mean_a), (1 / 17) * (-a - mean_a)])
+    assert torch.allclose(logits.grad[0], expected, atol=1e-5)
+    lp = torch.log_softmax(torch.randn(2, 5), 1)
+    assert torch.equal(sharpen(lp, 1.0), lp)  # T = 1 is the policy itself
 
 
 def test_dense_loss_is_the_generalist_importance_weighted_expectation():

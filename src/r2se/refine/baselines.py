@@ -92,7 +92,7 @@ def finetune(method: str, cfg: RefineConfig, generalist_path: str | Path, fs: Fe
                 out = planner(observation(fs, idx))
                 sub = torch.from_numpy(scores[idx]).float()
                 l_rl, st = dense_loss(out.log_probs, sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)]),
-                                      cfg.w_reward, cfg.lam)
+                                      cfg.w_reward, cfg.lam, cfg.rl_temperature)
                 target = soft_target(vocab, torch.from_numpy(fs.expert[idx]), pcfg.sigma)
                 imi = torch.log_softmax(out.aux["imi_logits"], dim=1)
                 l_kl = (torch.from_numpy(w_imi[idx]) * kl_divergence(target, imi)).mean()

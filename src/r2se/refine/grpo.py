@@ -17,7 +17,11 @@ importance weight taken against the frozen generalist pi_gen, as the paper write
     E_{y ~ pi_gen}[ IS(y) A(y) ] = sum_m pi_gen,m (pi_m / pi_gen,m) A_m = sum_m pi_m A_m
 
 so the dense loss L_RL = - mean_scenes sum_m pi_m A_m needs no ratio and no clip, and its
-gradient is the exact policy gradient sum_m A_m grad pi_m. A_m is standardised over the M
+gradient is the exact policy gradient sum_m A_m grad pi_m. The planner acts by the argmax of pi, not
+by a draw from it, and pi is diffuse (on the mined hard cases the generalist's largest candidate
+probability has median 0.10): E_pi[A] can rise while the argmax stays on a failing plan. With
+``temperature`` T < 1 the expectation is taken under pi_T = softmax(log pi / T) instead, which tends
+to the argmax's advantage as T -> 0 (``refine.rl_temperature``). A_m is standardised over the M
 candidates of the scene (uniform weights); a scene whose candidates all score alike (e.g. every
 candidate is perfect) gives no gradient.
 
@@ -66,10 +70,17 @@ def advantages(rewards: Tensor, costs: Tensor, w_reward: float, lam: float) -> T
     return w_reward * group_advantages(rewards) - lam * (costs - costs.mean(dim=1, keepdim=True))
 
 
+def sharpen(log_probs: Tensor, temperature: float) -> Tensor:
+    """log softmax(log pi / T) over the candidate axis 1: [S, M] -> [S, M]. T = 1 is pi itself; T -> 0
+    puts all mass on the argmax, the plan the planner acts with."""
+    return log_probs if temperature == 1 else torch.log_softmax(log_probs / temperature, dim=1)
+
+
 def dense_loss(log_probs: Tensor, rewards: Tensor, costs: Tensor, w_reward: float = 1.0,
-               lam: float = 0.5) -> tuple[Tensor, dict[str, float]]:
-    """L_RL = - mean_S sum_M pi A for a member's log-probs [S, M] and every candidate's rewards and costs [S, M]."""
-    p = log_probs.exp()
+               lam: float = 0.5, temperature: float = 1.0) -> tuple[Tensor, dict[str, float]]:
+    """L_RL = - mean_S sum_M pi_T A for a member's log-probs [S, M] and every candidate's rewards and costs [S, M],
+    with pi_T = softmax(log pi / T) (``sharpen``). Its gradient in the logits is -(1/T) pi_T,j (A_j - sum pi_T A)."""
+    p = sharpen(log_probs, temperature).exp()
     adv = advantages(rewards, costs, w_reward, lam).detach()
     loss = -(p * adv).sum(dim=1).mean()
     stats = {"expected_reward": float((p.detach() * rewards).sum(1).mean()),

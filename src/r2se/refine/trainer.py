@@ -240,7 +240,7 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                     rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
 
                     def rl_terms(w_r, lam_):
-                        return dense_loss(lp_m, rewards, costs, w_r, lam_)
+                        return dense_loss(lp_m, rewards, costs, w_r, lam_, cfg.rl_temperature)
                 elif cfg.objective == "dense_target":
                     sub = torch.from_numpy(scores[flat]).float().to(dev)  # [K S, M, 7]
                     rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
