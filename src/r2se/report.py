@@ -438,7 +438,8 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     return agg
 
 
-PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"))
+# ID3 - ID1 and ID4 - ID3 (no imitation kept, and what keeping it adds) since 2026-12-22
+PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"), ("ID3", "ID1"), ("ID4", "ID3"))
 
 
 def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
