@@ -21,6 +21,9 @@ computed (larger = "let the specialist plan"):
   together on one half;
 * ``gate U`` and ``gate U + doubt``: the calibrate stage's own rule (GPD on the val hard cases' U,
   sigma over ``gate.sigma_grid`` plus the closed gate), without and with ``gate.doubt_grid`` = DOUBT_GRID.
+* ``gate U + doubt, margin m``: the same, but a doubt_min > 0 is kept only if its gated PDMS on the fit
+  half beats U alone's choice by more than m (x100 PDMS); otherwise U alone's choice is used.
+  ``--gates-only`` computes only these rules.
 
 Each signal is judged by its AUROC for "the specialist's plan scores higher" among the scenes where
 the two plans differ, by its AUROC for "the generalist fails" (PDMS < 0.5) over all scenes, and as a gate: the threshold is chosen on one random half of val (best PDMS,
@@ -29,6 +32,7 @@ splits ("cross-fitted"). Test is never read.
 """
 
 import argparse
+from dataclasses import replace
 import json
 from pathlib import Path
 
@@ -135,9 +139,19 @@ def cross_fit(o: dict, signal: str, budget: float | None, reps: int = 5) -> tupl
         for f in (0, 1):
             fit, ev = fold == f, fold != f
             if signal.startswith("gate"):  # the calibrate stage's choice (r2se.expansion.gate.choose_on_val)
-                gc = GateConfig(forget_budget=budget, doubt_grid=DOUBT_GRID if signal == "gate U + doubt" else ())
+                gc = GateConfig(forget_budget=budget, doubt_grid=DOUBT_GRID if signal.startswith("gate U + doubt") else ())
                 dv = o["doubt_spec"] if gc.doubt_grid else None
                 sigma, dmin = choose_on_val(o["p_tail"][fit], s[fit], g[fit], gc, None if dv is None else dv[fit])
+                if "margin" in signal and dmin > 0:  # keep the doubt only if it beats U alone on the fit half by > m
+                    m = float(signal.split("margin ")[1]) / 100  # x100 PDMS -> PDMS
+                    gu = replace(gc, doubt_grid=())
+                    sig_u, _ = choose_on_val(o["p_tail"][fit], s[fit], g[fit], gu)
+
+                    def fit_pdms(sg, dm):
+                        use_f = decide(o["p_tail"][fit], sg, gc.specialist_when, dv[fit], dm)
+                        return np.where(use_f, s[fit], g[fit]).mean()
+                    if fit_pdms(sigma, dmin) - fit_pdms(sig_u, 0.0) <= m:
+                        sigma, dmin = sig_u, 0.0
                 use = decide(o["p_tail"][ev], sigma, gc.specialist_when, None if dv is None else dv[ev], dmin)
                 gated[ev] = np.where(use, s[ev], g[ev])
                 continue
@@ -163,8 +177,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--json")
+    ap.add_argument("--gates-only", action="store_true", help="only the calibrate stage's rules (faster)")
     args = ap.parse_args()
-    table = {k: [] for k in (*SIGNALS, "logistic", "U&doubt_spec", "U&doubt_gen", "gate U", "gate U + doubt")}
+    gates = ("gate U", "gate U + doubt", "gate U + doubt, margin 0.1", "gate U + doubt, margin 0.3")
+    table = {k: [] for k in ((*SIGNALS, "logistic", "U&doubt_spec", "U&doubt_gen") if not args.gates_only else ()) + gates}
     head = []
     for run in args.runs:
         o = val_signals(Path(run))
