@@ -13,13 +13,13 @@ PDMS difference new - old [S seeds, N scenes] is resampled over scenes with
 """
 
 import argparse
-import csv
 import json
 from pathlib import Path
 
 import numpy as np
 
 from r2se.eval.stats import paired_bootstrap
+from r2se.report import read_rows
 
 
 def pdms(folder: str) -> dict[str, dict[str, float]]:
@@ -27,10 +27,7 @@ def pdms(folder: str) -> dict[str, dict[str, float]]:
     f = Path(folder) / "per_scene.csv"
     if not f.exists():
         raise SystemExit(f"{f}: no per_scene.csv (the evaluate stage writes it)")
-    out: dict[str, dict[str, float]] = {}
-    for r in csv.DictReader(f.open()):
-        out.setdefault(r["planner"], {})[r["token"]] = float(r["PDMS"])
-    return out
+    return {planner: {t: r["PDMS"] for t, r in rows.items()} for planner, rows in read_rows(f).items()}
 
 
 def main():

@@ -389,7 +389,7 @@ class RefineConfig:
     tau: float = 1.0  # dense_target: temperature of pi* = softmax(log pi_gen + A / tau)
     # dense: the reward and cost terms are taken under softmax(log pi / rl_temperature). The planner acts
     # by argmax, so T < 1 makes E_pi[A] track the advantage of the plan it picks (T -> 0: the argmax).
-    # Chosen on the val splits of seeds 0-2 (1, 0.5, 0.25, 0.1; docs/refinement.md). Vocabulary planners
+    # Chosen on the val splits of seeds 0-2 (1, 0.5, 0.25; 0.1 on seed 0; docs/refinement.md). Vocabulary planners
     # only (the generalist and generic planners); the diffusion planner's mode objective ignores it.
     rl_temperature: float = 0.25
     epochs: int = 12

@@ -98,22 +98,17 @@ class RunConfig:
 
 def _keyed(cfg) -> dict:
     """A training config as it enters a stage key: the device fields are left out at their CPU defaults,
-    and the diffusion head's at theirs, so the runs made before these fields existed keep their keys."""
-    from r2se.config import DiffusionConfig, DiffusionRefineConfig
+    and the diffusion head's at theirs, so the runs made before these fields existed keep their keys. A
+    refinement config is keyed as its resume key is (``refine_key``: the fields added later, at their
+    old behaviour, are left out)."""
+    from r2se.config import DiffusionConfig, refine_key
 
-    d = to_dict(cfg)
+    d = refine_key(cfg) if isinstance(cfg, RefineConfig) else to_dict(cfg)
     for name, default in (("device", "cpu"), ("amp", False)):
         if d.get(name) == default:
             d.pop(name, None)
     if isinstance(d.get("model"), dict) and d["model"].get("diffusion") == to_dict(DiffusionConfig()):
         d["model"].pop("diffusion")  # nor the diffusion head's settings at their defaults (added later)
-    if d.get("diffusion") == to_dict(DiffusionRefineConfig()):
-        d.pop("diffusion")  # nor the diffusion refinement's (added later)
-    if d.get("beta") == 0.0 and d.get("beta_on_hard") is True:
-        d.pop("beta")  # nor the refinement's trust region when it is off (added later)
-        d.pop("beta_on_hard")
-    if d.get("rl_temperature") == 1.0:
-        d.pop("rl_temperature")  # nor the reward term's temperature at the policy itself (added later)
     return d
 
 

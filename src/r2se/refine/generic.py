@@ -124,7 +124,8 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
             lp_m = out.log_probs[s:]  # [K S, M] member rows
             sub = torch.from_numpy(scores[flat]).float()  # [K S, M, 7]
             rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])
-            l_rl, st = dense_loss(lp_m, rewards, costs, cfg.w_reward, cfg.lam, cfg.rl_temperature)
+            temp = cfg.rl_temperature
+            l_rl, st = dense_loss(lp_m, rewards, costs, cfg.w_reward, cfg.lam, temp)
             target = soft_target(voc, torch.from_numpy(fs.expert[flat]), sigma)  # [K S, M]
             l_kl = (torch.from_numpy(w_imi[flat]) * kl_divergence(target, lp_m)).mean()
             l_ref = torch.zeros(())
@@ -135,8 +136,8 @@ def refine_any(cfg: RefineConfig, planner: Planner, fs: FeatureSet, rl_index: np
                 l_ref = (torch.from_numpy(w_ref[flat]) * reference_kl(lp_m, ref)).mean()
             loss = k * (l_rl + cfg.alpha_pretrain * l_kl + cfg.beta * l_ref)
             if step == 0:  # each term's share of the adapters' gradient, once per epoch
-                shares = gradient_shares({"reward": k * dense_loss(lp_m, rewards, costs, cfg.w_reward, 0.0, cfg.rl_temperature)[0],
-                                          "cost": k * dense_loss(lp_m, rewards, costs, 0.0, cfg.lam, cfg.rl_temperature)[0],
+                shares = gradient_shares({"reward": k * dense_loss(lp_m, rewards, costs, cfg.w_reward, 0.0, temp)[0],
+                                          "cost": k * dense_loss(lp_m, rewards, costs, 0.0, cfg.lam, temp)[0],
                                           "imitation_kl": k * cfg.alpha_pretrain * l_kl,
                                           "reference_kl": k * cfg.beta * l_ref}, params)
             opt.zero_grad(set_to_none=True)

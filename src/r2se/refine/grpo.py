@@ -79,7 +79,8 @@ def sharpen(log_probs: Tensor, temperature: float) -> Tensor:
 def dense_loss(log_probs: Tensor, rewards: Tensor, costs: Tensor, w_reward: float = 1.0,
                lam: float = 0.5, temperature: float = 1.0) -> tuple[Tensor, dict[str, float]]:
     """L_RL = - mean_S sum_M pi_T A for a member's log-probs [S, M] and every candidate's rewards and costs [S, M],
-    with pi_T = softmax(log pi / T) (``sharpen``). Its gradient in the logits is -(1/T) pi_T,j (A_j - sum pi_T A)."""
+    with pi_T = softmax(log pi / T) (``sharpen``). Its gradient in the logits is -(1/T) pi_T,j (A_j - sum pi_T A).
+    The logged ``expected_reward`` is taken under pi_T too."""
     p = sharpen(log_probs, temperature).exp()
     adv = advantages(rewards, costs, w_reward, lam).detach()
     loss = -(p * adv).sum(dim=1).mean()
