@@ -4,7 +4,7 @@ import csv
 
 import pytest
 
-from r2se.report import PAIRS, paired_differences
+from r2se.report import ORACLE_PAIR, PAIRS, paired_differences
 
 FIELDS = ("token", "family", "hard", "planner", "NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS", "reason")
 
@@ -25,13 +25,18 @@ def test_paired_differences_hand_values(tmp_path):
     write_run(tmp_path / "a", {"ID1": [0.2, 0.9, 1.0], "ID3": [0.8, 0.9, 0.7], "ID4": [0.6, 1.0, 1.0]})
     write_run(tmp_path / "b", {"ID1": [1.0, 0.0, 0.5], "ID3": [1.0, 0.5, 0.5], "ID4": [1.0, 0.3, 0.6]})
     out = paired_differences([tmp_path / "a", tmp_path / "b"], n_boot=200)
-    assert set(out) == {"ID4 - ID1", "ID3 - ID1", "ID4 - ID3"}  # the pairs whose both rows exist
+    assert set(out) == {"ID4 - ID1", "ID3 - ID1", "ID4 - ID3", ORACLE_PAIR}  # the pairs whose both rows exist
     d = out["ID3 - ID1"]
     assert d["test"]["mean"] == pytest.approx((0.6 + 0 - 0.3 + 0 + 0.5 + 0) / 6)
     assert d["hard"]["mean"] == pytest.approx((0.6 + 0) / 2) and d["hard"]["n"] == 2  # scene 0 in both seeds
     assert d["failures"]["mean"] == pytest.approx((0.6 + 0.5) / 2) and d["failures"]["n"] == 2
     assert out["ID4 - ID3"]["test"]["mean"] == pytest.approx((-0.2 + 0.1 + 0.3 + 0 - 0.2 + 0.1) / 6)
     assert d["test"]["lo"] <= d["test"]["mean"] <= d["test"]["hi"]
+    # the oracle gate takes ID4 where it is better: seed 0 scenes 0, 1 (+0.4, +0.1), seed 1 scenes 1, 2 (+0.3, +0.1)
+    o = out[ORACLE_PAIR]
+    assert o["test"]["mean"] == pytest.approx((0.4 + 0.1 + 0 + 0 + 0.3 + 0.1) / 6)
+    assert o["failures"]["mean"] == pytest.approx((0.4 + 0.3) / 2)
+    assert o["test"]["mean"] >= out["ID4 - ID1"]["test"]["mean"]
     assert ("ID0", "ID1") in PAIRS and ("ID4", "ID2") in PAIRS
 
 

@@ -425,7 +425,8 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
               f"{100 * agg['forget_rate']['mean']:.1f} ± {100 * agg['forget_rate']['std']:.1f}%; specialist share "
               f"{100 * agg['specialist_share']['mean']:.1f}%", ""]
     lines += ["**Paired per-scene differences** (x100 PDMS; mean over seeds and scenes, bootstrap 95 % interval "
-              "over scenes; 'failures': the scenes where that seed's generalist scores < 0.5)", "",
+              "over scenes; 'failures': the scenes where that seed's generalist scores < 0.5; 'oracle gate': per "
+              "scene the better of ID1 and ID4, the most any gate between the two can give)", "",
               "| difference | test | rule hard subset | generalist failures |", "|---|---|---|---|"]
     for pair, v in agg["paired"].items():
         cells = [f"{100 * c['mean']:+.2f} [{100 * c['lo']:+.2f}, {100 * c['hi']:+.2f}] (n {c['n']})"
@@ -440,6 +441,8 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
 
 # ID3 - ID1 and ID4 - ID3 (no imitation kept, and what keeping it adds) since 2026-12-22
 PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"), ("ID3", "ID1"), ("ID4", "ID3"))
+# the oracle gate (per scene the better of ID1 and ID4) minus ID1: the upper bound of ID0 - ID1 (2026-12-22)
+ORACLE_PAIR = "oracle gate - ID1"
 
 
 def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
@@ -453,13 +456,15 @@ def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
     hard = np.array([per[0]["ID1"][t]["hard"] for t in tokens])
     pdms = {n: np.array([[p[n][t]["PDMS"] for t in tokens] for p in per]) for n in IDS if all(n in p for p in per)}
     fail = pdms["ID1"] < 0.5  # [S, N]
-    out = {}
-    for a, b in PAIRS:
-        if a in pdms and b in pdms:
-            d = pdms[a] - pdms[b]
-            out[f"{a} - {b}"] = {"test": paired_bootstrap(d, n_boot=n_boot),
-                                 "hard": paired_bootstrap(d, np.broadcast_to(hard, d.shape), n_boot=n_boot),
-                                 "failures": paired_bootstrap(d, fail, n_boot=n_boot)}
+
+    def cells(d: np.ndarray) -> dict:
+        return {"test": paired_bootstrap(d, n_boot=n_boot),
+                "hard": paired_bootstrap(d, np.broadcast_to(hard, d.shape), n_boot=n_boot),
+                "failures": paired_bootstrap(d, fail, n_boot=n_boot)}
+
+    out = {f"{a} - {b}": cells(pdms[a] - pdms[b]) for a, b in PAIRS if a in pdms and b in pdms}
+    if "ID1" in pdms and "ID4" in pdms:  # the most any gate between the two can give: the better plan per scene
+        out[ORACLE_PAIR] = cells(np.maximum(pdms["ID4"], pdms["ID1"]) - pdms["ID1"])
     return out
 
 
