@@ -3,6 +3,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# Property tests check properties, not speed: no per-example wall-clock deadline (hypothesis's
+# default 200 ms failed test_se2_round_trip at 277 ms on a loaded 2-core machine), and derandomized
+# so that a run is reproducible. Tests' own @settings override only the fields they name.
+settings.register_profile("r2se", deadline=None, derandomize=True)
+settings.load_profile("r2se")
 
 FIXTURES = Path(__file__).parent / "fixtures"
 PARITY_FILES = sorted((FIXTURES / "navsim_parity").glob("parity_*.json"))

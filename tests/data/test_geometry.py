@@ -8,7 +8,7 @@ coord = st.floats(-1e4, 1e4)
 ang = st.floats(-10, 10)
 
 
-@settings(max_examples=100, derandomize=True)
+@settings(max_examples=100)
 @given(coord, coord, ang, st.lists(st.tuples(coord, coord, ang), min_size=1, max_size=5))
 def test_se2_round_trip(x, y, h, rel):
     origin = np.array([x, y, h])
