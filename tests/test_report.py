@@ -6,10 +6,10 @@ import pytest
 
 from r2se.report import ORACLE_PAIR, PAIRS, paired_differences
 
-FIELDS = ("token", "family", "hard", "planner", "NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS", "reason")
+FIELDS = ("token", "family", "hard", "planner", "log", "NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS", "reason")
 
 
-def write_run(folder, pdms: dict[str, list[float]], hard=(True, False, False)):
+def write_run(folder, pdms: dict[str, list[float]], hard=(True, False, False), logs=("", "", "")):
     (folder / "evaluate").mkdir(parents=True)
     with open(folder / "evaluate" / "per_scene.csv", "w", newline="") as f:
         w = csv.DictWriter(f, FIELDS)
@@ -17,7 +17,7 @@ def write_run(folder, pdms: dict[str, list[float]], hard=(True, False, False)):
         for planner, values in pdms.items():
             for i, v in enumerate(values):
                 w.writerow({"token": f"s{i}", "family": "highway", "hard": str(hard[i]), "planner": planner,
-                            "NC": 1, "DAC": 1, "DDC": 1, "TTC": 1, "EP": 1, "C": 1, "PDMS": v, "reason": ""})
+                            "log": logs[i], "NC": 1, "DAC": 1, "DDC": 1, "TTC": 1, "EP": 1, "C": 1, "PDMS": v, "reason": ""})
 
 
 def test_paired_differences_hand_values(tmp_path):
@@ -45,3 +45,19 @@ def test_paired_differences_need_the_same_scenes(tmp_path):
     write_run(tmp_path / "b", {"ID1": [0.2, 0.9]})
     with pytest.raises(ValueError, match="same test scenes"):
         paired_differences([tmp_path / "a", tmp_path / "b"])
+
+
+def test_paired_differences_by_log_and_seed(tmp_path):
+    # scenes 0 and 1 come from one log: the by-log interval resamples them together, and the seeds too
+    logs = ("L0", "L0", "L1")
+    write_run(tmp_path / "a", {"ID1": [0.2, 0.9, 1.0], "ID4": [0.6, 1.0, 1.0]}, logs=logs)
+    write_run(tmp_path / "b", {"ID1": [1.0, 0.0, 0.5], "ID4": [1.0, 0.3, 0.6]}, logs=logs)
+    d = paired_differences([tmp_path / "a", tmp_path / "b"], n_boot=2000)["ID4 - ID1"]
+    g = d["test_by_log_and_seed"]
+    assert g["mean"] == pytest.approx(d["test"]["mean"]) and g["n"] == 6
+    # ID4 - ID1 per (seed, log): a: L0 0.4 + 0.1 over 2 cells, L1 0.0; b: L0 0.0 + 0.3, L1 0.1. The extreme
+    # resamples: seed a twice with L1 twice gives 0; seed a twice with L0 twice gives 4 x 0.5 / 8 = 0.25
+    assert g["lo"] >= 0.0 - 1e-12 and g["hi"] <= 0.25 + 1e-12 and g["lo"] < d["test"]["mean"] < g["hi"]
+    # without logs in per_scene.csv (runs before 2026-12-22) there is no such interval
+    write_run(tmp_path / "c", {"ID1": [0.2, 0.9, 1.0], "ID4": [0.6, 1.0, 1.0]})
+    assert "test_by_log_and_seed" not in paired_differences([tmp_path / "c"], n_boot=50)["ID4 - ID1"]

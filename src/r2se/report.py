@@ -426,11 +426,14 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
               f"{100 * agg['specialist_share']['mean']:.1f}%", ""]
     lines += ["**Paired per-scene differences** (x100 PDMS; mean over seeds and scenes, bootstrap 95 % interval "
               "over scenes; 'failures': the scenes where that seed's generalist scores < 0.5; 'oracle gate': per "
-              "scene the better of ID1 and ID4, the most any gate between the two can give)", "",
-              "| difference | test | rule hard subset | generalist failures |", "|---|---|---|---|"]
+              "scene the better of ID1 and ID4, the most any gate between the two can give; 'by log and seed': "
+              "the test interval when whole logs and the seeds are resampled, the wider and more honest one)", ""]
+    with_logs = any("test_by_log_and_seed" in v for v in agg["paired"].values())
+    lines += ["| difference | test | rule hard subset | generalist failures |" + (" test, by log and seed |" if with_logs else ""),
+              "|---|---|---|---|" + ("---|" if with_logs else "")]
     for pair, v in agg["paired"].items():
-        cells = [f"{100 * c['mean']:+.2f} [{100 * c['lo']:+.2f}, {100 * c['hi']:+.2f}] (n {c['n']})"
-                 for c in (v["test"], v["hard"], v["failures"])]
+        cols = [v["test"], v["hard"], v["failures"]] + ([v["test_by_log_and_seed"]] if with_logs else [])
+        cells = [f"{100 * c['mean']:+.2f} [{100 * c['lo']:+.2f}, {100 * c['hi']:+.2f}] (n {c['n']})" for c in cols]
         lines.append(f"| {pair} | " + " | ".join(cells) + " |")
     lines.append("")
     if mixed_platforms:
@@ -456,11 +459,18 @@ def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
     hard = np.array([per[0]["ID1"][t]["hard"] for t in tokens])
     pdms = {n: np.array([[p[n][t]["PDMS"] for t in tokens] for p in per]) for n in IDS if all(n in p for p in per)}
     fail = pdms["ID1"] < 0.5  # [S, N]
+    # the log each scene was cut from (per_scene.csv has it since 2026-12-22; older runs: none)
+    logs = [per[0]["ID1"][t].get("log") or "" for t in tokens]
+    by_log = all(logs)
 
     def cells(d: np.ndarray) -> dict:
-        return {"test": paired_bootstrap(d, n_boot=n_boot),
-                "hard": paired_bootstrap(d, np.broadcast_to(hard, d.shape), n_boot=n_boot),
-                "failures": paired_bootstrap(d, fail, n_boot=n_boot)}
+        out = {"test": paired_bootstrap(d, n_boot=n_boot),
+               "hard": paired_bootstrap(d, np.broadcast_to(hard, d.shape), n_boot=n_boot),
+               "failures": paired_bootstrap(d, fail, n_boot=n_boot)}
+        if by_log:  # logs and seeds resampled: scenes of one log are not independent, seeds are draws too
+            out["test_by_log_and_seed"] = paired_bootstrap(d, n_boot=n_boot, groups=np.array(logs),
+                                                           resample_seeds=True)
+        return out
 
     out = {f"{a} - {b}": cells(pdms[a] - pdms[b]) for a, b in PAIRS if a in pdms and b in pdms}
     if "ID1" in pdms and "ID4" in pdms:  # the most any gate between the two can give: the better plan per scene

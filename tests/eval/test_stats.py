@@ -1,6 +1,7 @@
 """Paired bootstrap and AUROC against hand-computed values."""
 
 import numpy as np
+import pytest
 
 from r2se.eval.stats import auroc, paired_bootstrap
 
@@ -25,3 +26,30 @@ def test_auroc_hand_values():
     assert auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])) == 0.75  # the sklearn doc example
     assert auroc(np.array([1.0, 1.0]), np.array([1, 0])) == 0.5  # a tie counts 1/2
     assert np.isnan(auroc(np.array([1.0]), np.array([1])))
+
+
+def test_paired_bootstrap_groups_resample_whole_logs():
+    # two logs: log a has three scenes of +1, log b one scene of -1. The mean counts scenes: (3 - 1) / 4.
+    d = np.array([[1.0, 1.0, 1.0, -1.0]])
+    g = np.array(["a", "a", "a", "b"])
+    r = paired_bootstrap(d, groups=g, n_boot=4000, seed=0)
+    assert r["mean"] == 0.5 and r["n"] == 4
+    # a resample draws two logs: {a, a} -> 1, {b, b} -> -1, {a, b} -> (3 - 1) / 4 = 0.5; nothing else
+    assert r["lo"] == -1.0 and r["hi"] == 1.0
+    by_scene = paired_bootstrap(d, n_boot=4000, seed=0)
+    assert by_scene["lo"] > -1.0  # four independent scenes: all four drawn as log b has chance 1/256
+    with pytest.raises(ValueError, match="one label per scene"):
+        paired_bootstrap(d, groups=g[:3])
+
+
+def test_paired_bootstrap_resample_seeds():
+    # seed 0 gains +1 on every scene, seed 1 loses 1: over scenes alone the interval is the point 0,
+    # over seeds too it reaches both seeds' values (a resample of two seeds {0, 0} or {1, 1}).
+    d = np.array([[1.0] * 6, [-1.0] * 6])
+    fixed = paired_bootstrap(d, n_boot=2000, seed=3)
+    assert fixed["mean"] == 0.0 and fixed["lo"] == 0.0 and fixed["hi"] == 0.0
+    both = paired_bootstrap(d, n_boot=2000, seed=3, resample_seeds=True)
+    assert both["mean"] == 0.0 and both["lo"] == -1.0 and both["hi"] == 1.0
+    # with one seed, resampling seeds changes nothing
+    one = np.array([[0.0, 1.0, 0.0, 1.0]])
+    assert paired_bootstrap(one, resample_seeds=True)["mean"] == 0.5

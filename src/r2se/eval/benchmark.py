@@ -57,7 +57,7 @@ def score_planners(scenes: Iterable[Scene], planners: dict[str, Callable[[Scene]
         meta = scene.meta or {}
         for i, n in enumerate(names):
             row = {"token": scene.token, "family": meta.get("family", ""), "hard": bool(meta.get("hard", False)),
-                   "planner": n}
+                   "planner": n, "log": scene.log or ""}
             row.update({k: float(getattr(table, k)[i]) for k in SUBSCORES})
             if v2 is not None:
                 row.update({k: float(v2[k][i]) for k in EPDMS_KEYS})
@@ -101,7 +101,7 @@ def write_results(rows: list[dict], summary: dict, out: str | Path) -> None:
     out = Path(out)
     buf = io.StringIO()
     extra = [k for k in EPDMS_KEYS if rows and k in rows[0]]
-    fields = ["token", "family", "hard", "planner", *SUBSCORES, *extra, "reason"]
+    fields = ["token", "family", "hard", "planner", "log", *SUBSCORES, *extra, "reason"]
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
     w.writerows(rows)
