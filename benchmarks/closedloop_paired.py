@@ -7,6 +7,7 @@ Each positional argument is one seed: one or more result folders joined by ':' (
 same seed driven in separate ``r2se closedloop`` calls). Every folder's ``per_route.csv`` is read;
 for each ``--pair A B`` the per-route difference A - B of DS (and RC, IS, success) is taken on the
 routes both drove, [S seeds, N routes], and resampled over routes (``r2se.eval.stats.paired_bootstrap``).
+The column "DS, routes and seeds" resamples the seeds too (a seed is a draw of a trained planner).
 """
 
 import argparse
@@ -39,8 +40,8 @@ def main() -> None:
     ap.add_argument("--pair", nargs=2, action="append", metavar=("A", "B"), required=True)
     args = ap.parse_args()
     seeds = [seed_rows(s) for s in args.seeds]
-    print("| difference | " + " | ".join(f"{m} x100" for m in METRICS) + " | DS per seed | routes |")
-    print("|---|" + "---|" * (len(METRICS) + 2))
+    print("| difference | " + " | ".join(f"{m} x100" for m in METRICS) + " | DS, routes and seeds | DS per seed | routes |")
+    print("|---|" + "---|" * (len(METRICS) + 3))
     for a, b in args.pair:
         missing = [i for i, s in enumerate(seeds) if a not in s or b not in s]
         if missing:
@@ -51,6 +52,10 @@ def main() -> None:
             d = np.array([[s[a][r][m] - s[b][r][m] for r in routes] for s in seeds])  # [S, N]
             ci = paired_bootstrap(100 * d)
             cells.append(f"{ci['mean']:+.1f} [{ci['lo']:+.1f}, {ci['hi']:+.1f}]")
+            if m == METRICS[-1]:
+                d_ds = np.array([[s[a][r]["DS"] - s[b][r]["DS"] for r in routes] for s in seeds])
+                ci = paired_bootstrap(100 * d_ds, resample_seeds=True)
+                cells.append(f"{ci['mean']:+.1f} [{ci['lo']:+.1f}, {ci['hi']:+.1f}]")
         per_seed = " / ".join(f"{100 * np.mean([s[a][r]['DS'] - s[b][r]['DS'] for r in routes]):+.1f}" for s in seeds)
         print(f"| {a} - {b} | " + " | ".join(cells) + f" | {per_seed} | {len(routes)} x {len(seeds)} |")
 
