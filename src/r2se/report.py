@@ -449,7 +449,9 @@ ORACLE_PAIR = "oracle gate - ID1"
 
 
 def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
-    """{'A - B': {'test' | 'hard' | 'failures': paired_bootstrap result}} over the runs' test scenes."""
+    """{'A - B': {'test' | 'hard' | 'failures' [| 'test_by_log_and_seed']: paired_bootstrap result}}
+    over the runs' test scenes. The first three resample scenes with the seeds fixed; the fourth, when
+    per_scene.csv names each scene's log, resamples whole logs and the seeds."""
     from r2se.eval.stats import paired_bootstrap
 
     per = [read_rows(Path(d) / "evaluate" / "per_scene.csv") for d in run_dirs]
