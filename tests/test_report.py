@@ -61,3 +61,24 @@ def test_paired_differences_by_log_and_seed(tmp_path):
     # without logs in per_scene.csv (runs before 2026-12-22) there is no such interval
     write_run(tmp_path / "c", {"ID1": [0.2, 0.9, 1.0], "ID4": [0.6, 1.0, 1.0]})
     assert "test_by_log_and_seed" not in paired_differences([tmp_path / "c"], n_boot=50)["ID4 - ID1"]
+
+
+def test_per_log_differences_hand_values(tmp_path):
+    from r2se.report import per_log_differences, plot_per_log
+
+    logs = ("L0", "L0", "L1")
+    write_run(tmp_path / "a", {"ID1": [0.2, 0.9, 1.0], "ID4": [0.6, 1.0, 1.0]}, logs=logs)
+    write_run(tmp_path / "b", {"ID1": [1.0, 0.0, 0.5], "ID4": [1.0, 0.3, 0.6]}, logs=logs)
+    out = per_log_differences([tmp_path / "a", tmp_path / "b"])
+    assert set(out) == {"ID4 - ID1"}  # ID0 is absent from these runs
+    rows = {r["log"]: r for r in out["ID4 - ID1"]}
+    # ID4 - ID1: seed a [0.4, 0.1, 0.0], seed b [0.0, 0.3, 0.1]
+    assert rows["L0"]["scenes"] == 2 and rows["L0"]["per_seed"] == pytest.approx([0.25, 0.15])
+    assert rows["L1"]["per_seed"] == pytest.approx([0.0, 0.1])
+    assert rows["L0"]["contribution"] == pytest.approx(0.8 / 6) and rows["L1"]["contribution"] == pytest.approx(0.1 / 6)
+    assert [r["log"] for r in out["ID4 - ID1"]] == ["L1", "L0"]  # most negative (smallest) first
+    assert sum(r["contribution"] for r in out["ID4 - ID1"]) == pytest.approx(0.9 / 6)  # the pooled mean
+    plot_per_log(out, tmp_path / "per_log.png")
+    assert (tmp_path / "per_log.png").read_bytes()[:4] == b"\x89PNG"
+    write_run(tmp_path / "c", {"ID1": [0.2, 0.9, 1.0], "ID4": [0.6, 1.0, 1.0]})
+    assert per_log_differences([tmp_path / "c"]) == {}  # no log column

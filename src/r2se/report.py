@@ -408,6 +408,7 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     for k in ("forget_rate", "specialist_share", "fallback_share"):
         agg[k] = ms([r[k] for r in runs])
     agg["paired"] = paired_differences(run_dirs)
+    agg["per_log"] = per_log_differences(run_dirs)
     agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
     agg["platforms"] = [r.get("platforms", {}).get("pretrain") for r in runs]
     mixed_platforms = _mixed_platforms(agg["platforms"])
@@ -436,6 +437,16 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
         cells = [f"{100 * c['mean']:+.2f} [{100 * c['lo']:+.2f}, {100 * c['hi']:+.2f}] (n {c['n']})" for c in cols]
         lines.append(f"| {pair} | " + " | ".join(cells) + " |")
     lines.append("")
+    if agg["per_log"]:
+        plot_per_log(agg["per_log"], out / "per_log.png")
+        lines += ["**The logs that move the result most** (test; a log's contribution to the pooled mean, x100 "
+                  "PDMS, and its mean per seed; the scenes of one log are not independent)", "",
+                  "| difference | log | scenes | contribution | per seed |", "|---|---|---|---|---|"]
+        for pair, rows in agg["per_log"].items():
+            for r in sorted(rows, key=lambda r: -abs(r["contribution"]))[:5]:
+                lines.append(f"| {pair} | {r['log']} | {r['scenes']} | {100 * r['contribution']:+.2f} | "
+                             + " / ".join(f"{100 * v:+.1f}" for v in r["per_seed"]) + " |")
+        lines += ["", "![per log](per_log.png)", ""]
     if mixed_platforms:
         lines += [f"**Warning:** {mixed_platforms}", ""]
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
@@ -454,15 +465,8 @@ def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
     per_scene.csv names each scene's log, resamples whole logs and the seeds."""
     from r2se.eval.stats import paired_bootstrap
 
-    per = [read_rows(Path(d) / "evaluate" / "per_scene.csv") for d in run_dirs]
-    tokens = sorted(per[0]["ID1"])
-    if any(sorted(p["ID1"]) != tokens for p in per):
-        raise ValueError("paired differences need the same test scenes in every run")
-    hard = np.array([per[0]["ID1"][t]["hard"] for t in tokens])
-    pdms = {n: np.array([[p[n][t]["PDMS"] for t in tokens] for p in per]) for n in IDS if all(n in p for p in per)}
+    _, hard, logs, pdms = _test_pdms(run_dirs)
     fail = pdms["ID1"] < 0.5  # [S, N]
-    # the log each scene was cut from (per_scene.csv has it since 2026-12-22; older runs: none)
-    logs = [per[0]["ID1"][t].get("log") or "" for t in tokens]
     by_log = all(logs)
 
     def cells(d: np.ndarray) -> dict:
@@ -478,6 +482,68 @@ def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
     if "ID1" in pdms and "ID4" in pdms:  # the most any gate between the two can give: the better plan per scene
         out[ORACLE_PAIR] = cells(np.maximum(pdms["ID4"], pdms["ID1"]) - pdms["ID1"])
     return out
+
+
+def _test_pdms(run_dirs: list[Path]) -> tuple[list[str], np.ndarray, list[str], dict[str, np.ndarray]]:
+    """(tokens [N], hard [N], logs [N], {ID: PDMS [S, N]}) of the runs' test scenes, sorted by token.
+    ``logs`` are "" for runs whose per_scene.csv predates its log column (2026-12-22)."""
+    per = [read_rows(Path(d) / "evaluate" / "per_scene.csv") for d in run_dirs]
+    tokens = sorted(per[0]["ID1"])
+    if any(sorted(p["ID1"]) != tokens for p in per):
+        raise ValueError("paired differences need the same test scenes in every run")
+    hard = np.array([per[0]["ID1"][t]["hard"] for t in tokens])
+    logs = [per[0]["ID1"][t].get("log") or "" for t in tokens]
+    pdms = {n: np.array([[p[n][t]["PDMS"] for t in tokens] for p in per]) for n in IDS if all(n in p for p in per)}
+    return tokens, hard, logs, pdms
+
+
+PER_LOG_PAIRS = (("ID4", "ID1"), ("ID0", "ID1"))
+
+
+def per_log_differences(run_dirs: list[Path]) -> dict[str, list[dict]]:
+    """{'A - B': [{'log', 'scenes', 'per_seed' [S], 'contribution'}]} for ID4 - ID1 and ID0 - ID1.
+
+    ``per_seed`` is the mean difference over the log's test scenes in each seed; ``contribution`` is
+    the log's share of the pooled mean (its cells' sum over all S x N cells), so the contributions add
+    up to the pooled mean. Sorted by contribution, most negative first; {} without a log column."""
+    _, _, logs, pdms = _test_pdms(run_dirs)
+    if not all(logs):
+        return {}
+    labels = np.array(logs)
+    out = {}
+    for a, b in PER_LOG_PAIRS:
+        if a not in pdms or b not in pdms:
+            continue
+        d = pdms[a] - pdms[b]  # [S, N]
+        rows = [{"log": str(g), "scenes": int((labels == g).sum()),
+                 "per_seed": [float(v) for v in d[:, labels == g].mean(axis=1)],
+                 "contribution": float(d[:, labels == g].sum() / d.size)} for g in np.unique(labels)]
+        out[f"{a} - {b}"] = sorted(rows, key=lambda r: r["contribution"])
+    return out
+
+
+def plot_per_log(per_log: dict[str, list[dict]], out: Path) -> None:
+    """Per log, the mean difference in each seed (dots) and over the seeds (bar), one panel per pair."""
+    plt = _mpl()
+    pairs = list(per_log)
+    n_logs = max(len(v) for v in per_log.values())
+    fig, axes = plt.subplots(1, len(pairs), figsize=(4.2 * len(pairs), 0.22 * n_logs + 1.4), dpi=110,
+                             sharey=True, squeeze=False)
+    order = [r["log"] for r in per_log[pairs[0]]]  # the first pair's order, most negative first
+    for ax, pair in zip(axes[0], pairs):
+        by = {r["log"]: r for r in per_log[pair]}
+        ys = np.arange(len(order))
+        means = [100 * np.mean(by[g]["per_seed"]) for g in order]
+        ax.barh(ys, means, color=["tab:red" if m < 0 else "tab:green" for m in means], alpha=0.35)
+        for y, g in zip(ys, order):
+            ax.plot([100 * v for v in by[g]["per_seed"]], [y] * len(by[g]["per_seed"]), "k.", ms=3)
+        ax.axvline(0, color="gray", lw=0.8)
+        ax.set_yticks(ys, order, fontsize=6)
+        ax.set_xlabel(f"{pair}, mean over the log's scenes [PDMS x100]", fontsize=7)
+        ax.set_title(f"{pair}: bar = mean over seeds, dots = seeds", fontsize=8)
+    fig.tight_layout()
+    atomic_savefig(fig, out)
+    plt.close(fig)
 
 
 def _mixed_platforms(platforms: list[dict | None]) -> str:
