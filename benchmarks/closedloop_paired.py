@@ -52,11 +52,10 @@ def main() -> None:
             d = np.array([[s[a][r][m] - s[b][r][m] for r in routes] for s in seeds])  # [S, N]
             ci = paired_bootstrap(100 * d)
             cells.append(f"{ci['mean']:+.1f} [{ci['lo']:+.1f}, {ci['hi']:+.1f}]")
-            if m == METRICS[-1]:
-                d_ds = np.array([[s[a][r]["DS"] - s[b][r]["DS"] for r in routes] for s in seeds])
-                ci = paired_bootstrap(100 * d_ds, resample_seeds=True)
-                cells.append(f"{ci['mean']:+.1f} [{ci['lo']:+.1f}, {ci['hi']:+.1f}]")
-        per_seed = " / ".join(f"{100 * np.mean([s[a][r]['DS'] - s[b][r]['DS'] for r in routes]):+.1f}" for s in seeds)
+        d_ds = np.array([[s[a][r]["DS"] - s[b][r]["DS"] for r in routes] for s in seeds])  # [S, N]
+        ci = paired_bootstrap(100 * d_ds, resample_seeds=True)
+        cells.append(f"{ci['mean']:+.1f} [{ci['lo']:+.1f}, {ci['hi']:+.1f}]")
+        per_seed = " / ".join(f"{100 * v:+.1f}" for v in d_ds.mean(axis=1))
         print(f"| {a} - {b} | " + " | ".join(cells) + f" | {per_seed} | {len(routes)} x {len(seeds)} |")
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se.eval.stats import paired_bootstrap
-from r2se.report import read_rows
+from r2se.report import load_test_pdms
 
 PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID3", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"), ("oracle gate", "ID1"))
 
@@ -24,15 +24,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
     args = ap.parse_args()
-    per = [read_rows(r / "evaluate" / "per_scene.csv") for r in args.runs]
-    tokens = sorted(per[0]["ID1"])
-    if any(sorted(p["ID1"]) != tokens for p in per):
-        raise SystemExit("the runs must share their test scenes")
-    logs = np.array([per[0]["ID1"][t].get("log") or "" for t in tokens])
+    try:
+        tokens, _, logs, pdms = load_test_pdms(args.runs)
+    except ValueError as exc:
+        raise SystemExit(str(exc))
     if not all(logs):
         raise SystemExit(f"{args.runs[0]}/evaluate/per_scene.csv has no log column: rerun its evaluate stage "
                          "(r2se run ... --force evaluate)")
-    pdms = {n: np.array([[p[n][t]["PDMS"] for t in tokens] for p in per]) for n in ("ID0", "ID1", "ID2", "ID3", "ID4")}
+    logs = np.array(logs)
     pdms["oracle gate"] = np.maximum(pdms["ID1"], pdms["ID4"])
 
     def cell(d: np.ndarray, **kw) -> str:

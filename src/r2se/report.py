@@ -407,8 +407,9 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     agg["ID0_minus_ID1"] = {"test_PDMS": ms(diff), "hard_PDMS": ms(dhard)}
     for k in ("forget_rate", "specialist_share", "fallback_share"):
         agg[k] = ms([r[k] for r in runs])
-    agg["paired"] = paired_differences(run_dirs)
-    agg["per_log"] = per_log_differences(run_dirs)
+    loaded = load_test_pdms(run_dirs)  # every run's per_scene.csv, read once
+    agg["paired"] = paired_differences(run_dirs, loaded=loaded)
+    agg["per_log"] = per_log_differences(run_dirs, loaded=loaded)
     agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
     agg["platforms"] = [r.get("platforms", {}).get("pretrain") for r in runs]
     mixed_platforms = _mixed_platforms(agg["platforms"])
@@ -459,13 +460,14 @@ PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"), ("ID3",
 ORACLE_PAIR = "oracle gate - ID1"
 
 
-def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
+def paired_differences(run_dirs: list[Path], n_boot: int = 10000, loaded: tuple | None = None) -> dict:
     """{'A - B': {'test' | 'hard' | 'failures' [| 'test_by_log_and_seed']: paired_bootstrap result}}
     over the runs' test scenes. The first three resample scenes with the seeds fixed; the fourth, when
-    per_scene.csv names each scene's log, resamples whole logs and the seeds."""
+    per_scene.csv names each scene's log, resamples whole logs and the seeds. ``loaded``: the runs'
+    ``load_test_pdms``, when the caller has read them already."""
     from r2se.eval.stats import paired_bootstrap
 
-    _, hard, logs, pdms = _test_pdms(run_dirs)
+    _, hard, logs, pdms = loaded or load_test_pdms(run_dirs)
     fail = pdms["ID1"] < 0.5  # [S, N]
     by_log = all(logs)
 
@@ -484,7 +486,7 @@ def paired_differences(run_dirs: list[Path], n_boot: int = 10000) -> dict:
     return out
 
 
-def _test_pdms(run_dirs: list[Path]) -> tuple[list[str], np.ndarray, list[str], dict[str, np.ndarray]]:
+def load_test_pdms(run_dirs: list[Path]) -> tuple[list[str], np.ndarray, list[str], dict[str, np.ndarray]]:
     """(tokens [N], hard [N], logs [N], {ID: PDMS [S, N]}) of the runs' test scenes, sorted by token.
     ``logs`` are "" for runs whose per_scene.csv predates its log column (2026-12-22)."""
     per = [read_rows(Path(d) / "evaluate" / "per_scene.csv") for d in run_dirs]
@@ -500,13 +502,14 @@ def _test_pdms(run_dirs: list[Path]) -> tuple[list[str], np.ndarray, list[str], 
 PER_LOG_PAIRS = (("ID4", "ID1"), ("ID0", "ID1"))
 
 
-def per_log_differences(run_dirs: list[Path]) -> dict[str, list[dict]]:
+def per_log_differences(run_dirs: list[Path], loaded: tuple | None = None) -> dict[str, list[dict]]:
     """{'A - B': [{'log', 'scenes', 'per_seed' [S], 'contribution'}]} for ID4 - ID1 and ID0 - ID1.
 
     ``per_seed`` is the mean difference over the log's test scenes in each seed; ``contribution`` is
     the log's share of the pooled mean (its cells' sum over all S x N cells), so the contributions add
-    up to the pooled mean. Sorted by contribution, most negative first; {} without a log column."""
-    _, _, logs, pdms = _test_pdms(run_dirs)
+    up to the pooled mean. Sorted by contribution, most negative first; {} without a log column.
+    ``loaded`` as in ``paired_differences``."""
+    _, _, logs, pdms = loaded or load_test_pdms(run_dirs)
     if not all(logs):
         return {}
     labels = np.array(logs)
