@@ -54,3 +54,22 @@ def test_small_queries_equal_shapely_including_edges(rng):
         want = shapely.contains_xy(shapely.Polygon(p), pts[:, 0], pts[:, 1])
         have = ((bits[:, 0] >> np.uint64(i)) & np.uint64(1)).astype(bool)
         assert np.array_equal(have, want), i
+
+
+def test_cells_answered_by_an_earlier_query_give_the_same_answers(rng):
+    # the grid answers cells lazily: a second query mixing cells the first answered with new ones
+    # must equal shapely (and a fresh layer) point for point
+    polys = [np.array([[0, 0], [40, 0], [40, 3.5], [0, 3.5]], dtype=float),
+             np.array([[-20, -20], [20, -20], [0, 25]], dtype=float)]
+    layer = PolygonLayer(polys, GridFrame.around(0.0, 0.0, radius=50.0, cell=0.25))
+    first = rng.uniform(-10, 10, (25_000, 2))
+    layer.bits(first[:, 0], first[:, 1])
+    assert 0 < layer._known.sum() < layer._known.size
+    second = np.concatenate([first[:12_000], rng.uniform(-30, 45, (25_000, 2))])
+    got = layer.bits(second[:, 0], second[:, 1])
+    fresh = PolygonLayer(polys, GridFrame.around(0.0, 0.0, radius=50.0, cell=0.25)).bits(second[:, 0], second[:, 1])
+    np.testing.assert_array_equal(got, fresh)
+    for i, p in enumerate(polys):
+        want = shapely.contains_xy(shapely.Polygon(p), second[:, 0], second[:, 1])
+        np.testing.assert_array_equal(((got[:, 0] >> np.uint64(i)) & np.uint64(1)).astype(bool), want)
+    np.testing.assert_array_equal(layer.any(second[:, 0], second[:, 1]), np.any(got != 0, axis=1))

@@ -2,7 +2,8 @@
 
 NAVSIM tests points with ``shapely.vectorized.contains`` (strict interior: a point on the boundary
 is outside). :class:`PolygonLayer` gives the same answers, polygon by polygon, as a bitmask per
-point, and accelerates large queries with a cell grid built once per scene:
+point, and accelerates large queries with a cell grid (its boundary cells found once per scene,
+the other cells answered lazily, the first time a query lands in them):
 
 * a cell that no polygon boundary touches lies wholly inside or wholly outside each polygon, so
   the exact answer for its centre (shapely) holds for every point in it;
@@ -123,28 +124,25 @@ class PolygonLayer:
         b2[:, :-1] |= dil[:, 1:]
         b2[0, :] = b2[-1, :] = True  # grid rim: always exact
         b2[:, 0] = b2[:, -1] = True
-        flat_b = b2.reshape(-1)
-        bits = np.zeros((g.nx * g.ny, self.words), dtype=np.uint64)
-        # only cells inside some polygon's bounding box can be inside a polygon
-        lo_x = np.clip(np.floor((self.bounds[:, 0] - g.x0) / h).astype(np.int64), 0, g.nx - 1)
-        hi_x = np.clip(np.floor((self.bounds[:, 2] - g.x0) / h).astype(np.int64), 0, g.nx - 1)
-        lo_y = np.clip(np.floor((self.bounds[:, 1] - g.y0) / h).astype(np.int64), 0, g.ny - 1)
-        hi_y = np.clip(np.floor((self.bounds[:, 3] - g.y0) / h).astype(np.int64), 0, g.ny - 1)
-        for i, poly in enumerate(self.polygons):
-            if hi_x[i] < lo_x[i] or hi_y[i] < lo_y[i]:
-                continue
-            iy, ix = np.mgrid[lo_y[i]:hi_y[i] + 1, lo_x[i]:hi_x[i] + 1]
-            flat = (iy * g.nx + ix).reshape(-1)
-            flat = flat[~flat_b[flat]]
-            if len(flat) == 0:
-                continue
-            cx = g.x0 + (flat % g.nx + 0.5) * h
-            cy = g.y0 + (flat // g.nx + 0.5) * h
-            inside = shapely.contains_xy(poly, cx, cy)
-            bits[flat[inside], i // 64] |= np.uint64(1) << np.uint64(i % 64)
-        self._boundary = flat_b
-        self._bits = bits
-        self._any = np.any(bits != 0, axis=1)
+        self._boundary = b2.reshape(-1)
+        self._bits = np.zeros((g.nx * g.ny, self.words), dtype=np.uint64)
+        self._any = np.zeros(g.nx * g.ny, dtype=bool)
+        self._known = np.zeros(g.nx * g.ny, dtype=bool)
+
+    def _fill(self, cells: np.ndarray) -> None:
+        """Answer the (non-boundary) ``cells`` not answered yet, from their centres (exact, shapely)."""
+        mark = np.zeros(len(self._known), dtype=bool)
+        mark[cells] = True
+        need = np.flatnonzero(mark & ~self._known)  # sorted, unique
+        if len(need) == 0:
+            return
+        g = self.frame
+        cx = g.x0 + (need % g.nx + 0.5) * g.cell
+        cy = g.y0 + (need // g.nx + 0.5) * g.cell
+        bits = self._exact_bits(cx, cy)
+        self._bits[need] = bits
+        self._any[need] = np.any(bits != 0, axis=1)
+        self._known[need] = True
 
     def _ready(self) -> bool:
         if self.frame is None or self.n == 0:
@@ -167,8 +165,10 @@ class PolygonLayer:
             return self._exact_bits(px, py)
         if cells is None:
             cells = self.frame.cells(px, py)
-        slow = (cells < 0) | self._boundary[np.maximum(cells, 0)]
-        out = self._bits[np.maximum(cells, 0)]
+        safe = np.maximum(cells, 0)
+        slow = (cells < 0) | self._boundary[safe]
+        self._fill(safe[~slow])
+        out = self._bits[safe]
         idx = np.flatnonzero(slow)
         if len(idx):
             out[idx] = self._exact_bits(px[idx], py[idx])
@@ -186,6 +186,7 @@ class PolygonLayer:
             cells = self.frame.cells(px, py)
         safe = np.maximum(cells, 0)
         slow = (cells < 0) | self._boundary[safe]
+        self._fill(safe[~slow])
         out = self._any[safe]
         idx = np.flatnonzero(slow)
         if len(idx):
