@@ -52,18 +52,27 @@ def detection_loss(pred_boxes: Tensor, pred_logits: Tensor, gt_boxes: Tensor, gt
     Batch means (L1 over all matched boxes of the batch), or per-sample values [B] with ``per_sample``."""
     pb = pred_boxes / box_scale
     gb = gt_boxes / box_scale
-    target = torch.zeros_like(pred_logits)
-    l1 = pred_logits.new_zeros(pb.shape[0])
-    n_gt = pred_logits.new_zeros(pb.shape[0])
+    n_b = pb.shape[0]
     pb_np, pl_np = pb.detach().float().cpu().numpy(), pred_logits.detach().float().cpu().numpy()
-    for b in range(pb.shape[0]):
-        gt_idx_all = torch.nonzero(gt_mask[b]).squeeze(1)
-        r, c = match_detections(pb_np[b], pl_np[b], gb[b, gt_idx_all].float().cpu().numpy())
-        if len(r):
-            r_t, c_t = torch.from_numpy(r).to(pb.device), gt_idx_all[torch.from_numpy(c).to(pb.device)]
-            target[b, r_t] = 1.0
-            l1[b] = (pb[b, r_t] - gb[b, c_t]).abs().sum()
-            n_gt[b] = len(r)
+    gb_np, mask_np = gb.detach().float().cpu().numpy(), gt_mask.cpu().numpy().astype(bool)
+    # the matching runs per sample (scipy); the loss on all matched pairs of the batch at once:
+    # (sample, prediction, ground truth) index triples [P]
+    bi, qi, ai = [], [], []
+    for b in range(n_b):
+        gt_idx = np.flatnonzero(mask_np[b])
+        r, c = match_detections(pb_np[b], pl_np[b], gb_np[b, gt_idx])
+        bi.append(np.full(len(r), b, dtype=np.int64))
+        qi.append(r)
+        ai.append(gt_idx[c])
+    b_t, q_t, a_t = (torch.from_numpy(np.concatenate(x)).to(pb.device) for x in (bi, qi, ai))
+    target = torch.zeros_like(pred_logits)
+    target[b_t, q_t] = 1.0
+    diff = (pb[b_t, q_t] - gb[b_t, a_t]).abs()  # [P, 6], the rows of sample b contiguous
+    counts = [len(x) for x in bi]
+    ends = np.cumsum(counts)
+    # each sample's sum over its own [n_b, 6] block, as a per-sample loop would take it
+    l1 = torch.stack([diff[e - n:e].sum() if n else diff.new_zeros(()) for n, e in zip(counts, ends)])  # [B]
+    n_gt = torch.as_tensor(counts, dtype=pred_logits.dtype, device=pb.device)  # [B] matched boxes per sample
     cls = F.binary_cross_entropy_with_logits(pred_logits, target, reduction="none").mean(dim=1)  # [B]
     if per_sample:
         return cls, l1 / n_gt.clamp_min(1)
