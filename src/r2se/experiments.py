@@ -504,51 +504,82 @@ def write_markdown(results: list[dict], out: Path) -> None:
             vals = [r["sigma_sweep_test"][s] for r in results if s in r.get("sigma_sweep_test", {})]
             lines.append(f"| {s} | {_fmt([v['PDMS'] for v in vals])} | {_fmt([v['hard_PDMS'] for v in vals])} | "
                          f"{_fmt([v['specialist_share'] for v in vals])} |")
-    lines += ["", "## The paper's claims, here", ""] + claims(per, method_names) + ["", "![methods](experiments.png)", ""]
+    lines += ["", "## The paper's claims, here", "",
+              f"A claim holds only when every seed supports it by more than {PDMS_LEVEL} PDMS ({FORGET_LEVEL} points "
+              "of forget rate for the forgetting claims); smaller differences count as level. These are verdicts "
+              "over seeds, not intervals: the rows keep no per-scene scores.", ""] + claims(per, method_names) + ["", "![methods](experiments.png)", ""]
     atomic_write_bytes(out / "experiments.md", ("\n".join(lines) + "\n").encode())
     _plot(per, method_names, out / "experiments.png")
 
 
+def seed_verdict(holds: list[bool], against: list[bool]) -> str:
+    """A claim's verdict over seeds from each seed's outcome: ``holds[i]`` (seed i supports it beyond the
+    claim's level), ``against[i]`` (seed i contradicts it beyond that level); neither is "level".
+
+    "holds (3 of 3 seeds)", "does not hold (0 of 3 seeds; 1 against, 2 level)" or "mixed (1 of 3 seeds;
+    1 against, 1 level)": a claim holds only when every seed supports it."""
+    n, k, a = len(holds), int(sum(holds)), int(sum(against))
+    rest = n - k - a
+    tail = ", ".join(x for x in ((f"{a} against" if a else ""), (f"{rest} level" if rest else "")) if x)
+    if k == n:
+        return f"holds ({k} of {n} seed{'s' if n > 1 else ''})"
+    word = "does not hold" if k == 0 else "mixed"
+    return f"{word} ({k} of {n} seed{'s' if n > 1 else ''}{'; ' + tail if tail else ''})"
+
+
+PDMS_LEVEL = 0.1  # [PDMS x100] a per-seed difference smaller than this is "level"
+FORGET_LEVEL = 0.5  # [points of %] the same for forget rates
+
+
 def claims(per: list[dict], names: list[str]) -> list[str]:
-    def m(n: str, c: str) -> float:
-        return float(np.mean([p[n][c] for p in per])) if all(n in p for p in per) else float("nan")
+    """One line per paper claim: the verdict over seeds (:func:`seed_verdict`), the mean difference and
+    the per-seed differences. Differences within PDMS_LEVEL / FORGET_LEVEL of 0 count as level."""
+    def v(n: str, c: str) -> np.ndarray:  # per seed, x100
+        return 100 * np.array([p[n][c] for p in per], dtype=float) if all(n in p for p in per) else np.full(len(per), np.nan)
+
+    def fmt(d: np.ndarray, unit: str = "") -> str:
+        each = " / ".join(f"{x:+.2f}" for x in d)
+        return f"mean {np.mean(d):+.2f}{unit}" + (f"; per seed {each}" if len(d) > 1 else "")
+
+    def higher(d: np.ndarray, level: float = PDMS_LEVEL) -> str:
+        return seed_verdict(list(d > level), list(d < -level))
 
     out = []
     r0, r4, g = "R2SE ID0", "R2SE ID4", "generalist (ID1)"
     if r0 in names:
-        d = 100 * (m(r0, "PDMS") - m(g, "PDMS"))
-        out.append(f"- R2SE improves the generalist: {'holds' if d > 0 else 'does not hold'} here "
-                   f"(ID0 - ID1 = {d:+.2f} PDMS; hard subset {100 * (m(r0, 'hard_PDMS') - m(g, 'hard_PDMS')):+.2f}).")
+        d = v(r0, "PDMS") - v(g, "PDMS")
+        out.append(f"- R2SE improves the generalist: {higher(d)} (ID0 - ID1: {fmt(d)} PDMS; hard subset "
+                   f"{np.mean(v(r0, 'hard_PDMS') - v(g, 'hard_PDMS')):+.2f}).")
     fts = [n for n in names if n.startswith(("full FT", "EWC"))]
     if r0 in names and fts:
-        worse = [n for n in fts if m(n, "forget_rate") > m(r0, "forget_rate")]
-        rates = ", ".join(f"{n} {100 * m(n, 'forget_rate'):.1f} %" for n in fts)
-        out.append(f"- Full fine-tuning forgets more than R2SE: {'holds' if len(worse) == len(fts) else 'does not hold'}"
-                   f" ({rates} vs R2SE ID0 {100 * m(r0, 'forget_rate'):.1f} %).")
+        gaps = np.stack([v(n, "forget_rate") - v(r0, "forget_rate") for n in fts])  # [methods, seeds]
+        rates = ", ".join(f"{n} {np.mean(v(n, 'forget_rate')):.1f} %" for n in fts)
+        out.append(f"- Full fine-tuning forgets more than R2SE: "
+                   f"{seed_verdict(list((gaps > FORGET_LEVEL).all(0)), list((gaps < -FORGET_LEVEL).any(0)))} "
+                   f"({rates} vs R2SE ID0 {np.mean(v(r0, 'forget_rate')):.1f} %; every method must forget more).")
     if r0 in names and r4 in names:
-        d = 100 * (m(r0, "forget_rate") - m(r4, "forget_rate"))
-        out.append(f"- Self-aware expansion (the gate) reduces forgetting: {'holds' if d < 0 else 'does not hold'} "
-                   f"(forget rate ID0 - ID4 = {d:+.1f} points; PDMS ID0 - ID4 = "
-                   f"{100 * (m(r0, 'PDMS') - m(r4, 'PDMS')):+.2f}).")
+        d = v(r0, "forget_rate") - v(r4, "forget_rate")
+        out.append(f"- Self-aware expansion (the gate) reduces forgetting: {higher(-d, FORGET_LEVEL)} "
+                   f"(forget rate ID0 - ID4: {fmt(d, ' points')}; PDMS ID0 - ID4: "
+                   f"{fmt(v(r0, 'PDMS') - v(r4, 'PDMS'))}).")
     allnames = set(per[0])
     base4 = "R2SE ID4 (no test-time adaptation)"
     for n in sorted(allnames):
         if base4 in allnames and n.startswith("R2SE ID4 +"):
-            d = 100 * (m(n, "PDMS") - m(base4, "PDMS"))
-            out.append(f"- {n[len('R2SE ID4 + '):]} improves the specialist at test time: "
-                       f"{'holds' if d > 0 else 'does not hold'} (PDMS {d:+.2f}, extra "
-                       f"{np.mean([p[n]['extra_ms_per_scene'] for p in per]):.1f} ms per scene).")
+            d = v(n, "PDMS") - v(base4, "PDMS")
+            out.append(f"- {n[len('R2SE ID4 + '):]} improves the specialist at test time: {higher(d)} "
+                       f"(PDMS {fmt(d)}; extra {np.mean([p[n]['extra_ms_per_scene'] for p in per]):.1f} ms per scene).")
     if "incremental step 1 ID0" in allnames and "incremental step 5 ID0" in allnames:
         a, b = "incremental step 1 ID0", "incremental step 5 ID0"
-        out.append(f"- Incremental expansion gains as parts are added without forgetting more: PDMS step 1 -> 5 "
-                   f"{100 * m(a, 'PDMS'):.1f} -> {100 * m(b, 'PDMS'):.1f}, forget rate {100 * m(a, 'forget_rate'):.1f}"
-                   f" -> {100 * m(b, 'forget_rate'):.1f} % ("
-                   f"{'holds' if m(b, 'PDMS') > m(a, 'PDMS') and m(b, 'forget_rate') <= m(a, 'forget_rate') + 0.01 else 'does not hold'}).")
+        dp, df = v(b, "PDMS") - v(a, "PDMS"), v(b, "forget_rate") - v(a, "forget_rate")
+        out.append(f"- Incremental expansion gains as parts are added without forgetting more: "
+                   f"{seed_verdict(list((dp > PDMS_LEVEL) & (df <= FORGET_LEVEL)), list((dp < -PDMS_LEVEL) | (df > FORGET_LEVEL)))} "
+                   f"(PDMS step 1 -> 5 {np.mean(v(a, 'PDMS')):.1f} -> {np.mean(v(b, 'PDMS')):.1f}, {fmt(dp)}; "
+                   f"forget rate {np.mean(v(a, 'forget_rate')):.1f} -> {np.mean(v(b, 'forget_rate')):.1f} %).")
     dyn = [n for n in names if n.startswith("dynamic")]
     if r0 in names and dyn:
-        d = 100 * (m(r0, "PDMS") - m(dyn[0], "PDMS"))
-        out.append(f"- R2SE beats a dynamic network (cluster adapters + classifier): "
-                   f"{'holds' if d > 0 else 'does not hold'} (PDMS {d:+.2f}).")
+        d = v(r0, "PDMS") - v(dyn[0], "PDMS")
+        out.append(f"- R2SE beats a dynamic network (cluster adapters + classifier): {higher(d)} (PDMS {fmt(d)}).")
     return out
 
 
