@@ -7,7 +7,7 @@ def test_seed_verdict_hand_values():
     assert seed_verdict([True, True, True], [False, False, False]) == "holds (3 of 3 seeds)"
     assert seed_verdict([True], [False]) == "holds (1 of 1 seed)"
     assert seed_verdict([False, False, False], [True, False, False]) == "does not hold (0 of 3 seeds; 1 against, 2 level)"
-    assert seed_verdict([True, False, False], [True, False, False][::-1]) == "mixed (1 of 3 seeds; 1 against, 1 level)"
+    assert seed_verdict([True, False, False], [False, False, True]) == "mixed (1 of 3 seeds; 1 against, 1 level)"
     assert seed_verdict([False, False], [False, False]) == "does not hold (0 of 2 seeds; 2 level)"
 
 

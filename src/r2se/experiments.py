@@ -39,6 +39,9 @@ FT_LR_GRID = (5e-5, 2e-4, 1e-3)  # full fine-tuning's lr, chosen on val (2e-4: a
 EWC_LAMBDA_GRID = (0.1, 1.0, 10.0)  # EWC's lambda, chosen on val at ft_rl's chosen lr
 # cached results made before a setting was chosen on val lack this key and are redone
 STALE_WITHOUT = {f"baseline_{m}": "val_grid" for m in ("ft_imitation", "ft_rl", "ewc")}
+# a paper claim holds only when every seed supports it by more than these (claims, seed_verdict)
+PDMS_LEVEL = 0.1  # [PDMS x100] a per-seed difference smaller than this is "level"
+FORGET_LEVEL = 0.5  # [points of %] the same for forget rates
 
 
 def _metrics(pdms: np.ndarray, base: np.ndarray, hard: np.ndarray) -> dict:
@@ -526,9 +529,6 @@ def seed_verdict(holds: list[bool], against: list[bool]) -> str:
     word = "does not hold" if k == 0 else "mixed"
     return f"{word} ({k} of {n} seed{'s' if n > 1 else ''}{'; ' + tail if tail else ''})"
 
-
-PDMS_LEVEL = 0.1  # [PDMS x100] a per-seed difference smaller than this is "level"
-FORGET_LEVEL = 0.5  # [points of %] the same for forget rates
 
 
 def claims(per: list[dict], names: list[str]) -> list[str]:

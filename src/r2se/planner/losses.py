@@ -70,7 +70,7 @@ def detection_loss(pred_boxes: Tensor, pred_logits: Tensor, gt_boxes: Tensor, gt
     diff = (pb[b_t, q_t] - gb[b_t, a_t]).abs()  # [P, 6], the rows of sample b contiguous
     counts = [len(x) for x in bi]
     ends = np.cumsum(counts)
-    # each sample's sum over its own [n_b, 6] block, as a per-sample loop would take it
+    # each sample's sum over its own [n, 6] block, as a per-sample loop takes it (the same floats)
     l1 = torch.stack([diff[e - n:e].sum() if n else diff.new_zeros(()) for n, e in zip(counts, ends)])  # [B]
     n_gt = torch.as_tensor(counts, dtype=pred_logits.dtype, device=pb.device)  # [B] matched boxes per sample
     cls = F.binary_cross_entropy_with_logits(pred_logits, target, reduction="none").mean(dim=1)  # [B]
