@@ -322,6 +322,20 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     assert (run / "experiments" / "baseline_ewc" / "result.json").stat().st_mtime_ns == stamp  # skipped
     md = (run / "experiments" / "experiments.md").read_text()
     assert "## Refinement methods" in md and "## The paper's claims, here" in md and "R2SE improves the generalist" in md
+    # each fine-tuning baseline also behind a gate on the generalist's own doubt, its doubt_min chosen on val
+    for name in ("full FT, imitation", "full FT, RL objective", "EWC"):
+        gated = rows[f"{name} + gate (D)"]
+        assert gated["gate"] in ("closed", "always on") or gated["gate"] == f"D > {gated['doubt_min']:g}"
+        assert (gated["specialist_share"] == 0.0) == (gated["gate"] == "closed")
+    # every row's per-scene test PDMS is kept, and its mean is the row's PDMS; the claims get intervals
+    from r2se.experiments import load_per_scene
+
+    ps = load_per_scene(run / "experiments")
+    assert set(ps["pdms"]) == set(rows) and len(ps["tokens"]) == len(ps["logs"]) == len(ps["pdms"]["R2SE ID0"])
+    for n, r in rows.items():
+        assert abs(float(ps["pdms"][n].mean()) - r["PDMS"]) < 1e-9, n
+    assert all(ps["logs"]) and "95 % interval over logs and seeds" in md
+    assert (run / "experiments" / "baseline_ft_rl" / "test_choices.npz").exists()
     assert "## Test-time adaptation" in md and "## Incremental expansion" in md
     assert (run / "experiments" / "experiments.png").stat().st_size > 1000
 

@@ -14,12 +14,16 @@ columns: PDMS on test and its hard subset, forget rate, HIR / HFR, remaining har
 run's generalist, ID1), trainable parameters and training wall time. Gated rows fit the GPD on the
 validation hard cases and choose sigma on val, as the run's calibrate stage does. Each row is saved
 as it finishes (``<name>/result.json``) and skipped on a rerun, so a killed run resumes.
-``experiments.md`` (per run, and over seeds as mean +- std in ``runs/experiments/``) holds the tables,
-a plot of PDMS against trainable parameters and forgetting, and a line per paper claim.
+Each row's per-scene test plan is kept too (``<name>/test_choices.npz``; ``per_scene.npz`` holds every row's
+per-scene test PDMS and each scene's log), so every paper claim gets a paired 95 % interval that resamples
+whole test logs and the seeds. ``experiments.md`` (per run, and over seeds as mean +- std in
+``runs/experiments/``) holds the tables, a plot of PDMS against trainable parameters and forgetting, and a
+line per paper claim.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import time
@@ -42,6 +46,15 @@ STALE_WITHOUT = {f"baseline_{m}": "val_grid" for m in ("ft_imitation", "ft_rl", 
 # a paper claim holds only when every seed supports it by more than these (claims, seed_verdict)
 PDMS_LEVEL = 0.1  # [PDMS x100] a per-seed difference smaller than this is "level"
 FORGET_LEVEL = 0.5  # [points of %] the same for forget rates
+
+
+FT_NAMES = {"ft_imitation": "full FT, imitation", "ft_rl": "full FT, RL objective", "ewc": "EWC"}
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _metrics(pdms: np.ndarray, base: np.ndarray, hard: np.ndarray) -> dict:
@@ -83,6 +96,7 @@ class Experiments:
         o = self.r.members_outputs(ens, self.test)
         self.base_choice = o["generalist_choice"]
         self.base = self._pdms(self.base_choice)
+        self.choices: dict[str, np.ndarray] = {}  # row name -> its per-scene test choice [N] (test_choices.npz)
 
     def train_difficulty(self) -> dict:
         """The generalist's F_X on train (one forward over the split), computed once for all rows."""
@@ -96,6 +110,7 @@ class Experiments:
         return s[np.arange(len(choice)), choice, 6].astype(np.float64)
 
     def _row(self, name: str, choice: np.ndarray, params: int, seconds: float, extra: dict | None = None) -> dict:
+        self.choices[name] = np.asarray(choice, dtype=np.int64)
         return {"name": name, **_metrics(self._pdms(choice), self.base, self.hard), "trainable_params": int(params),
                 "train_s": round(float(seconds), 1), **(extra or {})}
 
@@ -119,16 +134,25 @@ class Experiments:
                                                                   "specialist_share": float(use.mean())})]
 
     def _cached(self, name: str, fn) -> list[dict]:
-        f = self.out / name / "result.json"
+        """``fn``'s rows, kept in ``<name>/result.json`` (written last: the row is done) beside their per-scene
+        test choices ``<name>/test_choices.npz``; a rerun loads both instead of redoing the row."""
+        f, fc = self.out / name / "result.json", self.out / name / "test_choices.npz"
         if f.exists():
             rows = json.loads(f.read_text())
-            if name in STALE_WITHOUT and not all(STALE_WITHOUT[name] in r for r in rows):
+            if name in STALE_WITHOUT and STALE_WITHOUT[name] not in rows[0]:  # rows[0]: the baseline itself
                 log.info("experiments: %s was made before its settings were chosen on val: redoing it", name)
+            elif not fc.exists():
+                log.info("experiments: %s was made before rows kept their per-scene plans: redoing it", name)
             else:
-                log.info("experiments: %s done (skipped)", name)
-                return rows
+                with np.load(fc) as z:
+                    if all(r["name"] in z.files for r in rows):
+                        self.choices.update({r["name"]: z[r["name"]] for r in rows})
+                        log.info("experiments: %s done (skipped)", name)
+                        return rows
+                log.info("experiments: %s lacks a row's per-scene plans: redoing it", name)
         log.info("experiments: %s running", name)
         rows = fn(self.out / name)
+        _save_npz(fc, {r["name"]: self.choices[r["name"]] for r in rows})
         atomic_write_bytes(f, json.dumps(rows, indent=2).encode())
         return rows
 
@@ -159,22 +183,54 @@ class Experiments:
         from r2se.refine import baselines as B
 
         f = out / f"lr{lr:g}_lambda{ewc_lambda:g}.json"
-        if f.exists():
-            return json.loads(f.read_text())
+        fc = f.with_suffix(".npz")  # its val and test choices, for the gated row
+        if f.exists() and fc.exists():
+            rec = json.loads(f.read_text())
+            with np.load(fc) as z:
+                return {**rec, "val_choice": z["val"], "test_choice": z["test"]}
         fs, scores = self.r.features("train"), self.r.train_scores()
         rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
         t0 = time.perf_counter()
         planner, hist = B.finetune(method, self.r.cfg.refine, self.r.generalist_path, fs, rl, scores, hard,
                                    lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
         sec = time.perf_counter() - t0
-        rec = {"lr": lr, "ewc_lambda": ewc_lambda, "val_PDMS": float(self._pdms(self._choices(planner, self.val), "val").mean()),
-               "row": self._row({"ft_imitation": "full FT, imitation", "ft_rl": "full FT, RL objective",
-                                 "ewc": "EWC"}[method], self._choices(planner, self.test), B.trainable_parameters(planner),
+        cv, ct = self._choices(planner, self.val), self._choices(planner, self.test)
+        rec = {"lr": lr, "ewc_lambda": ewc_lambda, "val_PDMS": float(self._pdms(cv, "val").mean()),
+               "row": self._row(FT_NAMES[method], ct, B.trainable_parameters(planner),
                                 sec, {"lr": lr, "last_epoch": hist[-1]} | ({"ewc_lambda": ewc_lambda}
                                                                             if method == "ewc" else {}))}
         out.mkdir(parents=True, exist_ok=True)
+        _save_npz(fc, {"val": cv, "test": ct})
         atomic_write_bytes(f, json.dumps(rec, indent=2).encode())
-        return rec
+        return {**rec, "val_choice": cv, "test_choice": ct}
+
+    def generalist_doubt(self) -> dict[str, np.ndarray]:
+        """{"val", "test"}: D_gen [N], 1 - the generalist's own predicted PDMS of its own plan (its sub-score
+        head), and "val_choice": the generalist's val plans; computed once."""
+        if not hasattr(self, "_gen_doubt"):
+            ens = self.r.ensemble("ID4")
+            ov, ot = self.r.members_outputs(ens, self.val), self.r.members_outputs(ens, self.test)
+            self._gen_doubt = {"val": ov["generalist_doubt"], "test": ot["generalist_doubt"],
+                               "val_choice": ov["generalist_choice"]}
+        return self._gen_doubt
+
+    def _doubt_gated_row(self, name: str, val_choice: np.ndarray, test_choice: np.ndarray, params: int,
+                         seconds: float) -> dict:
+        """A single fine-tuned model behind a gate on the generalist's own doubt (no ensemble, so no U): the
+        fine-tuned plan where D_gen > doubt_min, with doubt_min chosen on val as the calibrate stage chooses
+        (``gate.doubt_grid``, under ``gate.forget_budget``; the gate may also stay closed or open)."""
+        from r2se.expansion.gate import choose_on_val, decide
+
+        gc = replace(self.r.cfg.gate, specialist_when="cdf_above")  # with P = 1, sigma < 1 opens the gate
+        g = self.generalist_doubt()
+        open_v, open_t = np.ones(len(g["val"])), np.ones(len(g["test"]))  # "P_tail(U)" = 1: no U, D alone decides
+        sigma, doubt_min = choose_on_val(open_v, self._pdms(val_choice, "val"), self._pdms(g["val_choice"], "val"),
+                                         gc, g["val"])
+        use = decide(open_t, sigma, gc.specialist_when, g["test"], doubt_min)
+        gated = np.where(use, test_choice, self.base_choice)
+        rule = "closed" if sigma >= 1.0 else (f"D > {doubt_min:g}" if doubt_min > 0 else "always on")
+        return self._row(name, gated, params, seconds, {"doubt_min": doubt_min, "gate": rule,
+                                                        "specialist_share": float(use.mean())})
 
     def baseline_rows(self, method: str, n_clusters: int = 4):
         """A baseline's test row. Full fine-tuning chooses its lr on val from FT_LR_GRID; EWC takes the lr
@@ -191,12 +247,16 @@ class Experiments:
                     grid = [(lr, 0.0) for lr in FT_LR_GRID]
                 recs = [self._finetune_candidate(out, method, lr, lam) for lr, lam in grid]
                 best = max(recs, key=lambda r: r["val_PDMS"])  # max keeps the first of equal values
+                self.choices[best["row"]["name"]] = best["test_choice"]
                 val_grid = {(f"lambda {r['ewc_lambda']:g}" if method == "ewc" else f"lr {r['lr']:g}"): r["val_PDMS"]
                             for r in recs}
                 log.info("experiments: %s chose %s on val (val PDMS %s)", method,
                          f"lambda {best['ewc_lambda']:g}" if method == "ewc" else f"lr {best['lr']:g}",
                          ", ".join(f"{k} {v:.4f}" for k, v in val_grid.items()))
-                return [{**best["row"], "val_grid": val_grid, "chosen_on": "val"}]
+                row = {**best["row"], "val_grid": val_grid, "chosen_on": "val"}
+                gated = self._doubt_gated_row(f"{row['name']} + gate (D)", best["val_choice"], best["test_choice"],
+                                              row["trainable_params"], row["train_s"])
+                return [row, {**gated, "lr": row["lr"], "chosen_on": "val"}]
             fs, scores = self.r.features("train"), self.r.train_scores()
             rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
             t0 = time.perf_counter()
@@ -415,8 +475,31 @@ class Experiments:
                            "sigma_chosen_on_val": self.gate.get("sigma")}
         res["seed"] = d.seed
         atomic_write_bytes(self.out / "experiments.json", json.dumps(res, indent=2).encode())
-        write_markdown([res], self.out)
+        self.write_per_scene(res)
+        write_markdown([res], self.out, [load_per_scene(self.out)])
         return res
+
+    def write_per_scene(self, res: dict) -> None:
+        """``per_scene.npz``: names [R], pdms [R, N] (each row's per-scene test PDMS), tokens [N], logs [N]."""
+        from r2se.report import read_rows
+
+        names = list(_rows_by_name(res))
+        by_token = read_rows(self.run_dir / "evaluate" / "per_scene.csv").get("ID1", {})
+        tokens = [str(t) for t in self.test.tokens]
+        logs = [by_token.get(t, {}).get("log") or "" for t in tokens]
+        _save_npz(self.out / "per_scene.npz", {"names": np.array(names), "tokens": np.array(tokens),
+                                               "logs": np.array(logs),
+                                               "pdms": np.stack([self._pdms(self.choices[n]) for n in names])})
+
+
+def load_per_scene(exp_dir: Path) -> dict | None:
+    """{"pdms": {row name: [N]}, "tokens": [N], "logs": [N]} from ``<exp_dir>/per_scene.npz``, or None."""
+    f = Path(exp_dir) / "per_scene.npz"
+    if not f.exists():
+        return None
+    with np.load(f) as z:
+        return {"pdms": dict(zip(z["names"].tolist(), z["pdms"])), "tokens": z["tokens"].tolist(),
+                "logs": z["logs"].tolist()}
 
 
 # ------------------------------------------------------------------ tables, plot, claims
@@ -439,8 +522,9 @@ def _fmt(vals: list[float], pct: bool = True) -> str:
     return f"{v.mean():.1f} +- {v.std(ddof=1):.1f}"
 
 
-def write_markdown(results: list[dict], out: Path) -> None:
-    """``experiments.md`` and ``experiments.png`` of one or more seeds (mean +- std over seeds)."""
+def write_markdown(results: list[dict], out: Path, per_scene: list[dict | None] | None = None) -> None:
+    """``experiments.md`` and ``experiments.png`` of one or more seeds (mean +- std over seeds); ``per_scene``
+    (each seed's :func:`load_per_scene`) adds the claims' intervals over logs and seeds."""
     out.mkdir(parents=True, exist_ok=True)
     per = [_rows_by_name(r) for r in results]
     names = [n for n in per[0] if all(n in p for p in per)]
@@ -507,10 +591,14 @@ def write_markdown(results: list[dict], out: Path) -> None:
             vals = [r["sigma_sweep_test"][s] for r in results if s in r.get("sigma_sweep_test", {})]
             lines.append(f"| {s} | {_fmt([v['PDMS'] for v in vals])} | {_fmt([v['hard_PDMS'] for v in vals])} | "
                          f"{_fmt([v['specialist_share'] for v in vals])} |")
+    scenes = stack_per_scene(per_scene) if per_scene else None
     lines += ["", "## The paper's claims, here", "",
               f"A claim holds only when every seed supports it by more than {PDMS_LEVEL} PDMS ({FORGET_LEVEL} points "
-              "of forget rate for the forgetting claims); smaller differences count as level. These are verdicts "
-              "over seeds, not intervals: the rows keep no per-scene scores.", ""] + claims(per, method_names) + ["", "![methods](experiments.png)", ""]
+              "of forget rate for the forgetting claims; smaller differences count as level) **and** its paired 95 % "
+              "interval excludes 0. The interval resamples whole test logs and the seeds (10,000 resamples; scenes "
+              "of one log are not independent, and another seed trains another generalist)." +
+              ("" if scenes else " These rows keep no per-scene scores, so there are no intervals here."), ""]
+    lines += claims(per, method_names, scenes) + ["", "![methods](experiments.png)", ""]
     atomic_write_bytes(out / "experiments.md", ("\n".join(lines) + "\n").encode())
     _plot(per, method_names, out / "experiments.png")
 
@@ -531,9 +619,35 @@ def seed_verdict(holds: list[bool], against: list[bool]) -> str:
 
 
 
-def claims(per: list[dict], names: list[str]) -> list[str]:
+def stack_per_scene(per_scene: list[dict | None]) -> dict | None:
+    """{"pdms": {row name: [S, N]}, "logs": [N]} over the seeds' :func:`load_per_scene`, for the rows every
+    seed has; None when a seed has none or the seeds' test scenes differ."""
+    if not per_scene or any(p is None for p in per_scene):
+        return None
+    if any(p["tokens"] != per_scene[0]["tokens"] for p in per_scene):
+        log.warning("experiments: the seeds' test scenes differ; the claims get no intervals")
+        return None
+    names = [n for n in per_scene[0]["pdms"] if all(n in p["pdms"] for p in per_scene)]
+    return {"pdms": {n: np.stack([p["pdms"][n] for p in per_scene]) for n in names},
+            "logs": np.asarray(per_scene[0]["logs"])}
+
+
+def log_seed_interval(diff: np.ndarray, logs: np.ndarray, n_boot: int = 10000) -> tuple[float, float]:
+    """The paired 95 % interval of the mean of ``diff`` [S, N] that resamples whole logs (``logs`` [N]) and,
+    with S > 1, the seeds (:func:`r2se.eval.stats.paired_bootstrap`)."""
+    from r2se.eval.stats import paired_bootstrap
+
+    d = np.atleast_2d(diff)
+    b = paired_bootstrap(d, n_boot=n_boot, groups=logs, resample_seeds=d.shape[0] > 1)
+    return b["lo"], b["hi"]
+
+
+def claims(per: list[dict], names: list[str], scenes: dict | None = None) -> list[str]:
     """One line per paper claim: the verdict over seeds (:func:`seed_verdict`), the mean difference and
-    the per-seed differences. Differences within PDMS_LEVEL / FORGET_LEVEL of 0 count as level."""
+    the per-seed differences. Differences within PDMS_LEVEL / FORGET_LEVEL of 0 count as level. With
+    ``scenes`` (:func:`stack_per_scene`) each claim also gets its interval over logs and seeds
+    (:func:`log_seed_interval`), and a claim that holds on every seed but whose interval includes 0 reads
+    "not resolved"."""
     def v(n: str, c: str) -> np.ndarray:  # per seed, x100
         return 100 * np.array([p[n][c] for p in per], dtype=float) if all(n in p for p in per) else np.full(len(per), np.nan)
 
@@ -541,45 +655,91 @@ def claims(per: list[dict], names: list[str]) -> list[str]:
         each = " / ".join(f"{x:+.2f}" for x in d)
         return f"mean {np.mean(d):+.2f}{unit}" + (f"; per seed {each}" if len(d) > 1 else "")
 
-    def higher(d: np.ndarray, level: float = PDMS_LEVEL) -> str:
-        return seed_verdict(list(d > level), list(d < -level))
+    g = "generalist (ID1)"
+    have = scenes is not None and g in scenes["pdms"]
+
+    def pd(n: str) -> np.ndarray | None:  # [S, N] per-scene PDMS x100
+        return 100 * scenes["pdms"][n] if have and n in scenes["pdms"] else None
+
+    def fg(n: str) -> np.ndarray | None:  # [S, N] per-scene forget indicator x100 (as shift_stats counts it)
+        return 100 * (scenes["pdms"][n] < scenes["pdms"][g] - 1e-9) if have and n in scenes["pdms"] else None
+
+    def ci(d: np.ndarray | None, unit: str = "") -> tuple[str, float]:
+        """(" [lo, hi] over logs and seeds", lo) of the per-scene difference, or ("", nan)."""
+        if d is None:
+            return "", float("nan")
+        lo, hi = log_seed_interval(d, scenes["logs"])
+        return f"; 95 % interval over logs and seeds [{lo:+.2f}, {hi:+.2f}]{unit}", lo
+
+    def verdict(seeds: str, lo: float) -> str:
+        if seeds.startswith("holds") and not np.isnan(lo) and lo <= 0:  # nan: no per-scene scores, no interval
+            return seeds.replace("holds", "not resolved: holds on every seed", 1) + ", but the interval includes 0"
+        return seeds
+
+    def higher(d: np.ndarray, per_scene: np.ndarray | None, level: float = PDMS_LEVEL, unit: str = "") -> str:
+        """The verdict and interval text of "d > 0" (d [S] per seed; per_scene [S, N] the same difference)."""
+        text, lo = ci(per_scene, unit)
+        return verdict(seed_verdict(list(d > level), list(d < -level)), lo), text
+
+    def sub(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None or b is None else a - b
 
     out = []
-    r0, r4, g = "R2SE ID0", "R2SE ID4", "generalist (ID1)"
+    r0, r4 = "R2SE ID0", "R2SE ID4"
     if r0 in names:
         d = v(r0, "PDMS") - v(g, "PDMS")
-        out.append(f"- R2SE improves the generalist: {higher(d)} (ID0 - ID1: {fmt(d)} PDMS; hard subset "
+        word, text = higher(d, sub(pd(r0), pd(g)))
+        out.append(f"- R2SE improves the generalist: {word} (ID0 - ID1: {fmt(d)} PDMS{text}; hard subset "
                    f"{np.mean(v(r0, 'hard_PDMS') - v(g, 'hard_PDMS')):+.2f}).")
-    fts = [n for n in names if n.startswith(("full FT", "EWC"))]
+    fts = [n for n in names if n.startswith(("full FT", "EWC")) and not n.endswith("+ gate (D)")]
     if r0 in names and fts:
         gaps = np.stack([v(n, "forget_rate") - v(r0, "forget_rate") for n in fts])  # [methods, seeds]
-        rates = ", ".join(f"{n} {np.mean(v(n, 'forget_rate')):.1f} %" for n in fts)
-        out.append(f"- Full fine-tuning forgets more than R2SE: "
-                   f"{seed_verdict(list((gaps > FORGET_LEVEL).all(0)), list((gaps < -FORGET_LEVEL).any(0)))} "
-                   f"({rates} vs R2SE ID0 {np.mean(v(r0, 'forget_rate')):.1f} %; every method must forget more).")
+        los, parts = [], []
+        for n in fts:
+            text, lo = ci(sub(fg(n), fg(r0)), " points")
+            los.append(lo)
+            parts.append(f"{n} {np.mean(v(n, 'forget_rate')):.1f} %" + (text.replace("; 95 %", ", 95 %") if text else ""))
+        word = verdict(seed_verdict(list((gaps > FORGET_LEVEL).all(0)), list((gaps < -FORGET_LEVEL).any(0))),
+                       min(los) if have else float("nan"))
+        out.append(f"- Full fine-tuning forgets more than R2SE: {word} ({'; '.join(parts)}; vs R2SE ID0 "
+                   f"{np.mean(v(r0, 'forget_rate')):.1f} %; every method must forget more).")
     if r0 in names and r4 in names:
         d = v(r0, "forget_rate") - v(r4, "forget_rate")
-        out.append(f"- Self-aware expansion (the gate) reduces forgetting: {higher(-d, FORGET_LEVEL)} "
-                   f"(forget rate ID0 - ID4: {fmt(d, ' points')}; PDMS ID0 - ID4: "
-                   f"{fmt(v(r0, 'PDMS') - v(r4, 'PDMS'))}).")
+        word, text = higher(-d, sub(fg(r4), fg(r0)), FORGET_LEVEL, " points")
+        dp = v(r0, "PDMS") - v(r4, "PDMS")
+        out.append(f"- Self-aware expansion (the gate) reduces forgetting: {word} "
+                   f"(forget rate ID4 - ID0: {fmt(-d, ' points')}{text}; PDMS ID0 - ID4: "
+                   f"{fmt(dp)}{ci(sub(pd(r0), pd(r4)))[0]}).")
+    gated_ft = [n for n in names if n == f"{FT_NAMES['ft_rl']} + gate (D)"]  # the strongest specialist of the three
+    for n in gated_ft:  # not a paper claim: would a gate on the generalist's doubt do over full fine-tuning?
+        if r0 in names:
+            d = v(r0, "PDMS") - v(n, "PDMS")
+            word, text = higher(d, sub(pd(r0), pd(n)))
+            out.append(f"- R2SE beats {n} (r2se's question, not the paper's: one fine-tuned model, gated on the "
+                       f"generalist's own doubt): {word} (PDMS ID0 - it: {fmt(d)}{text}; forget rate "
+                       f"{np.mean(v(n, 'forget_rate')):.1f} % against {np.mean(v(r0, 'forget_rate')):.1f} %).")
     allnames = set(per[0])
     base4 = "R2SE ID4 (no test-time adaptation)"
     for n in sorted(allnames):
         if base4 in allnames and n.startswith("R2SE ID4 +"):
             d = v(n, "PDMS") - v(base4, "PDMS")
-            out.append(f"- {n[len('R2SE ID4 + '):]} improves the specialist at test time: {higher(d)} "
-                       f"(PDMS {fmt(d)}; extra {np.mean([p[n]['extra_ms_per_scene'] for p in per]):.1f} ms per scene).")
+            word, text = higher(d, sub(pd(n), pd(base4)))
+            out.append(f"- {n[len('R2SE ID4 + '):]} improves the specialist at test time: {word} "
+                       f"(PDMS {fmt(d)}{text}; extra {np.mean([p[n]['extra_ms_per_scene'] for p in per]):.1f} ms per scene).")
     if "incremental step 1 ID0" in allnames and "incremental step 5 ID0" in allnames:
         a, b = "incremental step 1 ID0", "incremental step 5 ID0"
         dp, df = v(b, "PDMS") - v(a, "PDMS"), v(b, "forget_rate") - v(a, "forget_rate")
-        out.append(f"- Incremental expansion gains as parts are added without forgetting more: "
-                   f"{seed_verdict(list((dp > PDMS_LEVEL) & (df <= FORGET_LEVEL)), list((dp < -PDMS_LEVEL) | (df > FORGET_LEVEL)))} "
-                   f"(PDMS step 1 -> 5 {np.mean(v(a, 'PDMS')):.1f} -> {np.mean(v(b, 'PDMS')):.1f}, {fmt(dp)}; "
+        text, lo = ci(sub(pd(b), pd(a)))
+        word = verdict(seed_verdict(list((dp > PDMS_LEVEL) & (df <= FORGET_LEVEL)),
+                                    list((dp < -PDMS_LEVEL) | (df > FORGET_LEVEL))), lo)
+        out.append(f"- Incremental expansion gains as parts are added without forgetting more: {word} "
+                   f"(PDMS step 1 -> 5 {np.mean(v(a, 'PDMS')):.1f} -> {np.mean(v(b, 'PDMS')):.1f}, {fmt(dp)}{text}; "
                    f"forget rate {np.mean(v(a, 'forget_rate')):.1f} -> {np.mean(v(b, 'forget_rate')):.1f} %).")
     dyn = [n for n in names if n.startswith("dynamic")]
     if r0 in names and dyn:
         d = v(r0, "PDMS") - v(dyn[0], "PDMS")
-        out.append(f"- R2SE beats a dynamic network (cluster adapters + classifier): {higher(d)} (PDMS {fmt(d)}).")
+        word, text = higher(d, sub(pd(r0), pd(dyn[0])))
+        out.append(f"- R2SE beats a dynamic network (cluster adapters + classifier): {word} (PDMS {fmt(d)}{text}).")
     return out
 
 
@@ -641,6 +801,6 @@ def run_experiments(preset: str, seeds: list[int], runs_root: str | Path = "runs
         Run(cfg, out, progress=progress).run()  # skips the stages that are done
         results.append(Experiments(out, progress=progress).run_all(baselines, ablations))
     agg = Path(runs_root) / "experiments"
-    write_markdown(results, agg)
+    write_markdown(results, agg, [load_per_scene(Path(runs_root) / f"{preset}-s{seed}" / "experiments") for seed in seeds])
     atomic_write_bytes(agg / "experiments.json", json.dumps(results, indent=2).encode())
     return agg

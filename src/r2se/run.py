@@ -577,7 +577,7 @@ class Run:
             from r2se.refine.diffusion import members_plans
 
             return members_plans(ens.to(self.device), fs)
-        gen, spec, u, doubt = [], [], [], []
+        gen, spec, u, doubt, gen_doubt = [], [], [], [], []
         dev = self.device
         ens.to(dev)
         with torch.no_grad():
@@ -591,10 +591,12 @@ class Run:
                 heads = out[1] if isinstance(out[1], dict) else {}  # a generic planner's ensemble gives no heads
                 if "subscore_logits" in heads:  # the plan doubt D of the gate's second condition
                     doubt.append(plan_doubt(heads["subscore_logits"][1:].cpu(), lp[0].argmax(1)).double().numpy())
+                    gen_doubt.append(plan_doubt(heads["subscore_logits"][:1].cpu(), lp[0].argmax(1)).double().numpy())
         o = {"generalist_choice": np.concatenate(gen), "specialist_choice": np.concatenate(spec),
              "uncertainty": np.concatenate(u)}
         if len(doubt) == len(gen):
             o["doubt"] = np.concatenate(doubt)
+            o["generalist_doubt"] = np.concatenate(gen_doubt)  # the generalist's own head on its own plan
         return o
 
     def stage_calibrate(self) -> dict:
