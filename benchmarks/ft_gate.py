@@ -38,11 +38,67 @@ def one(run: str) -> dict:
             "pdms": pdms, "gate": rows[GATED]["gate"], "share": rows[GATED]["specialist_share"], "lr": rows[FT]["lr"]}
 
 
+def val_signals(run: str, n_splits: int = 5) -> dict:
+    """Val only: gates between the generalist and the fine-tuned model (the chosen lr's val plans) on
+    signals a deployed system has, each threshold chosen on one random half of val under
+    ``gate.forget_budget`` and scored on the other half (``n_splits`` halvings). Signals: D_gen (the
+    generalist's doubt), agreement of the fine-tuned plan with R2SE's ID4 ensemble plan, U (the ensemble's
+    disagreement, as a quantile of val), and the combinations. Returns {gate: (held-out PDMS x100, forget %)}."""
+    ex = Experiments(run, progress=False)
+    rows = {r["name"]: r for r in ex.baseline_rows("ft_rl")}
+    lr = rows[FT]["lr"]
+    with np.load(Path(run) / "experiments" / "baseline_ft_rl" / f"lr{lr:g}_lambda0.npz") as z:
+        ft = z["val"]
+    o = ex.r.members_outputs(ex.r.ensemble("ID4"), ex.val)
+    g, sp = ex._pdms(o["generalist_choice"], "val"), ex._pdms(ft, "val")
+    d, u = o["generalist_doubt"], o["uncertainty"]
+    agree = (ft == o["specialist_choice"]) & (ft != o["generalist_choice"])
+    uq = (np.argsort(np.argsort(u)) + 0.5) / len(u)  # U as its val quantile
+    grid = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8)
+    gates = {"always": [np.ones_like(agree)], "D_gen > t": [d > t for t in grid],
+             "agree": [agree], "agree and D_gen > t": [agree & (d > t) for t in grid],
+             "agree or D_gen > t": [agree | (d > t) for t in grid], "U quantile > t": [uq > t for t in grid],
+             "D_gen > t and U quantile > 0.5": [(d > t) & (uq > 0.5) for t in grid]}
+    budget = ex.r.cfg.gate.forget_budget
+    out = {}
+    rng = np.random.default_rng(0)
+    for name, cands in gates.items():
+        cands = [np.zeros_like(agree)] + list(cands)  # the closed gate always competes
+        score, forget = [], []
+        for _ in range(n_splits):
+            half = rng.permutation(len(g)) < len(g) // 2
+            for fit, ev in ((half, ~half), (~half, half)):
+                def stats(use, m):
+                    p = np.where(use[m], sp[m], g[m])
+                    return p.mean(), np.mean(p < g[m] - 1e-9)
+                ok = [(stats(c, fit)[0], -i, c) for i, c in enumerate(cands)
+                      if budget is None or stats(c, fit)[1] <= budget + 1e-12]
+                best = max(ok, key=lambda t: (t[0], t[1]))[2]  # ties: the earlier (more closed) candidate
+                p, f = stats(best, ev)
+                score.append(100 * p)
+                forget.append(100 * f)
+        out[name] = (float(np.mean(score)), float(np.mean(forget)))
+    out["generalist"] = (100 * float(g.mean()), 0.0)
+    out["oracle"] = (100 * float(np.maximum(g, sp).mean()), 0.0)
+    out["agreement share"] = (100 * float(agree.mean()), 100 * float(np.mean(sp[agree] > g[agree] + 1e-9)) if agree.any() else 0.0)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--val-signals", action="store_true",
+                    help="val only: which signal gates the fine-tuned model best (cross-fitted halves)")
     a = ap.parse_args()
+    if a.val_signals:
+        per = [val_signals(r) for r in a.runs]
+        for k in per[0]:
+            print(f"| {k} | " + " | ".join(f"{p[k][0]:.2f} ({p[k][1]:.1f})" for p in per) +
+                  f" | {np.mean([p[k][0] for p in per]):.2f} ({np.mean([p[k][1] for p in per]):.1f}) |")
+        if a.json:
+            Path(a.json).write_text(json.dumps(per, indent=2))
+        return
     res = [one(r) for r in a.runs]
     names = ("ID1", "ID0", "ID4", FT, GATED)
     print("| seed | " + " | ".join(names) + " | gate (share of test) | gated FT - ID0 | FT - ID1 | oracle FT gate - ID1 |")
