@@ -11,6 +11,11 @@ ID4 (the run's own evaluation), the fine-tuned model and the gated one, and the 
 differences "gated FT - ID0" and "gated FT - ID1" with 95 % intervals that resample test logs and
 the seeds (:func:`r2se.experiments.log_seed_interval`), plus the most a gate between the fine-tuned
 model and the generalist could give (the better of the two per scene).
+
+``--agree`` adds the agreement gate's row (the fine-tuned plan where it equals the ID4 ensemble's plan,
+differs from the generalist's and D_gen > t, t chosen on val; pre-registered in docs/preregistered.md).
+``--val-signals`` is the val-only study that chose it: each candidate gate's threshold chosen on one
+random half of val under the budget and scored on the other half.
 """
 
 import argparse
@@ -23,6 +28,7 @@ from r2se.experiments import Experiments, log_seed_interval
 from r2se.report import read_rows
 
 FT, GATED = "full FT, RL objective", "full FT, RL objective + gate (D)"
+AGREED = "full FT, RL objective, agreeing with ID4, + gate (D)"
 
 
 def one(run: str) -> dict:
@@ -31,11 +37,12 @@ def one(run: str) -> dict:
     per = read_rows(Path(run) / "evaluate" / "per_scene.csv")
     tokens = [str(t) for t in ex.test.tokens]
     pdms = {k: np.array([per[k][t]["PDMS"] for t in tokens]) for k in ("ID0", "ID1", "ID4")}
-    pdms.update({FT: ex._pdms(ex.choices[FT]), GATED: ex._pdms(ex.choices[GATED])})
+    pdms.update({n: ex._pdms(ex.choices[n]) for n in (FT, GATED, AGREED)})
     if np.abs(pdms["ID1"] - ex.base).max() > 1e-6:  # the score cache is float32
         raise ValueError(f"{run}: the evaluation's ID1 and the experiments' generalist differ")
     return {"run": run, "seed": ex.r.cfg.seed, "logs": [per["ID1"][t].get("log") or "" for t in tokens],
-            "pdms": pdms, "gate": rows[GATED]["gate"], "share": rows[GATED]["specialist_share"], "lr": rows[FT]["lr"]}
+            "pdms": pdms, "gate": rows[GATED]["gate"], "share": rows[GATED]["specialist_share"], "lr": rows[FT]["lr"],
+            "agree_gate": rows[AGREED]["gate"], "agree_share": rows[AGREED]["specialist_share"]}
 
 
 def val_signals(run: str, n_splits: int = 5) -> dict:
@@ -90,6 +97,8 @@ def main() -> None:
     ap.add_argument("--json", help="write the figures here")
     ap.add_argument("--val-signals", action="store_true",
                     help="val only: which signal gates the fine-tuned model best (cross-fitted halves)")
+    ap.add_argument("--agree", action="store_true",
+                    help="also show the pre-registered agreement gate's row (t chosen on val)")
     a = ap.parse_args()
     if a.val_signals:
         per = [val_signals(r) for r in a.runs]
@@ -101,6 +110,11 @@ def main() -> None:
         return
     res = [one(r) for r in a.runs]
     names = ("ID1", "ID0", "ID4", FT, GATED)
+    if a.agree:
+        for r in res:
+            print(f"seed {r['seed']}: agreement gate {r['agree_gate']}, {100 * r['agree_share']:.1f} % of test; "
+                  f"test {100 * r['pdms'][AGREED].mean():.2f}")
+        names = names + (AGREED,)
     print("| seed | " + " | ".join(names) + " | gate (share of test) | gated FT - ID0 | FT - ID1 | oracle FT gate - ID1 |")
     print("|---" * (len(names) + 5) + "|")
     for r in res:
@@ -114,8 +128,11 @@ def main() -> None:
     stack = {n: 100 * np.stack([r["pdms"][n] for r in res]) for n in names}  # [S, N] x100
     stack["oracle FT gate"] = np.maximum(stack[FT], stack["ID1"])
     stack["oracle ID4 gate"] = np.maximum(stack["ID4"], stack["ID1"])
-    for a_, b_ in ((GATED, "ID0"), (GATED, "ID1"), ("ID0", "ID1"), (GATED, "ID4"), (FT, "ID1"), (FT, "ID4"),
-                   ("oracle FT gate", "ID1"), ("oracle ID4 gate", "ID1")):
+    pairs = [(GATED, "ID0"), (GATED, "ID1"), ("ID0", "ID1"), (GATED, "ID4"), (FT, "ID1"), (FT, "ID4"),
+             ("oracle FT gate", "ID1"), ("oracle ID4 gate", "ID1")]
+    if a.agree:
+        pairs += [(AGREED, "ID0"), (AGREED, "ID1"), (AGREED, GATED), (AGREED, "ID4")]
+    for a_, b_ in pairs:
         d = stack[a_] - stack[b_]
         lo, hi = log_seed_interval(d, logs)
         out[f"{a_} - {b_}"] = {"mean": float(d.mean()), "lo": lo, "hi": hi}

@@ -327,6 +327,9 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
         gated = rows[f"{name} + gate (D)"]
         assert gated["gate"] in ("closed", "always on") or gated["gate"] == f"D > {gated['doubt_min']:g}"
         assert (gated["specialist_share"] == 0.0) == (gated["gate"] == "closed")
+    agreed = rows["full FT, RL objective, agreeing with ID4, + gate (D)"]  # only where it agrees with R2SE's ID4
+    assert agreed["gate"] == "closed" or agreed["gate"] == f"agrees with ID4 and D > {agreed['doubt_min']:g}"
+    assert rows["full FT, RL objective"]["gated_rows"] == ["full FT, RL objective + gate (D)", agreed["name"]]
     # every row's per-scene test PDMS is kept, and its mean is the row's PDMS; the claims get intervals
     from r2se.experiments import load_per_scene
 

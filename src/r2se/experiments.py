@@ -43,6 +43,8 @@ FT_LR_GRID = (5e-5, 2e-4, 1e-3)  # full fine-tuning's lr, chosen on val (2e-4: a
 EWC_LAMBDA_GRID = (0.1, 1.0, 10.0)  # EWC's lambda, chosen on val at ft_rl's chosen lr
 # cached results made before a setting was chosen on val lack this key and are redone
 STALE_WITHOUT = {f"baseline_{m}": "val_grid" for m in ("ft_imitation", "ft_rl", "ewc")}
+STALE_WITHOUT["baseline_ft_rl"] = "gated_rows"  # since 2026-12-22: + the agreement gate (redone from cached models)
+AGREE_GRID = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8)  # D_gen thresholds of the agreement gate
 # a paper claim holds only when every seed supports it by more than these (claims, seed_verdict)
 PDMS_LEVEL = 0.1  # [PDMS x100] a per-seed difference smaller than this is "level"
 FORGET_LEVEL = 0.5  # [points of %] the same for forget rates
@@ -140,7 +142,8 @@ class Experiments:
         if f.exists():
             rows = json.loads(f.read_text())
             if name in STALE_WITHOUT and STALE_WITHOUT[name] not in rows[0]:  # rows[0]: the baseline itself
-                log.info("experiments: %s was made before its settings were chosen on val: redoing it", name)
+                log.info("experiments: %s was made by an older r2se (no %r: settings chosen on val, or its gated "
+                         "rows): redoing it from the cached grid points", name, STALE_WITHOUT[name])
             elif not fc.exists():
                 log.info("experiments: %s was made before rows kept their per-scene plans: redoing it", name)
             else:
@@ -206,13 +209,33 @@ class Experiments:
 
     def generalist_doubt(self) -> dict[str, np.ndarray]:
         """{"val", "test"}: D_gen [N], 1 - the generalist's own predicted PDMS of its own plan (its sub-score
-        head), and "val_choice": the generalist's val plans; computed once."""
+        head), "val_choice": the generalist's val plans, and "val_id4" / "test_id4": the run's ID4 ensemble plans;
+        computed once."""
         if not hasattr(self, "_gen_doubt"):
             ens = self.r.ensemble("ID4")
             ov, ot = self.r.members_outputs(ens, self.val), self.r.members_outputs(ens, self.test)
             self._gen_doubt = {"val": ov["generalist_doubt"], "test": ot["generalist_doubt"],
-                               "val_choice": ov["generalist_choice"]}
+                               "val_choice": ov["generalist_choice"], "val_id4": ov["specialist_choice"],
+                               "test_id4": ot["specialist_choice"]}
         return self._gen_doubt
+
+    def _agreement_gated_row(self, name: str, val_choice: np.ndarray, test_choice: np.ndarray, params: int,
+                             seconds: float) -> dict:
+        """A fine-tuned model's plan where it agrees with the run's ID4 ensemble plan, differs from the
+        generalist's and D_gen > t (:func:`r2se.expansion.gate.agreement`), t chosen on val from AGREE_GRID
+        under ``gate.forget_budget`` (:func:`r2se.expansion.gate.choose_threshold`; the closed gate competes).
+        Chosen on val of seeds 5-9 and pre-registered before its test was read (docs/preregistered.md)."""
+        from r2se.expansion.gate import agreement, choose_threshold
+
+        g = self.generalist_doubt()
+        uses = {t: agreement(val_choice, g["val_id4"], g["val_choice"], g["val"], t) for t in AGREE_GRID}
+        t = choose_threshold(uses, self._pdms(val_choice, "val"), self._pdms(g["val_choice"], "val"),
+                             self.r.cfg.gate.forget_budget)
+        use = (np.zeros(len(test_choice), dtype=bool) if t is None
+               else agreement(test_choice, g["test_id4"], self.base_choice, g["test"], t))
+        return self._row(name, np.where(use, test_choice, self.base_choice), params, seconds,
+                         {"gate": "closed" if t is None else f"agrees with ID4 and D > {t:g}",
+                          "doubt_min": t, "specialist_share": float(use.mean())})
 
     def _doubt_gated_row(self, name: str, val_choice: np.ndarray, test_choice: np.ndarray, params: int,
                          seconds: float) -> dict:
@@ -254,9 +277,12 @@ class Experiments:
                          f"lambda {best['ewc_lambda']:g}" if method == "ewc" else f"lr {best['lr']:g}",
                          ", ".join(f"{k} {v:.4f}" for k, v in val_grid.items()))
                 row = {**best["row"], "val_grid": val_grid, "chosen_on": "val"}
-                gated = self._doubt_gated_row(f"{row['name']} + gate (D)", best["val_choice"], best["test_choice"],
-                                              row["trainable_params"], row["train_s"])
-                return [row, {**gated, "lr": row["lr"], "chosen_on": "val"}]
+                args = (best["val_choice"], best["test_choice"], row["trainable_params"], row["train_s"])
+                gated = [self._doubt_gated_row(f"{row['name']} + gate (D)", *args)]
+                if method == "ft_rl":
+                    gated.append(self._agreement_gated_row(f"{row['name']}, agreeing with ID4, + gate (D)", *args))
+                row["gated_rows"] = [r["name"] for r in gated]
+                return [row] + [{**r, "lr": row["lr"], "chosen_on": "val"} for r in gated]
             fs, scores = self.r.features("train"), self.r.train_scores()
             rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
             t0 = time.perf_counter()
@@ -710,13 +736,16 @@ def claims(per: list[dict], names: list[str], scenes: dict | None = None) -> lis
         out.append(f"- Self-aware expansion (the gate) reduces forgetting: {word} "
                    f"(forget rate ID4 - ID0: {fmt(-d, ' points')}{text}; PDMS ID0 - ID4: "
                    f"{fmt(dp)}{ci(sub(pd(r0), pd(r4)))[0]}).")
-    gated_ft = [n for n in names if n == f"{FT_NAMES['ft_rl']} + gate (D)"]  # the strongest specialist of the three
+    gated_ft = [n for n in names if n in (f"{FT_NAMES['ft_rl']} + gate (D)",  # the strongest specialist of the three
+                                          f"{FT_NAMES['ft_rl']}, agreeing with ID4, + gate (D)")]
     for n in gated_ft:  # not a paper claim: would a gate on the generalist's doubt do over full fine-tuning?
         if r0 in names:
             d = v(r0, "PDMS") - v(n, "PDMS")
             word, text = higher(d, sub(pd(r0), pd(n)))
-            out.append(f"- R2SE beats {n} (r2se's question, not the paper's: one fine-tuned model, gated on the "
-                       f"generalist's own doubt): {word} (PDMS ID0 - it: {fmt(d)}{text}; forget rate "
+            what = ("one fine-tuned model, played where it agrees with the ID4 ensemble and the generalist doubts "
+                    "its own plan" if "agreeing" in n else "one fine-tuned model, gated on the generalist's own doubt")
+            out.append(f"- R2SE beats {n} (r2se's question, not the paper's: {what}): {word} (PDMS ID0 - it: "
+                       f"{fmt(d)}{text}; forget rate "
                        f"{np.mean(v(n, 'forget_rate')):.1f} % against {np.mean(v(r0, 'forget_rate')):.1f} %).")
     allnames = set(per[0])
     base4 = "R2SE ID4 (no test-time adaptation)"

@@ -177,3 +177,31 @@ def test_doubt_config_is_validated():
         GateConfig(doubt_grid=(0.2, 1.0))
     with pytest.raises(ConfigError, match="doubt"):
         GateConfig(doubt_min=-0.1)
+
+
+def test_agreement_hand_values():
+    from r2se.expansion.gate import agreement
+
+    plan, other, gen = np.array([3, 3, 5, 7]), np.array([3, 4, 5, 7]), np.array([1, 1, 5, 2])
+    doubt = np.array([0.5, 0.9, 0.9, 0.1])
+    # scene 0: agree, differ from the generalist, doubt 0.5 > 0.2; 1: disagree; 2: same as the generalist;
+    # 3: agree and differ, but doubt 0.1 <= 0.2
+    assert agreement(plan, other, gen, doubt, 0.2).tolist() == [True, False, False, False]
+    assert agreement(plan, other, gen, doubt, 0.0).tolist() == [True, False, False, True]
+
+
+def test_choose_threshold_hand_values():
+    from r2se.expansion.gate import choose_threshold
+
+    g = np.array([0.5, 0.5, 1.0, 1.0])
+    sp = np.array([1.0, 0.9, 0.0, 1.0])
+    uses = {0.1: np.array([True, True, True, False]),  # mean (1 + .9 + 0 + 1) / 4 = 0.725, forgets 1 of 4
+            0.3: np.array([True, True, False, False]),  # (1 + .9 + 1 + 1) / 4 = 0.975, forgets none
+            0.5: np.array([True, False, False, False])}  # (1 + .5 + 1 + 1) / 4 = 0.875
+    assert choose_threshold(uses, sp, g, None) == 0.3
+    assert choose_threshold(uses, sp, g, 0.0) == 0.3
+    # a tie between 0.3 and 0.5 goes to the larger t; a tie with the closed gate goes to the closed gate
+    assert choose_threshold({0.3: uses[0.5], 0.5: uses[0.5]}, sp, g, None) == 0.5
+    assert choose_threshold({0.1: np.array([False, False, False, True])}, sp, g, None) is None
+    # nothing within the budget: the gate stays closed
+    assert choose_threshold({0.1: uses[0.1]}, sp, g, 0.1) is None

@@ -89,6 +89,31 @@ def choose_on_val(p_val: np.ndarray, pdms_specialist: np.ndarray, pdms_generalis
     return row["sigma"], row["doubt_min"]
 
 
+def agreement(plan: np.ndarray, other_plan: np.ndarray, generalist_plan: np.ndarray, doubt: np.ndarray,
+              t: float) -> np.ndarray:
+    """Boolean [B]: True where a specialist's plan (vocabulary index [B]) equals a second, differently trained
+    specialist's ``other_plan``, differs from ``generalist_plan``, and the generalist's doubt D_gen > t.
+    Not in the paper: two specialists that agree are its "low disagreement" across kinds of refinement."""
+    return (np.asarray(plan) == np.asarray(other_plan)) & (np.asarray(plan) != np.asarray(generalist_plan)) & (
+        np.asarray(doubt) > t)
+
+
+def choose_threshold(uses: dict[float, np.ndarray], pdms_specialist: np.ndarray, pdms_generalist: np.ndarray,
+                     forget_budget: float | None) -> float | None:
+    """The t of ``uses`` ({t: boolean [N], True where the specialist plays}) whose gated mean PDMS is best
+    on these (val) arrays [N], among those whose forget rate is <= ``forget_budget``; None (the gate closed:
+    the generalist everywhere) competes and wins ties, then the larger t (fewer specialist plans)."""
+    g = np.asarray(pdms_generalist, dtype=np.float64)
+    cands: dict[float | None, float] = {None: float(g.mean())}
+    for t, use in uses.items():
+        pd = np.where(use, pdms_specialist, g)
+        if forget_budget is None or np.mean(pd < g - 1e-9) <= forget_budget + 1e-12:
+            cands[float(t)] = float(pd.mean())
+    top = max(cands.values())
+    tied = [t for t, v in cands.items() if v >= top - 1e-12]
+    return None if None in tied else max(tied)
+
+
 def gate_grid(grid: tuple[float, ...], forget_budget: float | None, specialist_when: str = "cdf_above") -> tuple:
     """The sigmas the gate chooses among: ``grid``, plus 1.0 (the gate closed: the generalist everywhere)
     when a forgetting budget may need it and the specialist plays above sigma."""
