@@ -138,6 +138,14 @@ def main() -> None:
         out[f"{a_} - {b_}"] = {"mean": float(d.mean()), "lo": lo, "hi": hi}
         print(f"{a_} - {b_}: {d.mean():+.2f} [{lo:+.2f}, {hi:+.2f}] (logs and seeds)")
     # forget: PDMS below the generalist's; 1e-4 (x100) is above the float32 score cache's rounding (3e-6)
+    from r2se.eval.stats import paired_bootstrap
+
+    fail = stack["ID1"] < 50  # the generalist's failures (PDMS < 0.5), per seed and scene
+    for n in (GATED, AGREED, "ID0", "ID4") if a.agree else (GATED, "ID0", "ID4"):
+        b = paired_bootstrap(stack[n] - stack["ID1"], fail)
+        out[f"{n} - ID1 on the generalist's failures"] = b
+        print(f"{n} - ID1 on the generalist's {int(fail.sum())} failures: {b['mean']:+.1f} "
+              f"[{b['lo']:+.1f}, {b['hi']:+.1f}] (scenes)")
     fg = {n: 100 * np.mean(stack[n] < stack["ID1"] - 1e-4, axis=1) for n in names}
     out["forget_rate_percent"] = {n: fg[n].tolist() for n in names}
     print("forget rate per seed: " + "; ".join(f"{n} " + " / ".join(f"{x:.1f}" for x in fg[n]) for n in names))
