@@ -51,39 +51,34 @@ def val_signals(run: str, n_splits: int = 5) -> dict:
     ``gate.forget_budget`` and scored on the other half (``n_splits`` halvings). Signals: D_gen (the
     generalist's doubt), agreement of the fine-tuned plan with R2SE's ID4 ensemble plan, U (the ensemble's
     disagreement, as a quantile of val), and the combinations. Returns {gate: (held-out PDMS x100, forget %)}."""
+    from r2se.expansion.gate import agreement, choose_threshold
+
     ex = Experiments(run, progress=False)
     rows = {r["name"]: r for r in ex.baseline_rows("ft_rl")}
-    lr = rows[FT]["lr"]
-    with np.load(Path(run) / "experiments" / "baseline_ft_rl" / f"lr{lr:g}_lambda0.npz") as z:
-        ft = z["val"]
-    o = ex.r.members_outputs(ex.r.ensemble("ID4"), ex.val)
+    ft = ex._finetune_candidate(ex.out / "baseline_ft_rl", "ft_rl", rows[FT]["lr"], 0.0)["val_choice"]  # cached
+    o = ex.id4_outputs("val")
     g, sp = ex._pdms(o["generalist_choice"], "val"), ex._pdms(ft, "val")
     d, u = o["generalist_doubt"], o["uncertainty"]
-    agree = (ft == o["specialist_choice"]) & (ft != o["generalist_choice"])
+    agree = agreement(ft, o["specialist_choice"], o["generalist_choice"], d, -np.inf)
     uq = (np.argsort(np.argsort(u)) + 0.5) / len(u)  # U as its val quantile
     grid = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8)
-    gates = {"always": [np.ones_like(agree)], "D_gen > t": [d > t for t in grid],
-             "agree": [agree], "agree and D_gen > t": [agree & (d > t) for t in grid],
-             "agree or D_gen > t": [agree | (d > t) for t in grid], "U quantile > t": [uq > t for t in grid],
-             "D_gen > t and U quantile > 0.5": [(d > t) & (uq > 0.5) for t in grid]}
+    gates = {"always": {0.0: np.ones_like(agree)}, "D_gen > t": {t: d > t for t in grid},
+             "agree": {0.0: agree}, "agree and D_gen > t": {t: agree & (d > t) for t in grid},
+             "agree or D_gen > t": {t: agree | (d > t) for t in grid}, "U quantile > t": {t: uq > t for t in grid},
+             "D_gen > t and U quantile > 0.5": {t: (d > t) & (uq > 0.5) for t in grid}}
     budget = ex.r.cfg.gate.forget_budget
     out = {}
     rng = np.random.default_rng(0)
-    for name, cands in gates.items():
-        cands = [np.zeros_like(agree)] + list(cands)  # the closed gate always competes
+    for name, uses in gates.items():
         score, forget = [], []
         for _ in range(n_splits):
             half = rng.permutation(len(g)) < len(g) // 2
             for fit, ev in ((half, ~half), (~half, half)):
-                def stats(use, m):
-                    p = np.where(use[m], sp[m], g[m])
-                    return p.mean(), np.mean(p < g[m] - 1e-9)
-                ok = [(stats(c, fit)[0], -i, c) for i, c in enumerate(cands)
-                      if budget is None or stats(c, fit)[1] <= budget + 1e-12]
-                best = max(ok, key=lambda t: (t[0], t[1]))[2]  # ties: the earlier (more closed) candidate
-                p, f = stats(best, ev)
-                score.append(100 * p)
-                forget.append(100 * f)
+                t = choose_threshold({k: use[fit] for k, use in uses.items()}, sp[fit], g[fit], budget)
+                use = np.zeros(int(ev.sum()), dtype=bool) if t is None else uses[t][ev]
+                p = np.where(use, sp[ev], g[ev])
+                score.append(100 * p.mean())
+                forget.append(100 * np.mean(p < g[ev] - 1e-9))
         out[name] = (float(np.mean(score)), float(np.mean(forget)))
     out["generalist"] = (100 * float(g.mean()), 0.0)
     out["oracle"] = (100 * float(np.maximum(g, sp).mean()), 0.0)

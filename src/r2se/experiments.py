@@ -43,7 +43,7 @@ FT_LR_GRID = (5e-5, 2e-4, 1e-3)  # full fine-tuning's lr, chosen on val (2e-4: a
 EWC_LAMBDA_GRID = (0.1, 1.0, 10.0)  # EWC's lambda, chosen on val at ft_rl's chosen lr
 # cached results made before a setting was chosen on val lack this key and are redone
 STALE_WITHOUT = {f"baseline_{m}": "val_grid" for m in ("ft_imitation", "ft_rl", "ewc")}
-STALE_WITHOUT["baseline_ft_rl"] = "gated_rows"  # since 2026-12-22: + the agreement gate (redone from cached models)
+STALE_WITHOUT["baseline_ft_rl"] = "gated_rows"  # since 2026-12-22: + the agreement gate (redone from the cached grid points)
 AGREE_GRID = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8)  # D_gen thresholds of the agreement gate
 # a paper claim holds only when every seed supports it by more than these (claims, seed_verdict)
 PDMS_LEVEL = 0.1  # [PDMS x100] a per-seed difference smaller than this is "level"
@@ -94,11 +94,16 @@ class Experiments:
         self.hard = np.asarray(self.test.hard, dtype=bool)
         self.man = self.r.manifest()
         self.gate = json.loads((self.run_dir / "calibrate" / "gate.json").read_text())
-        ens = self.r.ensemble("ID4")
-        o = self.r.members_outputs(ens, self.test)
-        self.base_choice = o["generalist_choice"]
+        self._id4: dict[str, dict] = {}
+        self.base_choice = self.id4_outputs("test")["generalist_choice"]
         self.base = self._pdms(self.base_choice)
         self.choices: dict[str, np.ndarray] = {}  # row name -> its per-scene test choice [N] (test_choices.npz)
+
+    def id4_outputs(self, split: str) -> dict[str, np.ndarray]:
+        """The run's ID4 ensemble on ``split`` ("val" | "test"): :meth:`r2se.run.Run.members_outputs`, once."""
+        if split not in self._id4:
+            self._id4[split] = self.r.members_outputs(self.r.ensemble("ID4"), self.val if split == "val" else self.test)
+        return self._id4[split]
 
     def train_difficulty(self) -> dict:
         """The generalist's F_X on train (one forward over the split), computed once for all rows."""
@@ -207,53 +212,45 @@ class Experiments:
         atomic_write_bytes(f, json.dumps(rec, indent=2).encode())
         return {**rec, "val_choice": cv, "test_choice": ct}
 
-    def generalist_doubt(self) -> dict[str, np.ndarray]:
-        """{"val", "test"}: D_gen [N], 1 - the generalist's own predicted PDMS of its own plan (its sub-score
-        head), "val_choice": the generalist's val plans, and "val_id4" / "test_id4": the run's ID4 ensemble plans;
-        computed once."""
-        if not hasattr(self, "_gen_doubt"):
-            ens = self.r.ensemble("ID4")
-            ov, ot = self.r.members_outputs(ens, self.val), self.r.members_outputs(ens, self.test)
-            self._gen_doubt = {"val": ov["generalist_doubt"], "test": ot["generalist_doubt"],
-                               "val_choice": ov["generalist_choice"], "val_id4": ov["specialist_choice"],
-                               "test_id4": ot["specialist_choice"]}
-        return self._gen_doubt
+    def _fixed_gate_row(self, name: str, uses_val: dict[float, np.ndarray], uses_test, test_choice: np.ndarray,
+                        val_choice: np.ndarray, params: int, seconds: float, label) -> dict:
+        """A gate between the generalist and one fine-tuned model: of the candidate gates ``uses_val``
+        ({t: boolean [N_val]}), the one :func:`r2se.expansion.gate.choose_threshold` picks on val under
+        ``gate.forget_budget`` (the closed gate competes), applied to test (``uses_test(t)`` -> boolean [N])."""
+        from r2se.expansion.gate import choose_threshold
+
+        gv = self.id4_outputs("val")["generalist_choice"]
+        t = choose_threshold(uses_val, self._pdms(val_choice, "val"), self._pdms(gv, "val"), self.r.cfg.gate.forget_budget)
+        use = np.zeros(len(test_choice), dtype=bool) if t is None else uses_test(t)
+        return self._row(name, np.where(use, test_choice, self.base_choice), params, seconds,
+                         {"gate": label(t), "doubt_min": t, "specialist_share": float(use.mean())})
+
+    def _doubt_gated_row(self, name: str, val_choice: np.ndarray, test_choice: np.ndarray, params: int,
+                         seconds: float) -> dict:
+        """A single fine-tuned model behind a gate on the generalist's own doubt D_gen (1 - its sub-score head's
+        predicted PDMS of its own plan; no ensemble, so no U): the fine-tuned plan where D_gen > doubt_min,
+        doubt_min from (0: always on, *``gate.doubt_grid``), or the gate closed, chosen on val."""
+        dv, dt = self.id4_outputs("val")["generalist_doubt"], self.id4_outputs("test")["generalist_doubt"]
+        uses = {0.0: np.ones(len(dv), dtype=bool), **{float(m): dv > m for m in self.r.cfg.gate.doubt_grid}}
+        return self._fixed_gate_row(name, uses, lambda t: np.ones(len(dt), dtype=bool) if t == 0 else dt > t,
+                                    test_choice, val_choice, params, seconds,
+                                    lambda t: "closed" if t is None else ("always on" if t == 0 else f"D > {t:g}"))
 
     def _agreement_gated_row(self, name: str, val_choice: np.ndarray, test_choice: np.ndarray, params: int,
                              seconds: float) -> dict:
         """A fine-tuned model's plan where it agrees with the run's ID4 ensemble plan, differs from the
         generalist's and D_gen > t (:func:`r2se.expansion.gate.agreement`), t chosen on val from AGREE_GRID
-        under ``gate.forget_budget`` (:func:`r2se.expansion.gate.choose_threshold`; the closed gate competes).
-        Chosen on val of seeds 5-9 and pre-registered before its test was read (docs/preregistered.md)."""
-        from r2se.expansion.gate import agreement, choose_threshold
+        (or the gate closed). Chosen on val of seeds 5-9 and pre-registered before its test was read
+        (docs/preregistered.md)."""
+        from r2se.expansion.gate import agreement
 
-        g = self.generalist_doubt()
-        uses = {t: agreement(val_choice, g["val_id4"], g["val_choice"], g["val"], t) for t in AGREE_GRID}
-        t = choose_threshold(uses, self._pdms(val_choice, "val"), self._pdms(g["val_choice"], "val"),
-                             self.r.cfg.gate.forget_budget)
-        use = (np.zeros(len(test_choice), dtype=bool) if t is None
-               else agreement(test_choice, g["test_id4"], self.base_choice, g["test"], t))
-        return self._row(name, np.where(use, test_choice, self.base_choice), params, seconds,
-                         {"gate": "closed" if t is None else f"agrees with ID4 and D > {t:g}",
-                          "doubt_min": t, "specialist_share": float(use.mean())})
-
-    def _doubt_gated_row(self, name: str, val_choice: np.ndarray, test_choice: np.ndarray, params: int,
-                         seconds: float) -> dict:
-        """A single fine-tuned model behind a gate on the generalist's own doubt (no ensemble, so no U): the
-        fine-tuned plan where D_gen > doubt_min, with doubt_min chosen on val as the calibrate stage chooses
-        (``gate.doubt_grid``, under ``gate.forget_budget``; the gate may also stay closed or open)."""
-        from r2se.expansion.gate import choose_on_val, decide
-
-        gc = replace(self.r.cfg.gate, specialist_when="cdf_above")  # with P = 1, sigma < 1 opens the gate
-        g = self.generalist_doubt()
-        open_v, open_t = np.ones(len(g["val"])), np.ones(len(g["test"]))  # "P_tail(U)" = 1: no U, D alone decides
-        sigma, doubt_min = choose_on_val(open_v, self._pdms(val_choice, "val"), self._pdms(g["val_choice"], "val"),
-                                         gc, g["val"])
-        use = decide(open_t, sigma, gc.specialist_when, g["test"], doubt_min)
-        gated = np.where(use, test_choice, self.base_choice)
-        rule = "closed" if sigma >= 1.0 else (f"D > {doubt_min:g}" if doubt_min > 0 else "always on")
-        return self._row(name, gated, params, seconds, {"doubt_min": doubt_min, "gate": rule,
-                                                        "specialist_share": float(use.mean())})
+        ov, ot = self.id4_outputs("val"), self.id4_outputs("test")
+        uses = {t: agreement(val_choice, ov["specialist_choice"], ov["generalist_choice"], ov["generalist_doubt"], t)
+                for t in AGREE_GRID}
+        return self._fixed_gate_row(
+            name, uses, lambda t: agreement(test_choice, ot["specialist_choice"], self.base_choice,
+                                            ot["generalist_doubt"], t),
+            test_choice, val_choice, params, seconds, lambda t: "closed" if t is None else f"agrees with ID4 and D > {t:g}")
 
     def baseline_rows(self, method: str, n_clusters: int = 4):
         """A baseline's test row. Full fine-tuning chooses its lr on val from FT_LR_GRID; EWC takes the lr
@@ -501,21 +498,22 @@ class Experiments:
                            "sigma_chosen_on_val": self.gate.get("sigma")}
         res["seed"] = d.seed
         atomic_write_bytes(self.out / "experiments.json", json.dumps(res, indent=2).encode())
-        self.write_per_scene(res)
-        write_markdown([res], self.out, [load_per_scene(self.out)])
+        write_markdown([res], self.out, [self.write_per_scene(res)])
         return res
 
-    def write_per_scene(self, res: dict) -> None:
-        """``per_scene.npz``: names [R], pdms [R, N] (each row's per-scene test PDMS), tokens [N], logs [N]."""
+    def write_per_scene(self, res: dict) -> dict:
+        """``per_scene.npz``: names [R], pdms [R, N] (each row's per-scene test PDMS), tokens [N], logs [N];
+        returns them as :func:`load_per_scene` reads them."""
         from r2se.report import read_rows
 
         names = list(_rows_by_name(res))
         by_token = read_rows(self.run_dir / "evaluate" / "per_scene.csv").get("ID1", {})
         tokens = [str(t) for t in self.test.tokens]
         logs = [by_token.get(t, {}).get("log") or "" for t in tokens]
+        pdms = {n: self._pdms(self.choices[n]) for n in names}
         _save_npz(self.out / "per_scene.npz", {"names": np.array(names), "tokens": np.array(tokens),
-                                               "logs": np.array(logs),
-                                               "pdms": np.stack([self._pdms(self.choices[n]) for n in names])})
+                                               "logs": np.array(logs), "pdms": np.stack(list(pdms.values()))})
+        return {"pdms": pdms, "tokens": tokens, "logs": logs}
 
 
 def load_per_scene(exp_dir: Path) -> dict | None:
@@ -644,7 +642,6 @@ def seed_verdict(holds: list[bool], against: list[bool]) -> str:
     return f"{word} ({k} of {n} seed{'s' if n > 1 else ''}{'; ' + tail if tail else ''})"
 
 
-
 def stack_per_scene(per_scene: list[dict | None]) -> dict | None:
     """{"pdms": {row name: [S, N]}, "logs": [N]} over the seeds' :func:`load_per_scene`, for the rows every
     seed has; None when a seed has none or the seeds' test scenes differ."""
@@ -702,7 +699,8 @@ def claims(per: list[dict], names: list[str], scenes: dict | None = None) -> lis
             return seeds.replace("holds", "not resolved: holds on every seed", 1) + ", but the interval includes 0"
         return seeds
 
-    def higher(d: np.ndarray, per_scene: np.ndarray | None, level: float = PDMS_LEVEL, unit: str = "") -> str:
+    def higher(d: np.ndarray, per_scene: np.ndarray | None, level: float = PDMS_LEVEL,
+               unit: str = "") -> tuple[str, str]:
         """The verdict and interval text of "d > 0" (d [S] per seed; per_scene [S, N] the same difference)."""
         text, lo = ci(per_scene, unit)
         return verdict(seed_verdict(list(d > level), list(d < -level)), lo), text
