@@ -56,11 +56,14 @@ BUDGETS = (None, 0.02)
 DOUBT_GRID = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)  # the grid gate.doubt_grid is judged with
 
 
-def val_signals(run_dir: Path) -> dict[str, np.ndarray]:
+def val_signals(run_dir: Path, split: str = "val", index: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The signals above and both plans' PDMS on ``split``'s scenes ``index`` (all if None)."""
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     r = Run(cfg, run_dir, progress=False)
     ens, _ = load_ensemble(r.generalist_path, run_dir / "refine" / "ID4" / "adapters.safetensors")
-    fs, voc = r.features("val"), r.vocab().poses
+    fs, voc = r.features(split), r.vocab().poses
+    index = np.arange(len(fs)) if index is None else np.asarray(index, dtype=np.int64)
+    fs = fs.subset(index)
     rows: dict[str, list] = {k: [] for k in ("gen", "spec", *SIGNALS[:-1])}
     with torch.no_grad():
         for s0 in range(0, len(fs), 128):
@@ -85,8 +88,10 @@ def val_signals(run_dir: Path) -> dict[str, np.ndarray]:
     o = {k: np.concatenate(v) for k, v in rows.items()}
     o["disp_end"] = np.linalg.norm(voc[o["gen"], -1, :2] - voc[o["spec"], -1, :2], axis=-1)
     gc = r.cfg.gate  # the calibrate stage's own rule: GPD on the val hard cases' U, P_tail(U) over sigma_grid
-    o["p_tail"] = fit_tail(o["U"][r.difficulty("val")["hard"]], gc.tail, gc.u0).cdf(o["U"])
-    sv, n = r.split_scores("val"), np.arange(len(fs))
+    u_val_hard = o["U"][r.difficulty("val")["hard"]] if split == "val" and len(index) == len(r.features("val")) else \
+        val_signals(run_dir)["U"][r.difficulty("val")["hard"]]
+    o["p_tail"] = fit_tail(u_val_hard, gc.tail, gc.u0).cdf(o["U"])
+    sv, n = r.split_scores(split)[index], np.arange(len(fs))
     o["pdms_gen"], o["pdms_spec"] = sv[n, o["gen"], 6].astype(np.float64), sv[n, o["spec"], 6].astype(np.float64)
     return o
 
