@@ -2,6 +2,8 @@
 
 import csv
 
+import numpy as np
+
 import pytest
 
 from r2se.report import ORACLE_PAIR, PAIRS, paired_differences
@@ -82,3 +84,21 @@ def test_per_log_differences_hand_values(tmp_path):
     assert (tmp_path / "per_log.png").read_bytes()[:4] == b"\x89PNG"
     write_run(tmp_path / "c", {"ID1": [0.2, 0.9, 1.0], "ID4": [0.6, 1.0, 1.0]})
     assert per_log_differences([tmp_path / "c"]) == {}  # no log column
+
+
+def test_change_stats_hand_values():
+    from r2se.report import change_stats
+
+    g = np.array([0.5, 0.5, 0.9, 0.9, 0.7, 0.2])
+    s = np.array([0.9, 0.5, 0.1, 0.9, 0.8, 0.2])
+    changed = np.array([True, True, True, False, True, False])
+    rank = np.array([2, 3, 2, 1, 5, 1])
+    margin = np.array([0.01, 0.2, 0.03, 0.5, 0.05, 0.3])
+    c = change_stats(g, s, changed, rank, margin)
+    # better: scenes 0 (rank 2) and 4 (rank 5); worse: scene 2 (rank 2); level: scene 1
+    assert (c["changed"], c["better"], c["worse"], c["level"]) == (4, 2, 1, 1)
+    assert c["second_choice_share_better"] == 0.5 and c["second_choice_share_worse"] == 1.0
+    assert np.isclose(c["margin_median_better"], 0.03) and np.isclose(c["margin_median_worse"], 0.03)
+    assert np.isclose(c["margin_median_kept"], 0.4)  # scenes 3 and 5
+    # a planner without vocabulary ranks (rank 0) gives no share
+    assert np.isnan(change_stats(g, s, changed, np.zeros(6, dtype=int), margin)["second_choice_share_better"])

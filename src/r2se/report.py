@@ -83,6 +83,30 @@ def shift_stats(new: np.ndarray, old: np.ndarray) -> dict[str, float]:
             "generalist_failures": int(fail.sum())}
 
 
+def change_stats(pdms_gen: np.ndarray, pdms_spec: np.ndarray, changed: np.ndarray, rank: np.ndarray,
+                 margin: np.ndarray) -> dict:
+    """Where the specialist's plan differs from the generalist's (``changed`` [N]): how many are better,
+    worse or level by PDMS [N]; the share of the better and of the worse whose plan is the generalist's own
+    second choice (``rank`` [N], 1-based under the generalist's policy; 0 = not known); and the median
+    generalist top-two margin ``margin`` [N] (nats) where it is better, worse, and where the plan is kept."""
+    changed = np.asarray(changed, dtype=bool)
+    better = changed & (pdms_spec > pdms_gen + 1e-9)
+    worse = changed & (pdms_spec < pdms_gen - 1e-9)
+
+    def share(m: np.ndarray, r: int) -> float:
+        return float(np.mean(rank[m] == r)) if m.any() and (rank[m] > 0).all() else float("nan")
+
+    def med(m: np.ndarray) -> float:
+        v = margin[m]
+        v = v[np.isfinite(v)]
+        return float(np.median(v)) if len(v) else float("nan")
+
+    return {"changed": int(changed.sum()), "better": int(better.sum()), "worse": int(worse.sum()),
+            "level": int((changed & ~better & ~worse).sum()),
+            "second_choice_share_better": share(better, 2), "second_choice_share_worse": share(worse, 2),
+            "margin_median_better": med(better), "margin_median_worse": med(worse), "margin_median_kept": med(~changed)}
+
+
 def write_report(run) -> dict:
     from r2se.expansion.gate import decide
     from r2se.expansion.gpd import TAILS, TailModel
@@ -205,6 +229,12 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
             last = read_checkpoint(f)[2]["history"][-1]
             grads[v] = {k[len("gradnorm_"):]: last[k] for k in last if k.startswith("gradnorm_")}
     out["gradient_norms_last_epoch"] = grads
+    gate_rows = {r["token"]: r for r in csv.DictReader(open(run.out / "evaluate" / "gate.csv", newline=""))}
+    if "specialist_rank" in next(iter(gate_rows.values())):  # evaluations written before 2026-12-22 lack it
+        gr = [gate_rows[t] for t in tokens]
+        out["changes"] = change_stats(g, s4, np.array([r["generalist_choice"] != r["specialist_choice"] for r in gr]),
+                                      np.array([int(r["specialist_rank"]) for r in gr]),
+                                      np.array([float(r["generalist_margin"]) for r in gr]))
     out["gate"] = {"auroc_specialist_better": auroc(u_test, s4 > g + 1e-9),
                    "auroc_generalist_fails": auroc(u_test, fail),
                    "specialist_share_on_failures": float(use[fail].mean()) if fail.any() else float("nan"),
@@ -377,6 +407,15 @@ def markdown(s: dict) -> str:
                   f"generalist fails' {gt['auroc_generalist_fails']:.2f}; the specialist plans "
                   f"{100 * gt['specialist_share_on_failures']:.0f}% of the failures and "
                   f"{100 * gt['specialist_share_elsewhere']:.0f}% of the other scenes."]
+        ch = st.get("changes")
+        if ch and ch["changed"]:
+            lines.append(
+                f"- ID4 changes the generalist's plan on {ch['changed']} test scenes: {ch['better']} better, "
+                f"{ch['worse']} worse, {ch['level']} level. Its plan is the generalist's own second choice on "
+                f"{100 * ch['second_choice_share_better']:.0f}% of the better and {100 * ch['second_choice_share_worse']:.0f}% "
+                f"of the worse; the generalist's top-two margin (median, nats) is {ch['margin_median_better']:.3f} where "
+                f"the change helps, {ch['margin_median_worse']:.3f} where it hurts, {ch['margin_median_kept']:.3f} where "
+                "the plan is kept.")
         for v, gn in st.get("gradient_norms_last_epoch", {}).items():
             if gn:
                 lines.append(f"- {v} gradient norms (last epoch's first step): " +

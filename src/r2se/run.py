@@ -570,14 +570,14 @@ class Run:
 
     def members_outputs(self, ens, fs) -> dict[str, np.ndarray]:
         from r2se.adapters.ensemble import ensemble_mean
-        from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt
+        from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt, rank_under, top_margin
         from r2se.planner.imitation import observation
 
         if self.own_plans:  # plans, not vocabulary choices (r2se.refine.diffusion.members_plans)
             from r2se.refine.diffusion import members_plans
 
             return members_plans(ens.to(self.device), fs)
-        gen, spec, u, doubt, gen_doubt = [], [], [], [], []
+        gen, spec, u, doubt, gen_doubt, rank, margin = [], [], [], [], [], [], []
         dev = self.device
         ens.to(dev)
         with torch.no_grad():
@@ -586,14 +586,18 @@ class Run:
                 out = ens.members(observation(fs, idx).to(dev))
                 lp = out[0].cpu()  # [K + 1, B, M]
                 gen.append(lp[0].argmax(1).numpy())
-                spec.append(ensemble_mean(lp[1:]).argmax(1).numpy())
+                sc = ensemble_mean(lp[1:]).argmax(1)
+                spec.append(sc.numpy())
+                rank.append(rank_under(lp[0], sc).numpy())  # where the specialist's plan sits in the generalist's ranking
+                margin.append(top_margin(lp[0]).double().numpy())  # [nats] how sure the generalist is of its top plan
                 u.append(ensemble_uncertainty(lp[1:].exp()).double().numpy())
                 heads = out[1] if isinstance(out[1], dict) else {}  # a generic planner's ensemble gives no heads
                 if "subscore_logits" in heads:  # the plan doubt D of the gate's second condition
                     doubt.append(plan_doubt(heads["subscore_logits"][1:].cpu(), lp[0].argmax(1)).double().numpy())
                     gen_doubt.append(plan_doubt(heads["subscore_logits"][:1].cpu(), lp[0].argmax(1)).double().numpy())
         o = {"generalist_choice": np.concatenate(gen), "specialist_choice": np.concatenate(spec),
-             "uncertainty": np.concatenate(u)}
+             "uncertainty": np.concatenate(u), "specialist_rank": np.concatenate(rank),
+             "generalist_margin": np.concatenate(margin)}
         if len(doubt) == len(gen):
             o["doubt"] = np.concatenate(doubt)
             o["generalist_doubt"] = np.concatenate(gen_doubt)  # the generalist's own head on its own plan
@@ -715,10 +719,13 @@ class Run:
         buf = io.StringIO()
         w = csv.writer(buf)
         doubt = o4.get("doubt", np.full(len(tokens), np.nan))
-        w.writerow(["token", "uncertainty", "p_tail", "doubt", "use_specialist", "generalist_choice", "specialist_choice"])
+        w.writerow(["token", "uncertainty", "p_tail", "doubt", "use_specialist", "generalist_choice", "specialist_choice",
+                    "specialist_rank", "generalist_margin"])
+        rank = o4.get("specialist_rank", np.zeros(len(tokens), dtype=np.int64))  # 0: not known (a planner's own plans)
+        margin = o4.get("generalist_margin", np.full(len(tokens), np.nan))
         for i, t in enumerate(tokens):
             w.writerow([t, f"{o4['uncertainty'][i]:.8g}", f"{p[i]:.6f}", f"{doubt[i]:.6f}", int(use[i]),
-                        int(o4["generalist_choice"][i]), int(o4["specialist_choice"][i])])
+                        int(o4["generalist_choice"][i]), int(o4["specialist_choice"][i]), int(rank[i]), f"{margin[i]:.6f}"])
         atomic_write_bytes(out / "gate.csv", buf.getvalue().encode())
         # the two plans of every test scene (ID1, ID4) [N, 8, 3], for the report's pictures
         pb = io.BytesIO()

@@ -124,6 +124,17 @@ def test_predicted_pdms_and_plan_doubt_hand_values():
     assert d.shape == (1,) and abs(float(d[0]) - (1 - (9.5 / 12 + 0.5) / 2)) < 1e-6
 
 
+def test_rank_under_and_top_margin_hand_values():
+    from r2se.expansion.uncertainty import rank_under, top_margin
+
+    lp = torch.log(torch.tensor([[0.5, 0.3, 0.2], [0.2, 0.2, 0.6]]))
+    # row 0: candidate 2 is the third best; row 1: candidate 1 ties candidate 0 behind candidate 2 -> rank 2
+    assert rank_under(lp, torch.tensor([2, 1])).tolist() == [3, 2]
+    assert rank_under(lp, torch.tensor([0, 2])).tolist() == [1, 1]
+    assert torch.allclose(top_margin(lp), torch.tensor([np.log(0.5 / 0.3), np.log(0.6 / 0.2)], dtype=torch.float32))
+    assert top_margin(torch.log(torch.tensor([[0.4, 0.4, 0.2]]))).item() == 0.0
+
+
 def test_doubt_condition_and_joint_choice_hand_values():
     from r2se.expansion.gate import choose_gate, choose_on_val
 

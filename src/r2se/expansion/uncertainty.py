@@ -30,3 +30,16 @@ def plan_doubt(member_subscore_logits: Tensor, choice: Tensor) -> Tensor:
     idx = choice.long()[None, :, None, None].expand(k, -1, 1, c)  # [K, B, 1, 5]
     chosen = member_subscore_logits.gather(2, idx).squeeze(2)  # [K, B, 5] the logits of that one candidate
     return 1.0 - predicted_pdms(chosen).mean(dim=0)
+
+
+def rank_under(log_probs: Tensor, choice: Tensor) -> Tensor:
+    """1-based rank [B] of candidate ``choice`` [B] under ``log_probs`` [B, M] (1: its argmax; ties count
+    for the chosen candidate, so a candidate tied with the top is rank 1)."""
+    chosen = log_probs.gather(1, choice.long()[:, None])  # [B, 1]
+    return (log_probs > chosen).sum(dim=1) + 1
+
+
+def top_margin(log_probs: Tensor) -> Tensor:
+    """[B] log-probability of the top candidate minus that of the second (nats; 0 for a tie)."""
+    top2 = log_probs.topk(2, dim=1).values  # [B, 2]
+    return top2[:, 0] - top2[:, 1]
