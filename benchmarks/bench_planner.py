@@ -6,6 +6,9 @@ Training: full pretraining steps (forward, L_pretrain with Hungarian matching an
 backward, AdamW) at the default config on real feature batches of the train split (M = 256).
 Inference: one scene per forward (batch 1, eval mode, no grad) with vocabularies of M entries
 (k-means++ on the train split); median of repeated calls after warm-up.
+
+``--profile N`` also runs N more training steps under torch.profiler and prints the operators that
+take most of a step's CPU time (where a faster step would have to come from).
 """
 
 import argparse
@@ -21,7 +24,7 @@ from r2se.config import PretrainConfig
 from r2se.planner.imitation import build_planner, lr_at, observation, pretrain_loss
 
 
-def train_rate(data, cfg, steps):
+def train_rate(data, cfg, steps, profile_steps=0):
     voc = pipeline.vocabulary(data, cfg.vocab_size, 0)
     fs = pipeline.features(data, "train", 0, progress=False)
     scores = pipeline.score_cache(data, voc, "train", fs.tokens, progress=False)
@@ -29,7 +32,8 @@ def train_rate(data, cfg, steps):
     opt = torch.optim.AdamW(planner.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(0)
     times = []
-    for s in range(steps + 2):
+
+    def step(s):
         idx = np.sort(rng.choice(len(fs), cfg.batch_size, replace=False))
         t0 = time.perf_counter()
         for g in opt.param_groups:
@@ -38,10 +42,24 @@ def train_rate(data, cfg, steps):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        times.append(time.perf_counter() - t0)
+        return time.perf_counter() - t0
+
+    for s in range(steps + 2):
+        times.append(step(s))
     dt = float(np.median(times[2:]))
-    return {"batch_size": cfg.batch_size, "m": cfg.vocab_size, "step_s": round(dt, 4),
-            "samples_per_s": round(cfg.batch_size / dt, 1)}
+    res = {"batch_size": cfg.batch_size, "m": cfg.vocab_size, "step_s": round(dt, 4),
+           "samples_per_s": round(cfg.batch_size / dt, 1)}
+    if profile_steps > 0:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for s in range(profile_steps):
+                step(s)
+        ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+        total = sum(e.self_cpu_time_total for e in ops)
+        res["profile_top_ops"] = [{"op": e.key, "share": round(e.self_cpu_time_total / total, 3), "calls": e.count}
+                                  for e in ops[:12]]
+    return res
 
 
 def latency(data, cfg, m, reps):
@@ -66,11 +84,13 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--reps", type=int, default=30)
+    ap.add_argument("--profile", type=int, default=0, metavar="N",
+                    help="profile N more training steps and list the operators that take the most CPU time")
     ap.add_argument("--json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = PretrainConfig(threads=args.threads)
-    res = {"threads": args.threads, "train": train_rate(args.data, cfg, args.steps)}
+    res = {"threads": args.threads, "train": train_rate(args.data, cfg, args.steps, args.profile)}
     print(json.dumps(res["train"]))
     res["inference"] = []
     for m in args.m:

@@ -30,6 +30,9 @@ def test_run_writes_every_stage_and_the_report(smoke_run):
     assert set(s["baselines"]) >= {"constant_velocity", "ego_mlp", "expert"}
     assert 0 <= s["specialist_share"] <= 1 and abs(s["specialist_share"] + s["fallback_share"] - 1) < 1e-9
     assert 0 <= s["forget_rate"] <= 1 and set(s["stage_seconds"]) == set(STAGES) - {"report"}
+    assert set(s["speed_probes"]) == set(STAGES) - {"report"}  # each stage's done.json carries its run's probe
+    assert all(p["python_loop_s"] > 0 and p["matmul_s"] > 0 for p in s["speed_probes"].values())
+    assert "Speed probe when each stage ran" in (smoke_run / "report" / "report.md").read_text()
     man = json.loads((smoke_run / "mine" / "manifest.json").read_text())
     assert man["counts"]["hard"] >= 1 and man["counts"]["rl"] >= man["counts"]["hard"]
     assert (smoke_run / "mine" / "hard_cases.csv").read_text().startswith("token,family,episode,frame,PDMS")

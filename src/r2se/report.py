@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se.data.io import atomic_savefig, atomic_write_bytes
+from r2se.machine import describe
 
 log = logging.getLogger("r2se.report")
 
@@ -162,6 +163,8 @@ def write_report(run) -> dict:
     summary["stage_seconds"] = {k: round(v, 1) for k, v in run.seconds.items()}
     summary["platforms"] = {st: json.loads((run.out / st / "done.json").read_text()).get("platform")
                             for st in ("pretrain", "refine")}  # where the learned planners were trained
+    summary["speed_probes"] = {st: json.loads((run.out / st / "done.json").read_text()).get("speed_probe")
+                               for st in run.seconds if (run.out / st / "done.json").exists()}
     summary["mine"] = json.loads((run.out / "mine" / "done.json").read_text())
     summary["gate"] = {"sigma": sigma, "doubt_min": doubt_min, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
                        "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
@@ -421,7 +424,10 @@ def markdown(s: dict) -> str:
                 lines.append(f"- {v} gradient norms (last epoch's first step): " +
                              ", ".join(f"{k} {val:.2f}" for k, val in gn.items()))
     plat = (s.get("platforms") or {}).get("pretrain") or {}
+    probes = s.get("speed_probes") or {}
+    probe_line = ", ".join(f"{st}: {describe(p)}" for st, p in probes.items() if p)
     lines += ["", "Stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in s["stage_seconds"].items()) + ".",
+              *([f"Speed probe when each stage ran (r2se.machine; larger is slower): {probe_line}."] if probe_line else []),
               f"Trained on: {plat.get('cpu', '?')} ({plat.get('cpu_capability', '?')}, torch {plat.get('torch', '?')}, "
               f"{plat.get('threads', '?')} threads); commit {s.get('git_commit', '?')}.", "", "![GPD fit](gpd_fit.png)", "",
               "![sigma sweep](sigma_sweep.png)", ""]
@@ -450,6 +456,7 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     agg["paired"] = paired_differences(run_dirs, loaded=loaded)
     agg["per_log"] = per_log_differences(run_dirs, loaded=loaded)
     agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
+    agg["speed_probes"] = [r.get("speed_probes") for r in runs]
     agg["platforms"] = [r.get("platforms", {}).get("pretrain") for r in runs]
     mixed_platforms = _mixed_platforms(agg["platforms"])
     if mixed_platforms:

@@ -184,6 +184,7 @@ class Run:
         self.progress = progress
         self.workers = cfg.workers or None
         self.seconds: dict[str, float] = {}
+        self.speed: dict | None = None  # this invocation's speed probe (r2se.machine), measured when it starts
         self._cache: dict = {}
         self._lock_fh = None
 
@@ -264,8 +265,8 @@ class Run:
         outputs = self._outputs(stage)
         digest = _key(sorted((k, v["sha256"]) for k, v in outputs.items()))
         _write_json(self.out / stage / "done.json", {"key": self.stage_key(stage), "seconds": round(seconds, 2),
-                                                     "platform": compute_platform(), "outputs_digest": digest,
-                                                     "outputs": outputs, **(extra or {})})
+                                                     "platform": compute_platform(), "speed_probe": self.speed,
+                                                     "outputs_digest": digest, "outputs": outputs, **(extra or {})})
 
     def lock(self) -> None:
         """An exclusive lock on ``<out>/run.lock`` for the whole run (released when the process ends, even
@@ -305,8 +306,13 @@ class Run:
     def _run(self, force: tuple[str, ...]) -> dict:
         from r2se.planner.checkpoint import compute_platform
 
+        from r2se.machine import describe, speed_probe
+
         log.info("compute platform: %s (the same seed gives the same numbers only on the same kernels)",
                  compute_platform())
+        self.speed = speed_probe()
+        log.info("speed probe: %s (larger is slower; stage times of runs on the same CPU compare only at "
+                 "similar probes)", describe(self.speed))
         first_forced = min((STAGES.index(f) for f in force), default=len(STAGES))
         for i, stage in enumerate(STAGES):
             ok, why = self.check_done(stage) if i < first_forced else (False, "--force")
