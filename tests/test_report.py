@@ -102,3 +102,26 @@ def test_change_stats_hand_values():
     assert np.isclose(c["margin_median_kept"], 0.4)  # scenes 3 and 5
     # a planner without vocabulary ranks (rank 0) gives no share
     assert np.isnan(change_stats(g, s, changed, np.zeros(6, dtype=int), margin)["second_choice_share_better"])
+
+
+def test_loss_anatomy_hand_values():
+    from r2se.report import loss_anatomy
+
+    keys = ("NC", "DAC", "DDC", "TTC", "EP", "C")
+    gen = {k: np.ones(5) for k in keys}
+    spec = {k: np.ones(5) for k in keys}
+    gen["PDMS"] = np.array([0.90, 0.90, 0.90, 0.50, 1.00])
+    spec["PDMS"] = np.array([0.88, 0.60, 0.00, 0.80, 1.00])
+    spec["NC"][2] = 0.0  # scene 2: a new collision, a loss of 0.9
+    gen["EP"][3], spec["EP"][3] = 0.4, 0.9  # scene 3: better by progress alone
+    a = loss_anatomy(gen, spec)
+    # worse: scene 0 (-0.02, small), 1 (-0.3, mid), 2 (-0.9, large); better: scene 3; level: scene 4
+    assert a["n"] == 5
+    assert (a["better"], a["worse"], a["loss_small"], a["loss_mid"], a["loss_large"]) == (1, 3, 1, 1, 1)
+    assert np.isclose(a["loss_sum"], -1.22) and np.isclose(a["gain_sum"], 0.3)
+    assert a["large_with_safety_drop"] == 1.0 and np.isclose(a["ep_change_better"], 0.5)
+    assert a["gain_share_no_multiplier"] == 1.0
+    gen["DAC"][3] = 0.0  # now the gain comes with a multiplier change
+    assert loss_anatomy(gen, spec)["gain_share_no_multiplier"] == 0.0
+    same = loss_anatomy(gen, gen)
+    assert same["worse"] == 0 and np.isnan(same["large_with_safety_drop"]) and np.isnan(same["ep_change_better"])

@@ -108,6 +108,35 @@ def change_stats(pdms_gen: np.ndarray, pdms_spec: np.ndarray, changed: np.ndarra
             "margin_median_better": med(better), "margin_median_worse": med(worse), "margin_median_kept": med(~changed)}
 
 
+SMALL_LOSS, LARGE_LOSS = 0.05, 0.5  # per-scene PDMS drops (0-1 scale): "a little" and "a new failure"
+
+
+def loss_anatomy(gen: dict[str, np.ndarray], spec: dict[str, np.ndarray]) -> dict:
+    """Where a plan differs in PDMS from the generalist's, by how much and through which sub-score.
+
+    ``gen``, ``spec``: per-scene sub-scores [N] (keys NC, DAC, DDC, TTC, EP, C, PDMS) of the generalist's
+    and the other plan. Returns the number of scenes ``n``, the count and PDMS sum of the better and of the
+    worse scenes (sum / n is their effect on the mean PDMS); the worse
+    ones by size (< SMALL_LOSS, up to LARGE_LOSS, >= LARGE_LOSS); the share of the large losses with a
+    drop of NC or TTC (a collision or a time-to-collision failure); the mean EP change where better; and
+    the share of the total gain that comes with no change of a multiplier (NC, DAC, DDC)."""
+    d = spec["PDMS"] - gen["PDMS"]
+    better, worse = d > 1e-9, d < -1e-9
+    large = worse & (d <= -LARGE_LOSS)
+    mult = np.zeros(len(d), dtype=bool)
+    for k in ("NC", "DAC", "DDC"):
+        mult |= np.abs(spec[k] - gen[k]) > 1e-9
+    safety_drop = (spec["NC"] < gen["NC"] - 1e-9) | (spec["TTC"] < gen["TTC"] - 1e-9)
+    gain = float(d[better].sum())
+    return {"n": int(len(d)), "better": int(better.sum()), "worse": int(worse.sum()), "gain_sum": gain,
+            "loss_sum": float(d[worse].sum()),
+            "loss_small": int((worse & (d > -SMALL_LOSS)).sum()),
+            "loss_mid": int((worse & (d <= -SMALL_LOSS) & (d > -LARGE_LOSS)).sum()), "loss_large": int(large.sum()),
+            "large_with_safety_drop": float(safety_drop[large].mean()) if large.any() else float("nan"),
+            "ep_change_better": float((spec["EP"] - gen["EP"])[better].mean()) if better.any() else float("nan"),
+            "gain_share_no_multiplier": float(d[better & ~mult].sum() / gain) if gain > 0 else float("nan")}
+
+
 def write_report(run) -> dict:
     from r2se.expansion.gate import decide
     from r2se.expansion.gpd import TAILS, TailModel
@@ -238,6 +267,9 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
         out["changes"] = change_stats(g, s4, np.array([r["generalist_choice"] != r["specialist_choice"] for r in gr]),
                                       np.array([int(r["specialist_rank"]) for r in gr]),
                                       np.array([float(r["generalist_margin"]) for r in gr]))
+    cols = ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS")
+    out["losses_ID4"] = loss_anatomy({k: np.array([rows["ID1"][t][k] for t in tokens]) for k in cols},
+                                     {k: np.array([rows["ID4"][t][k] for t in tokens]) for k in cols})
     out["gate"] = {"auroc_specialist_better": auroc(u_test, s4 > g + 1e-9),
                    "auroc_generalist_fails": auroc(u_test, fail),
                    "specialist_share_on_failures": float(use[fail].mean()) if fail.any() else float("nan"),
@@ -410,6 +442,16 @@ def markdown(s: dict) -> str:
                   f"generalist fails' {gt['auroc_generalist_fails']:.2f}; the specialist plans "
                   f"{100 * gt['specialist_share_on_failures']:.0f}% of the failures and "
                   f"{100 * gt['specialist_share_elsewhere']:.0f}% of the other scenes."]
+        la = st.get("losses_ID4")
+        if la and la["worse"]:
+            lines.append(
+                f"- Where ID4 is worse than the generalist ({la['worse']} test scenes, {100 * la['loss_sum'] / la['n']:+.2f} "
+                f"on the mean test PDMS): {la['loss_small']} lose less than {SMALL_LOSS:g}, {la['loss_mid']} up to "
+                f"{LARGE_LOSS:g} and {la['loss_large']} {LARGE_LOSS:g} or more (new failures; "
+                f"{100 * la['large_with_safety_drop']:.0f}% of these with a collision or TTC drop). Where it is better "
+                f"({la['better']} scenes, {100 * la['gain_sum'] / la['n']:+.2f}), EP changes by {la['ep_change_better']:+.2f} on "
+                f"average, and {100 * la['gain_share_no_multiplier']:.0f}% of the gain comes with no change of NC, DAC "
+                "or DDC.")
         ch = st.get("changes")
         if ch and ch["changed"]:
             lines.append(
@@ -425,7 +467,11 @@ def markdown(s: dict) -> str:
                              ", ".join(f"{k} {val:.2f}" for k, val in gn.items()))
     plat = (s.get("platforms") or {}).get("pretrain") or {}
     probes = s.get("speed_probes") or {}
-    probe_line = ", ".join(f"{st}: {describe(p)}" for st, p in probes.items() if p)
+    groups: dict[str, list[str]] = {}  # stages run by one invocation share its probe
+    for st, p in probes.items():
+        if p:
+            groups.setdefault(describe(p), []).append(st)
+    probe_line = "; ".join(f"{', '.join(sts)}: {text}" for text, sts in groups.items())
     lines += ["", "Stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in s["stage_seconds"].items()) + ".",
               *([f"Speed probe when each stage ran (r2se.machine; larger is slower): {probe_line}."] if probe_line else []),
               f"Trained on: {plat.get('cpu', '?')} ({plat.get('cpu_capability', '?')}, torch {plat.get('torch', '?')}, "
