@@ -27,7 +27,9 @@ Per run, on val (ID4 = the members' mean policy, as in the calibrate stage):
   reference. Also fixed vetoes, set without fitting (FIXED: a predicted drop of 0.5 or 0.25), on ID4
   and on the rule.
 
-``--test`` reads the test split instead (for a confirmation registered in docs/preregistered.md
+``--fit-on-train`` chooses the veto's threshold on the train scenes outside the RL set instead (more
+scenes than val, never seen by refinement, but seen by the generalist's pretraining) and scores it on
+val. ``--test`` reads the test split instead (for a confirmation registered in docs/preregistered.md
 before it is run).
 """
 
@@ -56,12 +58,17 @@ SMALL = 0.05
 FIXED = (-0.5, -0.25)  # veto thresholds set without fitting: a predicted drop of a half / a quarter
 
 
-def signals(run_dir: Path, split: str) -> dict[str, np.ndarray]:
-    """Per scene of ``split``: both plans, their cached sub-scores, the veto signals and the run's gate inputs."""
+def signals(run_dir: Path, split: str, outside_rl: bool = False) -> dict[str, np.ndarray]:
+    """Per scene of ``split``: both plans, their cached sub-scores, the veto signals and the run's gate inputs.
+    ``outside_rl`` (train only): just the train scenes outside the RL set, which refinement never saw."""
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     r = Run(cfg, run_dir, progress=False)
     ens, _ = load_ensemble(r.generalist_path, run_dir / "refine" / "ID4" / "adapters.safetensors")
     fs = r.features(split)
+    index = np.arange(len(fs))
+    if outside_rl:
+        index = np.setdiff1d(index, np.asarray(r.manifest()["rl_index"], dtype=np.int64))
+        fs = fs.subset(index)
     rows: dict[str, list] = {k: [] for k in ("gen", "spec", "U", "doubt", *VETOS)}
     with torch.no_grad():
         for a in range(0, len(fs), 128):
@@ -81,7 +88,7 @@ def signals(run_dir: Path, split: str) -> dict[str, np.ndarray]:
             rows["U"].append(ensemble_uncertainty(lp[1:].exp()).double().numpy())
             rows["doubt"].append(plan_doubt(heads["subscore_logits"][1:], g).numpy())
     o = {k: np.concatenate(v) for k, v in rows.items()}
-    sc, n = r.split_scores(split), np.arange(len(fs))
+    sc, n = r.split_scores(split)[index], np.arange(len(fs))
     o["sub_gen"], o["sub_spec"] = sc[n, o["gen"]].astype(np.float64), sc[n, o["spec"]].astype(np.float64)  # [N, 7]
     gate = json.loads((run_dir / "calibrate" / "gate.json").read_text())
     gc = r.cfg.gate
@@ -160,13 +167,47 @@ def one(run: str, split: str) -> dict:
     return out
 
 
+def fit_on_train(run: str) -> dict:
+    """The veto's threshold chosen on the train scenes outside the RL set (2 % budget, and none), scored on val."""
+    ot, ov = signals(Path(run), "train", outside_rl=True), signals(Path(run), "val")
+    out = {"run": run, "train_scenes": int(len(ot["gen"])),
+           "train_large_losses": decomposition(ot)["loss_big"], "val_large_losses": decomposition(ov)["loss_big"]}
+    gt, st_ = ot["sub_gen"][:, CACHE["PDMS"]], ot["sub_spec"][:, CACHE["PDMS"]]
+    gv, sv = ov["sub_gen"][:, CACHE["PDMS"]], ov["sub_spec"][:, CACHE["PDMS"]]
+    rows = {"rule": (np.where(ov["rule"], sv, gv).mean(), float(np.mean(np.where(ov["rule"], sv, gv) < gv - 1e-9)))}
+    for k in VETOS:
+        for budget in (0.02, None):
+            for name in ("ID4", "rule"):
+                bt = np.ones(len(gt), bool) if name == "ID4" else ot["rule"]
+                bv = np.ones(len(gv), bool) if name == "ID4" else ov["rule"]
+                t = choose_t(ot[k], bt, gt, st_, budget)
+                pd = np.where(bv & (ov[k] > t), sv, gv)
+                rows[f"{name} + veto {k} ({'2 %' if budget else 'no budget'})"] = (pd.mean(), float(np.mean(pd < gv - 1e-9)))
+    out["val_gates"] = {k: {"PDMS": round(100 * v[0], 2), "forget": round(100 * v[1], 2)} for k, v in rows.items()}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--test", action="store_true", help="read the test split instead of val")
+    ap.add_argument("--fit-on-train", action="store_true",
+                    help="choose the veto's threshold on the train scenes outside the RL set and score it on val")
     ap.add_argument("--json")
     args = ap.parse_args()
     torch.set_num_threads(2)
+    if args.fit_on_train:
+        res = [fit_on_train(r) for r in args.runs]
+        for r in res:
+            print(json.dumps({k: v for k, v in r.items() if k != "val_gates"}))
+        print("\nval, threshold from train (PDMS x100, forget %), mean over runs:")
+        for k in res[0]["val_gates"]:
+            print(f"  {k:40s} {np.mean([r['val_gates'][k]['PDMS'] for r in res]):6.2f}  "
+                  f"{np.mean([r['val_gates'][k]['forget'] for r in res]):4.1f} %   per run "
+                  + " / ".join(f"{r['val_gates'][k]['PDMS']:.2f}" for r in res))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=2))
+        return
     res = [one(r, "test" if args.test else "val") for r in args.runs]
     for r in res:
         print(json.dumps(r))
