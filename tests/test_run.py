@@ -90,6 +90,8 @@ def test_report_aggregates_seeds(smoke_run, tmp_path, capsys):
     assert "mean ± std" in (tmp_path / "agg" / "report.md").read_text()
     assert agg["platforms"][0] == agg["platforms"][1] and agg["platforms"][0]["cpu_capability"]
     assert "Warning" not in (tmp_path / "agg" / "report.md").read_text()
+    assert agg["losses_ID4"] == [first["story"]["losses_ID4"]] * 2  # each seed's loss anatomy, as its report has it
+    assert "Where ID4 is worse than the generalist, per seed" in (tmp_path / "agg" / "report.md").read_text()
     # a "seed" trained on another CPU's kernels: the aggregate says so
     s["platforms"]["pretrain"]["cpu_capability"] = "OTHER"
     (other / "report" / "summary.json").write_text(json.dumps(s))

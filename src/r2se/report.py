@@ -503,6 +503,9 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     agg["per_log"] = per_log_differences(run_dirs, loaded=loaded)
     agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
     agg["speed_probes"] = [r.get("speed_probes") for r in runs]
+    anatomy = [(r.get("story") or {}).get("losses_ID4") for r in runs]
+    if all(anatomy):  # reports written before 2026-12-23 lack it
+        agg["losses_ID4"] = anatomy
     agg["platforms"] = [r.get("platforms", {}).get("pretrain") for r in runs]
     mixed_platforms = _mixed_platforms(agg["platforms"])
     if mixed_platforms:
@@ -540,6 +543,15 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
                 lines.append(f"| {pair} | {r['log']} | {r['scenes']} | {100 * r['contribution']:+.2f} | "
                              + " / ".join(f"{100 * v:+.1f}" for v in r["per_seed"]) + " |")
         lines += ["", "![per log](per_log.png)", ""]
+    if "losses_ID4" in agg:
+        lines += ["**Where ID4 is worse than the generalist, per seed** (test; effects on the mean PDMS, x100)", "",
+                  f"| seed | worse | < {SMALL_LOSS:g} / to {LARGE_LOSS:g} / >= {LARGE_LOSS:g} | large, with an NC or TTC drop "
+                  "| effect | better | effect | EP change where better |", "|---|---|---|---|---|---|---|---|"]
+        for seed, a in zip(agg["seeds"], agg["losses_ID4"]):
+            lines.append(f"| {seed} | {a['worse']} | {a['loss_small']} / {a['loss_mid']} / {a['loss_large']} | "
+                         f"{100 * a['large_with_safety_drop']:.0f} % | {100 * a['loss_sum'] / a['n']:+.2f} | {a['better']} | "
+                         f"{100 * a['gain_sum'] / a['n']:+.2f} | {a['ep_change_better']:+.2f} |")
+        lines.append("")
     if mixed_platforms:
         lines += [f"**Warning:** {mixed_platforms}", ""]
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
