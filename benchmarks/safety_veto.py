@@ -13,8 +13,9 @@ Per run, on val (ID4 = the members' mean policy, as in the calibrate stage):
 
 * **Decomposition** of the scenes where ID4's plan differs from the generalist's: better / worse /
   level; the losses by size (< 0.05, 0.05-0.5, >= 0.5); among the large losses, the share where the
-  no-collision (NC) or TTC sub-score drops; the total gain and loss that come with a drop of a
-  multiplier (NC, DAC, DDC) and that come from EP, TTC or C alone.
+  no-collision (NC) or TTC sub-score drops; the total gain and loss, the mean EP change where better
+  and the share of the gain with no change of a multiplier (NC, DAC, DDC): the report's
+  ``r2se.report.loss_anatomy``.
 * **Veto signals**, from the generalist's sub-score head ("gen") or the members' mean ("spec"): the
   predicted change of safety S = NC DAC TTC (sigmoid probabilities) from the generalist's plan to the
   specialist's, and of NC and of TTC alone. Judged by AUROC for "the swap loses >= 0.5" among the
@@ -48,13 +49,12 @@ from r2se.expansion.gpd import TailModel
 from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt
 from r2se.planner.imitation import observation
 from r2se.refine.trainer import load_ensemble
+from r2se.report import LARGE_LOSS, loss_anatomy
 from r2se.run import Run, RunConfig
 
 HEADS = {"NC": 0, "DAC": 1, "TTC": 2, "C": 3, "EP": 4}  # the sub-score head's order
 CACHE = {"NC": 0, "DAC": 1, "DDC": 2, "TTC": 3, "EP": 4, "C": 5, "PDMS": 6}  # the score cache's columns
 VETOS = ("dS_gen", "dS_spec", "dNC_gen", "dNC_spec", "dTTC_gen", "dTTC_spec")
-BIG = 0.5  # a "large" loss of PDMS (on the 0-1 scale), the size of a new failure
-SMALL = 0.05
 FIXED = (-0.5, -0.25)  # veto thresholds set without fitting: a predicted drop of a half / a quarter
 
 
@@ -98,23 +98,12 @@ def signals(run_dir: Path, split: str, outside_rl: bool = False) -> dict[str, np
 
 
 def decomposition(o: dict) -> dict:
-    g, s = o["sub_gen"], o["sub_spec"]
-    d = s[:, CACHE["PDMS"]] - g[:, CACHE["PDMS"]]
-    changed = o["gen"] != o["spec"]
-    better, worse = changed & (d > 1e-9), changed & (d < -1e-9)
-    big = worse & (d <= -BIG)
-    mult = np.zeros(len(d), bool)
-    for k in ("NC", "DAC", "DDC"):
-        mult |= s[:, CACHE[k]] != g[:, CACHE[k]]
-    drop = {k: s[:, CACHE[k]] < g[:, CACHE[k]] - 1e-9 for k in ("NC", "TTC", "EP")}
-    return {"scenes": int(len(d)), "changed": int(changed.sum()), "better": int(better.sum()), "worse": int(worse.sum()),
-            "level": int((changed & ~better & ~worse).sum()),
-            "loss_small": int((worse & (d > -SMALL)).sum()), "loss_mid": int((worse & (d <= -SMALL) & (d > -BIG)).sum()),
-            "loss_big": int(big.sum()),
-            "big_with_NC_or_TTC_drop": float((drop["NC"] | drop["TTC"])[big].mean()) if big.any() else float("nan"),
-            "gain_sum_multiplier": float(d[better & mult].sum()), "gain_sum_other": float(d[better & ~mult].sum()),
-            "loss_sum_multiplier": float(d[worse & mult].sum()), "loss_sum_other": float(d[worse & ~mult].sum()),
-            "mean_dEP_better": float((s[:, CACHE["EP"]] - g[:, CACHE["EP"]])[better].mean()) if better.any() else 0.0}
+    """How many plans ID4 changes and how many of those are level, with the report's loss anatomy
+    (r2se.report.loss_anatomy: better / worse, losses by size, their safety share, the EP change)."""
+    g, s = ({k: o[key][:, c] for k, c in CACHE.items()} for key in ("sub_gen", "sub_spec"))
+    a = loss_anatomy(g, s)
+    changed = int((o["gen"] != o["spec"]).sum())
+    return {"scenes": int(len(o["gen"])), "changed": changed, "level": changed - a["better"] - a["worse"], **a}
 
 
 def choose_t(x: np.ndarray, base: np.ndarray, g: np.ndarray, s: np.ndarray, budget: float | None) -> float:
@@ -147,7 +136,7 @@ def one(run: str, split: str) -> dict:
     g, s = o["sub_gen"][:, CACHE["PDMS"]], o["sub_spec"][:, CACHE["PDMS"]]
     d, changed = s - g, o["gen"] != o["spec"]
     out = {"run": run, "split": split, "decomposition": decomposition(o),
-           "auroc_big_loss": {k: auroc(-o[k][changed], (d <= -BIG)[changed]) for k in VETOS},
+           "auroc_big_loss": {k: auroc(-o[k][changed], (d <= -LARGE_LOSS)[changed]) for k in VETOS},
            "auroc_better": {k: auroc(o[k][changed], (d > 1e-9)[changed]) for k in VETOS}}
     rule = o["rule"]
     always = np.ones(len(g), bool)
@@ -171,7 +160,7 @@ def fit_on_train(run: str) -> dict:
     """The veto's threshold chosen on the train scenes outside the RL set (2 % budget, and none), scored on val."""
     ot, ov = signals(Path(run), "train", outside_rl=True), signals(Path(run), "val")
     out = {"run": run, "train_scenes": int(len(ot["gen"])),
-           "train_large_losses": decomposition(ot)["loss_big"], "val_large_losses": decomposition(ov)["loss_big"]}
+           "train_large_losses": decomposition(ot)["loss_large"], "val_large_losses": decomposition(ov)["loss_large"]}
     gt, st_ = ot["sub_gen"][:, CACHE["PDMS"]], ot["sub_spec"][:, CACHE["PDMS"]]
     gv, sv = ov["sub_gen"][:, CACHE["PDMS"]], ov["sub_spec"][:, CACHE["PDMS"]]
     rows = {"rule": (np.where(ov["rule"], sv, gv).mean(), float(np.mean(np.where(ov["rule"], sv, gv) < gv - 1e-9)))}
