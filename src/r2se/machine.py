@@ -2,7 +2,7 @@
 
 A shared VM's speed can change by the hour (on the AMD EPYC machines r2se is developed on, the same
 `r2se run` took 11 to 18 minutes with bit-identical results). Stage times alone cannot tell a slower
-hour from slower code, so every `r2se run` measures two fixed pieces of work when it starts and
+hour from slower code, so every `r2se run` measures two fixed pieces of work before the first stage it runs and
 records them next to its stage times (each stage's ``done.json``, the report's last lines):
 
 * ``python_loop_s``: a pure-Python loop of ``loop_n`` integer additions (the data build, the

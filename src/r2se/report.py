@@ -190,11 +190,12 @@ def write_report(run) -> dict:
                               for s in run.cfg.sigma_sweep}
     summary["oracle_gate"] = mixed(s4["PDMS"] > s1["PDMS"])  # upper bound: the better of the two per scene
     summary["stage_seconds"] = {k: round(v, 1) for k, v in run.seconds.items()}
-    summary["platforms"] = {st: json.loads((run.out / st / "done.json").read_text()).get("platform")
-                            for st in ("pretrain", "refine")}  # where the learned planners were trained
-    summary["speed_probes"] = {st: json.loads((run.out / st / "done.json").read_text()).get("speed_probe")
-                               for st in run.seconds if (run.out / st / "done.json").exists()}
-    summary["mine"] = json.loads((run.out / "mine" / "done.json").read_text())
+    done = {st: json.loads((run.out / st / "done.json").read_text())
+            for st in dict.fromkeys([*run.seconds, "mine", "pretrain", "refine"])
+            if (run.out / st / "done.json").exists()}  # every finished stage's marker, read once
+    summary["platforms"] = {st: done[st].get("platform") for st in ("pretrain", "refine")}  # where they were trained
+    summary["speed_probes"] = {st: d.get("speed_probe") for st, d in done.items()}
+    summary["mine"] = done["mine"]
     summary["gate"] = {"sigma": sigma, "doubt_min": doubt_min, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
                        "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
     summary["seed"] = run.cfg.seed

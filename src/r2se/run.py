@@ -304,15 +304,11 @@ class Run:
             self.unlock()
 
     def _run(self, force: tuple[str, ...]) -> dict:
-        from r2se.planner.checkpoint import compute_platform
-
         from r2se.machine import describe, speed_probe
+        from r2se.planner.checkpoint import compute_platform
 
         log.info("compute platform: %s (the same seed gives the same numbers only on the same kernels)",
                  compute_platform())
-        self.speed = speed_probe()
-        log.info("speed probe: %s (larger is slower; stage times of runs on the same CPU compare only at "
-                 "similar probes)", describe(self.speed))
         first_forced = min((STAGES.index(f) for f in force), default=len(STAGES))
         for i, stage in enumerate(STAGES):
             ok, why = self.check_done(stage) if i < first_forced else (False, "--force")
@@ -320,6 +316,10 @@ class Run:
                 self.seconds[stage] = float(self._marker(stage).get("seconds", 0.0))
                 log.info("stage %s: done (skipped)", stage)
                 continue
+            if self.speed is None:  # measured once, before the first stage this invocation runs
+                self.speed = speed_probe()
+                log.info("speed probe: %s (larger is slower; stage times of runs on the same CPU compare only at "
+                         "similar probes)", describe(self.speed))
             log.info("stage %s: running (%s)", stage, why)
             marker = self.out / stage / "done.json"
             if marker.exists():
