@@ -146,11 +146,11 @@ def cross_fit(o: dict, signal: str, budget: float | None, reps: int = 5) -> tupl
             if signal.startswith("gate"):  # the calibrate stage's choice (r2se.expansion.gate.choose_on_val)
                 gc = GateConfig(forget_budget=budget, doubt_grid=DOUBT_GRID if signal.startswith("gate U + doubt") else ())
                 dv = o["doubt_spec"] if gc.doubt_grid else None
-                sigma, dmin = choose_on_val(o["p_tail"][fit], s[fit], g[fit], gc, None if dv is None else dv[fit])
+                sigma, dmin, _ = choose_on_val(o["p_tail"][fit], s[fit], g[fit], gc, None if dv is None else dv[fit])
                 if "margin" in signal and dmin > 0:  # keep the doubt only if it beats U alone on the fit half by > m
                     m = float(signal.split("margin ")[1]) / 100  # x100 PDMS -> PDMS
                     gu = replace(gc, doubt_grid=())
-                    sig_u, _ = choose_on_val(o["p_tail"][fit], s[fit], g[fit], gu)
+                    sig_u, _, _ = choose_on_val(o["p_tail"][fit], s[fit], g[fit], gu)
 
                     def fit_pdms(sg, dm):
                         use_f = decide(o["p_tail"][fit], sg, gc.specialist_when, dv[fit], dm)

@@ -71,7 +71,7 @@ def main():
         gated = np.empty(len(val))
         for f in (0, 1):
             fit, ev = fold == f, fold != f
-            sigma, _ = choose_on_val(p[fit], s[fit], g[fit], replace(gc, forget_budget=budget))  # U alone
+            sigma, _, _ = choose_on_val(p[fit], s[fit], g[fit], replace(gc, forget_budget=budget))  # U alone
             gated[ev] = np.where(decide(p[ev], sigma, gc.specialist_when), s[ev], g[ev])
         gate_cv["none" if budget is None else f"{budget:g}"] = {
             "val_ID0": float(gated.mean()), "forget_rate": float(np.mean(gated < g - 1e-9)),

@@ -486,6 +486,16 @@ class GateConfig:
     # 2 % budget: 89.80 against 89.46 for U alone (benchmarks/gate_signals.py, docs/refinement.md)
     doubt_grid: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
     doubt_min: float = 0.0
+    # r2se's third condition (not in the paper): the specialist plays only where also M > margin_min, M = log
+    # pi_spec(a_spec) - log pi_spec(a_gen) [nats], how much more the members' mean policy prefers its own plan
+    # over the generalist's (r2se.expansion.uncertainty.preference_margin). With choose_sigma, (sigma, doubt_min,
+    # margin_min) are chosen together on val over sigma_grid x (0, *doubt_grid) x (0, *margin_grid); an empty
+    # margin_grid keeps margin_min as given. margin_min = 0 leaves the gate without it (always in the choice).
+    # Needs the members' log-probabilities over shared candidates (not a planner's own plans). Cross-fitted on the
+    # val splits of seeds 0-4 under the 2 % budget: 89.95 against 89.48 without it (benchmarks/margin_gate.py)
+    margin_grid: tuple[float, ...] = (0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.075, 0.1, 0.15, 0.2,
+                                      0.3, 0.5, 0.75, 1.0, 1.5, 2.0)
+    margin_min: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.sigma <= 1:
@@ -494,6 +504,10 @@ class GateConfig:
         if not all(0 <= x < 1 for x in (*self.doubt_grid, self.doubt_min)):
             raise ConfigError(f"gate.doubt_grid = {list(self.doubt_grid)}, gate.doubt_min = {self.doubt_min}: doubts "
                               "in [0, 1) (1 - a predicted PDMS); 0 is the paper's gate")
+        object.__setattr__(self, "margin_grid", tuple(float(x) for x in self.margin_grid))
+        if not all(0 <= x < float("inf") for x in (*self.margin_grid, self.margin_min)):
+            raise ConfigError(f"gate.margin_grid = {list(self.margin_grid)}, gate.margin_min = {self.margin_min}: "
+                              "margins in nats, finite and >= 0; 0 turns the condition off")
         if self.tail not in ("gpd", "power_law", "lognormal", "percentile", "kde"):
             raise ConfigError(f"gate.tail = {self.tail!r}: gpd, power_law, lognormal, percentile or kde")
         if self.specialist_when not in ("cdf_above", "cdf_below"):

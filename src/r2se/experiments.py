@@ -122,7 +122,8 @@ class Experiments:
                 "train_s": round(float(seconds), 1), **(extra or {})}
 
     def _ensemble_rows(self, name: str, ens, params: int, seconds: float) -> list[dict]:
-        """ID4 (always on) and ID0 (gated: GPD on the val hard cases, sigma and doubt_min chosen on val) of an ensemble."""
+        """ID4 (always on) and ID0 (gated: GPD on the val hard cases, sigma, doubt_min and margin_min chosen on val) of
+        an ensemble."""
         from r2se.expansion.gate import choose_on_val, decide
         from r2se.expansion.gpd import fit_tail
 
@@ -133,11 +134,14 @@ class Experiments:
             hv = np.argsort(-ov["uncertainty"], kind="stable")[:3]
         tail = fit_tail(ov["uncertainty"][hv], gc.tail, gc.u0)
         g, sp = self._pdms(ov["generalist_choice"], "val"), self._pdms(ov["specialist_choice"], "val")
-        sigma, doubt_min = choose_on_val(tail.cdf(ov["uncertainty"]), sp, g, gc, ov.get("doubt"))
-        use = decide(tail.cdf(ot["uncertainty"]), sigma, gc.specialist_when, ot.get("doubt"), doubt_min)
+        sigma, doubt_min, margin_min = choose_on_val(tail.cdf(ov["uncertainty"]), sp, g, gc, ov.get("doubt"),
+                                                     ov.get("margin"))
+        use = decide(tail.cdf(ot["uncertainty"]), sigma, gc.specialist_when, ot.get("doubt"), doubt_min, ot.get("margin"),
+                     margin_min)
         gated = np.where(use, ot["specialist_choice"], ot["generalist_choice"])
         return [self._row(f"{name} ID4", ot["specialist_choice"], params, seconds),
                 self._row(f"{name} ID0", gated, params, seconds, {"sigma": sigma, "doubt_min": doubt_min,
+                                                                  "margin_min": margin_min,
                                                                   "specialist_share": float(use.mean())})]
 
     def _cached(self, name: str, fn) -> list[dict]:
@@ -463,7 +467,7 @@ class Experiments:
                 h = hv if len(hv) >= 3 else np.argsort(-uv, kind="stable")[:3]
                 tail = fit_tail(uv[h], gc.tail, gc.u0)
                 # the paper's gate, U alone: the accumulated members' sub-score heads are not kept (no doubt D)
-                sigma, _ = choose_on_val(tail.cdf(uv), self._pdms(spec_v, "val"),
+                sigma, _, _ = choose_on_val(tail.cdf(uv), self._pdms(spec_v, "val"),
                                          self._pdms(gv.argmax(1).numpy(), "val"), gc)
                 use = decide(tail.cdf(ut), sigma, gc.specialist_when)
                 gated = np.where(use, spec_t, gt.argmax(1).numpy())

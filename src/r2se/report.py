@@ -176,17 +176,19 @@ def write_report(run) -> dict:
         return d
 
     gc = run.cfg.gate
-    sigma, doubt_min = run.gate_params()  # chosen on the val split by the calibrate stage (or the config's)
-    doubt = None
+    sigma, doubt_min, margin_min = run.gate_params()  # chosen on the val split by the calibrate stage (or the config's)
+    doubt = margin = None
     if doubt_min > 0:  # the gate's second condition, D > doubt_min, held at its chosen value in the sweeps below
         doubt = np.array([float(gate_rows[t].get("doubt", "nan")) for t in tokens])
+    if margin_min > 0:  # the third, M > margin_min, likewise
+        margin = np.array([float(gate_rows[t].get("margin", "nan")) for t in tokens])
     summary["tails"] = {}
     for kind in TAILS:
         t = TailModel.load(run.out / "calibrate" / f"tail_{kind}.json")
-        summary["tails"][kind] = mixed(decide(t.cdf(u), sigma, gc.specialist_when, doubt, doubt_min))
+        summary["tails"][kind] = mixed(decide(t.cdf(u), sigma, gc.specialist_when, doubt, doubt_min, margin, margin_min))
     gpd = TailModel.load(run.out / "calibrate" / f"tail_{gc.tail}.json")
     p = gpd.cdf(u)
-    summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when, doubt, doubt_min))
+    summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when, doubt, doubt_min, margin, margin_min))
                               for s in run.cfg.sigma_sweep}
     summary["oracle_gate"] = mixed(s4["PDMS"] > s1["PDMS"])  # upper bound: the better of the two per scene
     summary["stage_seconds"] = {k: round(v, 1) for k, v in run.seconds.items()}
@@ -196,7 +198,7 @@ def write_report(run) -> dict:
     summary["platforms"] = {st: done[st].get("platform") for st in ("pretrain", "refine")}  # where they were trained
     summary["speed_probes"] = {st: d.get("speed_probe") for st, d in done.items()}
     summary["mine"] = done["mine"]
-    summary["gate"] = {"sigma": sigma, "doubt_min": doubt_min, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
+    summary["gate"] = {"sigma": sigma, "doubt_min": doubt_min, "margin_min": margin_min, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
                        "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
     summary["seed"] = run.cfg.seed
     summary["planner"] = run.cfg.planner
@@ -415,6 +417,7 @@ def markdown(s: dict) -> str:
               f"Gate: {g['tail']} tail fitted on the {g['fit_on']} hard cases, sigma {g['sigma']} (chosen on "
               f"{g['sigma_chosen_on']}), specialist when the tail CDF of U is {g['specialist_when'].split('_')[1]} "
               f"sigma" + (f" and its doubt of the generalist's plan D > {g['doubt_min']:g}" if g.get("doubt_min") else "")
+              + (f" and it prefers its own plan by M > {g['margin_min']:g} nats" if g.get("margin_min") else "")
               + f"; specialist share {100 * s['specialist_share']:.1f}%, fallback share "
               f"{100 * s['fallback_share']:.1f}%.", "", "**tail distributions (same sigma)**", "",
               "| tail | PDMS | hard PDMS | specialist share |", "|---|---|---|---|"]

@@ -120,6 +120,9 @@ def _gate_keyed(gate) -> dict:
     if not d.get("doubt_grid") and not d.get("doubt_min"):  # the paper's gate (doubt added later)
         d.pop("doubt_grid", None)
         d.pop("doubt_min", None)
+    if not d.get("margin_grid") and not d.get("margin_min"):  # no margin condition (added later)
+        d.pop("margin_grid", None)
+        d.pop("margin_min", None)
     return d
 
 
@@ -576,14 +579,15 @@ class Run:
 
     def members_outputs(self, ens, fs) -> dict[str, np.ndarray]:
         from r2se.adapters.ensemble import ensemble_mean
-        from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt, rank_under, top_margin
+        from r2se.expansion.uncertainty import (ensemble_uncertainty, plan_doubt, preference_margin, rank_under,
+                                                top_margin)
         from r2se.planner.imitation import observation
 
         if self.own_plans:  # plans, not vocabulary choices (r2se.refine.diffusion.members_plans)
             from r2se.refine.diffusion import members_plans
 
             return members_plans(ens.to(self.device), fs)
-        gen, spec, u, doubt, gen_doubt, rank, margin = [], [], [], [], [], [], []
+        gen, spec, u, doubt, gen_doubt, rank, margin, pref = [], [], [], [], [], [], [], []
         dev = self.device
         ens.to(dev)
         with torch.no_grad():
@@ -592,8 +596,10 @@ class Run:
                 out = ens.members(observation(fs, idx).to(dev))
                 lp = out[0].cpu()  # [K + 1, B, M]
                 gen.append(lp[0].argmax(1).numpy())
-                sc = ensemble_mean(lp[1:]).argmax(1)
+                mean = ensemble_mean(lp[1:])
+                sc = mean.argmax(1)
                 spec.append(sc.numpy())
+                pref.append(preference_margin(mean, sc, lp[0].argmax(1)).double().numpy())  # M [nats], the 3rd condition
                 rank.append(rank_under(lp[0], sc).numpy())  # where the specialist's plan sits in the generalist's ranking
                 margin.append(top_margin(lp[0]).double().numpy())  # [nats] how sure the generalist is of its top plan
                 u.append(ensemble_uncertainty(lp[1:].exp()).double().numpy())
@@ -603,7 +609,7 @@ class Run:
                     gen_doubt.append(plan_doubt(heads["subscore_logits"][:1].cpu(), lp[0].argmax(1)).double().numpy())
         o = {"generalist_choice": np.concatenate(gen), "specialist_choice": np.concatenate(spec),
              "uncertainty": np.concatenate(u), "specialist_rank": np.concatenate(rank),
-             "generalist_margin": np.concatenate(margin)}
+             "generalist_margin": np.concatenate(margin), "margin": np.concatenate(pref)}
         if len(doubt) == len(gen):
             o["doubt"] = np.concatenate(doubt)
             o["generalist_doubt"] = np.concatenate(gen_doubt)  # the generalist's own head on its own plan
@@ -662,35 +668,47 @@ class Run:
                                   "gate.doubt_min=0 (the paper's gate)")
             log.warning("gate: this planner has no sub-score head, so no plan doubt: the gate uses U alone")
             doubt_grid = (0.0,)
-        sweep = sigma_sweep(p, sp, g, tuple(sorted(set(grid) | {gc.sigma})), gc.specialist_when, doubt, doubt_grid)
+        margin = ov.get("margin")
+        margin_grid = (0.0, *gc.margin_grid) if gc.choose_sigma else (gc.margin_min,)
+        if margin is None and (gc.margin_grid or gc.margin_min > 0):
+            if gc.margin_min > 0:
+                raise ConfigError(f"gate.margin_min = {gc.margin_min} needs the members' log-probabilities over shared "
+                                  "candidates; this planner samples its own plans: set gate.margin_min=0")
+            log.warning("gate: this planner samples its own plans, so no preference margin: the gate goes without it")
+            margin_grid = (0.0,)
+        sweep = sigma_sweep(p, sp, g, tuple(sorted(set(grid) | {gc.sigma})), gc.specialist_when, doubt, doubt_grid,
+                            margin, margin_grid)
         if gc.choose_sigma:
             row = choose_gate([r for r in sweep if r["sigma"] in grid], gc.forget_budget)
-            chosen, doubt_min = row["sigma"], row["doubt_min"]
+            chosen, doubt_min, margin_min = row["sigma"], row["doubt_min"], row["margin_min"]
         else:
-            chosen, doubt_min = gc.sigma, gc.doubt_min
-        gate = {"format": "r2se.gate/1", "sigma": chosen, "doubt_min": doubt_min,
+            chosen, doubt_min, margin_min = gc.sigma, gc.doubt_min, gc.margin_min
+        gate = {"format": "r2se.gate/1", "sigma": chosen, "doubt_min": doubt_min, "margin_min": margin_min,
                 "chosen_on": "val" if gc.choose_sigma else "config",
                 "tail": gc.tail, "fit_on": gc.fit_on, "forget_budget": gc.forget_budget, "n_hard": int(len(u)),
                 "val_ID1": float(g.mean()),
                 "val_ID4": float(sp.mean()), "val_oracle": float(np.maximum(g, sp).mean()), "val_sweep": sweep,
                 "hard_val_index": hard_val.tolist() if gc.fit_on == "val" else None}
         _write_json(out / "gate.json", gate)
-        log.info("gate: tail %s on %d %s hard cases, sigma = %.2f, doubt_min = %.2f (%s); val PDMS ID1 %.4f, ID4 %.4f, "
-                 "gated %.4f", gc.tail, len(u), gc.fit_on, chosen, doubt_min, gate["chosen_on"], g.mean(), sp.mean(),
-                 next(r["PDMS"] for r in sweep if r["sigma"] == chosen and r["doubt_min"] == doubt_min))
+        log.info("gate: tail %s on %d %s hard cases, sigma = %.2f, doubt_min = %.2f, margin_min = %.4g (%s); val PDMS "
+                 "ID1 %.4f, ID4 %.4f, gated %.4f", gc.tail, len(u), gc.fit_on, chosen, doubt_min, margin_min,
+                 gate["chosen_on"], g.mean(), sp.mean(),
+                 next(r["PDMS"] for r in sweep if (r["sigma"], r["doubt_min"], r["margin_min"]) ==
+                      (chosen, doubt_min, margin_min)))
         plot_gpd(u, out / "tail_gpd.json", chosen, out / "gpd_fit.png")
         return {"n_hard": int(len(u)), "u_hard_mean": float(u.mean()), "gpd": fits["gpd"], "sigma": chosen}
 
     def gate_sigma(self) -> float:
         return self.gate_params()[0]
 
-    def gate_params(self) -> tuple[float, float]:
-        """(sigma, doubt_min) as the calibrate stage chose them on val (``calibrate/gate.json``), or the config's."""
+    def gate_params(self) -> tuple[float, float, float]:
+        """(sigma, doubt_min, margin_min) as the calibrate stage chose them on val (``calibrate/gate.json``), or
+        the config's."""
         try:
             g = json.loads((self.out / "calibrate" / "gate.json").read_text())
-            return float(g["sigma"]), float(g.get("doubt_min", 0.0))
+            return float(g["sigma"]), float(g.get("doubt_min", 0.0)), float(g.get("margin_min", 0.0))
         except (OSError, KeyError, ValueError):
-            return self.cfg.gate.sigma, self.cfg.gate.doubt_min
+            return self.cfg.gate.sigma, self.cfg.gate.doubt_min, self.cfg.gate.margin_min
 
     def stage_evaluate(self) -> dict:
         from r2se.eval.benchmark import evaluate_baselines, summarize, write_results
@@ -714,8 +732,8 @@ class Run:
         learned["ID1"] = dict(zip(tokens, g_plans))
         tail = TailModel.load(self.out / "calibrate" / f"tail_{self.cfg.gate.tail}.json")
         p = tail.cdf(o4["uncertainty"])
-        sigma, doubt_min = self.gate_params()
-        use = decide(p, sigma, self.cfg.gate.specialist_when, o4.get("doubt"), doubt_min)
+        sigma, doubt_min, margin_min = self.gate_params()
+        use = decide(p, sigma, self.cfg.gate.specialist_when, o4.get("doubt"), doubt_min, o4.get("margin"), margin_min)
         learned["ID0"] = {t: (learned["ID4"][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
         rows = evaluate_baselines(self.cfg.data_dir, ["constant_velocity", "expert", "pdm_closed"], "test",
                                   self.workers, learned=learned)
@@ -726,12 +744,14 @@ class Run:
         w = csv.writer(buf)
         doubt = o4.get("doubt", np.full(len(tokens), np.nan))
         w.writerow(["token", "uncertainty", "p_tail", "doubt", "use_specialist", "generalist_choice", "specialist_choice",
-                    "specialist_rank", "generalist_margin"])
+                    "specialist_rank", "generalist_margin", "margin"])
         rank = o4.get("specialist_rank", np.zeros(len(tokens), dtype=np.int64))  # 0: not known (a planner's own plans)
         margin = o4.get("generalist_margin", np.full(len(tokens), np.nan))
+        pref = o4.get("margin", np.full(len(tokens), np.nan))  # the specialist's preference margin M
         for i, t in enumerate(tokens):
             w.writerow([t, f"{o4['uncertainty'][i]:.8g}", f"{p[i]:.6f}", f"{doubt[i]:.6f}", int(use[i]),
-                        int(o4["generalist_choice"][i]), int(o4["specialist_choice"][i]), int(rank[i]), f"{margin[i]:.6f}"])
+                        int(o4["generalist_choice"][i]), int(o4["specialist_choice"][i]), int(rank[i]), f"{margin[i]:.6f}",
+                        f"{pref[i]:.6f}"])
         atomic_write_bytes(out / "gate.csv", buf.getvalue().encode())
         # the two plans of every test scene (ID1, ID4) [N, 8, 3], for the report's pictures
         pb = io.BytesIO()

@@ -158,8 +158,70 @@ def test_doubt_condition_and_joint_choice_hand_values():
     assert (best["sigma"], best["doubt_min"]) == (0.5, 0.3)
     assert choose_gate(sweep, forget_budget=0.0)["doubt_min"] == 0.3  # 0.0 forgets scene 0
     cfg = GateConfig(sigma_grid=(0.5,), forget_budget=None, doubt_grid=(0.3, 0.6))
-    assert choose_on_val(p, spec, gen, cfg, doubt) == (0.5, 0.3)
-    assert choose_on_val(p, spec, gen, cfg, None) == (0.5, 0.0)  # no doubt: U alone
+    assert choose_on_val(p, spec, gen, cfg, doubt) == (0.5, 0.3, 0.0)
+    assert choose_on_val(p, spec, gen, cfg, None) == (0.5, 0.0, 0.0)  # no doubt: U alone
+
+
+def test_preference_margin_hand_values():
+    from r2se.expansion.uncertainty import preference_margin
+
+    lp = torch.log(torch.tensor([[0.5, 0.3, 0.2], [0.1, 0.3, 0.6]]))
+    # row 0: the specialist picks 0, the generalist 2: log(0.5 / 0.2); row 1: both pick 2: 0
+    m = preference_margin(lp, torch.tensor([0, 2]), torch.tensor([2, 2]))
+    assert torch.allclose(m, torch.tensor([np.log(0.5 / 0.2), 0.0], dtype=torch.float32))
+
+
+def test_margin_condition_and_joint_choice_hand_values():
+    from r2se.expansion.gate import choose_gate, choose_on_val
+
+    p = np.array([0.9, 0.9, 0.9, 0.1])
+    margin = np.array([0.01, 0.5, 2.0, 3.0])  # nats
+    assert decide(p, 0.5, margin=margin, margin_min=0.1).tolist() == [False, True, True, False]
+    assert decide(p, 0.5, margin=margin, margin_min=0.0).tolist() == decide(p, 0.5).tolist()  # 0: no condition
+    assert decide(p, 0.0, doubt=np.array([0.9, 0.0, 0.9, 0.9]), doubt_min=0.5, margin=margin,
+                  margin_min=0.1).tolist() == [False, False, True, True]  # all three conditions together
+    with pytest.raises(ValueError, match="margin"):
+        decide(p, 0.5, margin_min=0.1)
+    # scene 0: a small loss (0.9 -> 0.8) where the specialist barely prefers its plan; scenes 1, 2: fixes (0 -> 1)
+    spec, gen = np.array([0.8, 1.0, 1.0, 0.5]), np.array([0.9, 0.0, 0.0, 0.5])
+    sweep = sigma_sweep(p, spec, gen, (0.5, 1.0), margin=margin, margin_grid=(0.0, 0.1, 1.0))
+    by = {(r["sigma"], r["margin_min"]): r for r in sweep}
+    assert len(sweep) == 6 and all(r["doubt_min"] == 0.0 for r in sweep)
+    assert abs(by[(0.5, 0.0)]["PDMS"] - (0.8 + 1 + 1 + 0.5) / 4) < 1e-12 and by[(0.5, 0.0)]["forget"] == 0.25
+    assert abs(by[(0.5, 0.1)]["PDMS"] - (0.9 + 1 + 1 + 0.5) / 4) < 1e-12 and by[(0.5, 0.1)]["forget"] == 0.0
+    assert abs(by[(0.5, 1.0)]["PDMS"] - (0.9 + 0 + 1 + 0.5) / 4) < 1e-12
+    best = choose_gate(sweep)
+    assert (best["sigma"], best["margin_min"]) == (0.5, 0.1)
+    cfg = GateConfig(sigma_grid=(0.5,), forget_budget=None, doubt_grid=(), margin_grid=(0.1, 1.0))
+    assert choose_on_val(p, spec, gen, cfg, None, margin) == (0.5, 0.0, 0.1)
+    assert choose_on_val(p, spec, gen, cfg, None, None) == (0.5, 0.0, 0.0)  # no margin given: without it
+    # a tie between margins: the larger one (fewer specialist plans) wins
+    tie = choose_gate(sigma_sweep(p, spec, gen, (0.5,), margin=margin, margin_grid=(0.1, 0.2)))
+    assert tie["margin_min"] == 0.2
+
+
+def test_r2se_planner_margin_gates_and_reports_margin():
+    from r2se.adapters.ensemble import ensemble_mean
+    from r2se.expansion.gate import R2SEPlanner
+    from tests.planner.conftest import make_obs
+
+    from r2se.adapters.lora import lora_layers
+
+    ens, tail = _random_ensemble_and_tail()
+    obs = make_obs(6)
+    with torch.no_grad():
+        for layer in lora_layers(ens.generalist):  # larger adapters: the members' plans differ from the generalist's
+            layer.B.normal_(0, 4.0)
+        lp, _, _ = ens.members(obs)
+        mean = ensemble_mean(lp[1:])
+        b = torch.arange(6)
+        m = (mean[b, mean.argmax(-1)] - mean[b, lp[0].argmax(-1)]).numpy()
+    assert (m >= 0).all() and (m > 0).any() and (m == 0).any()  # 0 where the two plans are the same
+    thr = float(m.max()) / 2
+    with torch.no_grad():
+        out = R2SEPlanner(ens, tail, GateConfig(sigma=0.0, margin_min=thr))(obs)
+    assert np.allclose(out.aux["margin"].numpy(), m, atol=1e-6)
+    assert out.aux["use_specialist"].bool().numpy().tolist() == (m > thr).tolist()  # sigma 0: the margin decides
 
 
 def test_r2se_planner_doubt_gates_and_reports_doubt():
@@ -188,6 +250,11 @@ def test_doubt_config_is_validated():
         GateConfig(doubt_grid=(0.2, 1.0))
     with pytest.raises(ConfigError, match="doubt"):
         GateConfig(doubt_min=-0.1)
+    with pytest.raises(ConfigError, match="margin"):
+        GateConfig(margin_grid=(0.1, -0.5))
+    with pytest.raises(ConfigError, match="margin"):
+        GateConfig(margin_min=float("inf"))
+    assert GateConfig(margin_grid=[1, 0.5]).margin_grid == (1.0, 0.5)
 
 
 def test_agreement_hand_values():

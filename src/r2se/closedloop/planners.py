@@ -23,10 +23,11 @@ def run_planners(run_dir: str | Path) -> dict:
         raise ValueError(f"{run}: not a finished r2se run (no report/done.json); run `r2se run` first")
     cfg = json.loads((run / "evaluate" / "config.json").read_text())
     gate = from_dict(GateConfig, cfg["gate"])
-    chosen = run / "calibrate" / "gate.json"  # sigma (and doubt_min) as the calibrate stage chose them on val
+    chosen = run / "calibrate" / "gate.json"  # sigma (doubt_min, margin_min) as the calibrate stage chose them on val
     if chosen.exists():
         g = json.loads(chosen.read_text())
-        gate = replace(gate, sigma=float(g["sigma"]), doubt_min=float(g.get("doubt_min", 0.0)))
+        gate = replace(gate, sigma=float(g["sigma"]), doubt_min=float(g.get("doubt_min", 0.0)),
+                       margin_min=float(g.get("margin_min", 0.0)))
     planner = cfg.get("planner", "generalist")  # the refined planner (a user's module:Class under pretrain/planner)
     folder = planner if planner in ("generalist", "ego_mlp", "diffusion") else "planner"
     gen = run / "pretrain" / folder / "model.safetensors"

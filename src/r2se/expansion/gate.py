@@ -9,8 +9,14 @@ hard cases' U. r2se's optional second condition (``gate.doubt_grid``, not in the
     ... and D > doubt_min,   D = 1 - the specialist's predicted PDMS of the generalist's own plan
 
 (:func:`r2se.expansion.uncertainty.plan_doubt`): the specialist plays only where it also judges the
-generalist's plan poor. doubt_min = 0 leaves the paper's gate (D > 0 always holds). ``decide`` is
-pure; :class:`R2SEPlanner` applies it inside one batched forward.
+generalist's plan poor. doubt_min = 0 leaves the paper's gate (D > 0 always holds). And a third
+(``gate.margin_grid``, not in the paper either):
+
+    ... and M > margin_min,   M = log pi_spec(a_spec) - log pi_spec(a_gen)   [nats]
+
+(:func:`r2se.expansion.uncertainty.preference_margin`): the specialist plays only where its members' mean
+policy prefers its own plan clearly over the generalist's; margin_min = 0 leaves the condition out.
+``decide`` is pure; :class:`R2SEPlanner` applies it inside one batched forward.
 """
 
 from __future__ import annotations
@@ -21,13 +27,14 @@ import torch
 from r2se.adapters.ensemble import AdapterEnsemble, ensemble_mean
 from r2se.config import GateConfig
 from r2se.expansion.gpd import TailModel
-from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt
+from r2se.expansion.uncertainty import ensemble_uncertainty, plan_doubt, preference_margin
 from r2se.planner.base import Observation, Planner, PlannerOutput
 
 
 def decide(p_tail: np.ndarray, sigma: float, specialist_when: str = "cdf_above", doubt: np.ndarray | None = None,
-           doubt_min: float = 0.0) -> np.ndarray:
-    """Boolean [B]: True where the specialist plans. ``doubt`` [B] (with ``doubt_min`` > 0): also D > doubt_min."""
+           doubt_min: float = 0.0, margin: np.ndarray | None = None, margin_min: float = 0.0) -> np.ndarray:
+    """Boolean [B]: True where the specialist plans. ``doubt`` [B] (with ``doubt_min`` > 0): also D > doubt_min;
+    ``margin`` [B] (with ``margin_min`` > 0): also M > margin_min."""
     p_tail = np.asarray(p_tail)
     if specialist_when == "cdf_above":
         use = p_tail > sigma
@@ -39,29 +46,36 @@ def decide(p_tail: np.ndarray, sigma: float, specialist_when: str = "cdf_above",
         if doubt is None:
             raise ValueError(f"decide: doubt_min = {doubt_min} needs the doubt D of every scene")
         use = use & (np.asarray(doubt) > doubt_min)
+    if margin_min > 0:
+        if margin is None:
+            raise ValueError(f"decide: margin_min = {margin_min} needs the specialist's margin M of every scene")
+        use = use & (np.asarray(margin) > margin_min)
     return use
 
 
 def sigma_sweep(p_tail: np.ndarray, pdms_specialist: np.ndarray, pdms_generalist: np.ndarray,
                 grid: tuple[float, ...], specialist_when: str = "cdf_above", doubt: np.ndarray | None = None,
-                doubt_grid: tuple[float, ...] = (0.0,)) -> list[dict]:
-    """Per sigma of ``grid`` (and per doubt_min of ``doubt_grid``, given ``doubt`` [N]): the mean PDMS of the
-    gated plan, the specialist's share and the forget rate (the share of scenes whose gated PDMS is below
-    the generalist's); arrays [N]. Rows carry "sigma", "doubt_min", "PDMS", "specialist_share", "forget"."""
+                doubt_grid: tuple[float, ...] = (0.0,), margin: np.ndarray | None = None,
+                margin_grid: tuple[float, ...] = (0.0,)) -> list[dict]:
+    """Per sigma of ``grid`` (per doubt_min of ``doubt_grid``, given ``doubt`` [N], and per margin_min of
+    ``margin_grid``, given ``margin`` [N]): the mean PDMS of the gated plan, the specialist's share and the
+    forget rate (the share of scenes whose gated PDMS is below the generalist's); arrays [N]. Rows carry
+    "sigma", "doubt_min", "margin_min", "PDMS", "specialist_share", "forget"."""
     out = []
-    for dm in sorted(set(float(x) for x in doubt_grid)) if doubt is not None else [0.0]:
-        for sigma in sorted(set(float(x) for x in grid)):
-            use = decide(p_tail, sigma, specialist_when, doubt, dm)
-            pd = np.where(use, pdms_specialist, pdms_generalist)
-            out.append({"sigma": sigma, "doubt_min": dm, "PDMS": float(pd.mean()),
-                        "specialist_share": float(use.mean()),
-                        "forget": float(np.mean(pd < np.asarray(pdms_generalist) - 1e-9))})
+    for mm in sorted(set(float(x) for x in margin_grid)) if margin is not None else [0.0]:
+        for dm in sorted(set(float(x) for x in doubt_grid)) if doubt is not None else [0.0]:
+            for sigma in sorted(set(float(x) for x in grid)):
+                use = decide(p_tail, sigma, specialist_when, doubt, dm, margin, mm)
+                pd = np.where(use, pdms_specialist, pdms_generalist)
+                out.append({"sigma": sigma, "doubt_min": dm, "margin_min": mm, "PDMS": float(pd.mean()),
+                            "specialist_share": float(use.mean()),
+                            "forget": float(np.mean(pd < np.asarray(pdms_generalist) - 1e-9))})
     return out
 
 
 def choose_gate(sweep: list[dict], forget_budget: float | None = None) -> dict:
-    """The row of ``sweep`` with the best PDMS; among ties the largest sigma, then the largest doubt_min (the
-    fewest specialist plans). With a ``forget_budget``, only the rows whose forget rate is <= the budget
+    """The row of ``sweep`` with the best PDMS; among ties the largest sigma, then the largest doubt_min, then
+    the largest margin_min (the fewest specialist plans). With a ``forget_budget``, only the rows whose forget rate is <= the budget
     compete; if none is, the ones that forget least (then the best PDMS, then as above)."""
     rows = sweep
     if forget_budget is not None:
@@ -70,7 +84,8 @@ def choose_gate(sweep: list[dict], forget_budget: float | None = None) -> dict:
             least = min(r["forget"] for r in sweep)
             rows = [r for r in sweep if r["forget"] <= least + 1e-12]
     best = max(r["PDMS"] for r in rows)
-    return max((r for r in rows if r["PDMS"] >= best - 1e-12), key=lambda r: (r["sigma"], r.get("doubt_min", 0.0)))
+    return max((r for r in rows if r["PDMS"] >= best - 1e-12), key=lambda r: (r["sigma"], r.get("doubt_min", 0.0),
+                                                                                r.get("margin_min", 0.0)))
 
 
 def choose_sigma(sweep: list[dict], forget_budget: float | None = None) -> float:
@@ -79,14 +94,16 @@ def choose_sigma(sweep: list[dict], forget_budget: float | None = None) -> float
 
 
 def choose_on_val(p_val: np.ndarray, pdms_specialist: np.ndarray, pdms_generalist: np.ndarray, cfg: GateConfig,
-                  doubt: np.ndarray | None = None) -> tuple[float, float]:
-    """(sigma, doubt_min) chosen on val arrays [N] by ``cfg`` as the calibrate stage does: over
-    :func:`gate_grid` x (0, *doubt_grid) when ``doubt`` is given, under ``cfg.forget_budget``."""
+                  doubt: np.ndarray | None = None, margin: np.ndarray | None = None) -> tuple[float, float, float]:
+    """(sigma, doubt_min, margin_min) chosen on val arrays [N] by ``cfg`` as the calibrate stage does: over
+    :func:`gate_grid` x (0, *doubt_grid) when ``doubt`` is given x (0, *margin_grid) when ``margin`` is given,
+    under ``cfg.forget_budget``."""
     grid = gate_grid(cfg.sigma_grid, cfg.forget_budget, cfg.specialist_when)
     dg = (0.0, *cfg.doubt_grid) if doubt is not None else (0.0,)
-    row = choose_gate(sigma_sweep(p_val, pdms_specialist, pdms_generalist, grid, cfg.specialist_when, doubt, dg),
-                      cfg.forget_budget)
-    return row["sigma"], row["doubt_min"]
+    mg = (0.0, *cfg.margin_grid) if margin is not None else (0.0,)
+    row = choose_gate(sigma_sweep(p_val, pdms_specialist, pdms_generalist, grid, cfg.specialist_when, doubt, dg,
+                                  margin, mg), cfg.forget_budget)
+    return row["sigma"], row["doubt_min"], row["margin_min"]
 
 
 def agreement(plan: np.ndarray, other_plan: np.ndarray, generalist_plan: np.ndarray, doubt: np.ndarray,
@@ -136,10 +153,13 @@ class R2SEPlanner(Planner):
                                   or getattr(gen, "own_plans", False)):
             raise ValueError(f"gate.doubt_min = {cfg.doubt_min} needs a sub-score head (r2se's generalist); this "
                              f"planner has none: set gate.doubt_min=0 (the paper's gate)")
+        if cfg.margin_min > 0 and getattr(gen, "own_plans", False):
+            raise ValueError(f"gate.margin_min = {cfg.margin_min} needs the members' log-probabilities over shared "
+                             "candidates; this planner samples its own plans: set gate.margin_min=0")
 
     def forward(self, obs: Observation) -> PlannerOutput:
         base = self.ensemble.generalist if hasattr(self.ensemble, "generalist") else self.ensemble.planner
-        doubt = None
+        doubt = margin = None
         if getattr(base, "own_plans", False):  # the members' own plans: the specialist plays their mean plan
             lp, cands = self.ensemble.member_plans(obs)  # [K + 1, B, A], [K + 1, B, A, 8, 3]
         else:
@@ -148,9 +168,12 @@ class R2SEPlanner(Planner):
             if self.cfg.doubt_min > 0:
                 doubt = plan_doubt(heads["subscore_logits"][1:], lp[0].argmax(-1)).detach().double().numpy()
         spec = ensemble_mean(lp[1:])
+        if cands is None and self.cfg.margin_min > 0:
+            margin = preference_margin(spec, spec.argmax(-1), lp[0].argmax(-1)).detach().double().numpy()
         u = ensemble_uncertainty(lp[1:].exp())  # [B]
         p = self.tail.cdf(u.detach().double().numpy())
-        use = torch.from_numpy(decide(p, self.cfg.sigma, self.cfg.specialist_when, doubt, self.cfg.doubt_min))
+        use = torch.from_numpy(decide(p, self.cfg.sigma, self.cfg.specialist_when, doubt, self.cfg.doubt_min,
+                                      margin, self.cfg.margin_min))
         log_probs = torch.where(use[:, None], spec, lp[0])
         if cands is None:
             cand = base.vocabulary.expand(obs.batch_size, -1, -1, -1)
@@ -159,4 +182,6 @@ class R2SEPlanner(Planner):
         aux = {"uncertainty": u, "p_tail": torch.from_numpy(p).float(), "use_specialist": use.float()}
         if doubt is not None:
             aux["doubt"] = torch.from_numpy(doubt).float()
+        if margin is not None:
+            aux["margin"] = torch.from_numpy(margin).float()
         return PlannerOutput(cand, log_probs, aux)

@@ -1,4 +1,5 @@
-"""Ensemble disagreement (Eq. 17): U = sum_m (1/K) sum_k (pi_k,m - pi_mean,m)^2; and the plan doubt D.
+"""Ensemble disagreement (Eq. 17): U = sum_m (1/K) sum_k (pi_k,m - pi_mean,m)^2; the plan doubt D; the
+specialist's preference margin.
 
 The statistic: the variance across the K members of each candidate's probability, summed over
 the M candidates (the squared distance of the members' distributions to their mean). U is 0 when
@@ -43,3 +44,10 @@ def top_margin(log_probs: Tensor) -> Tensor:
     """[B] log-probability of the top candidate minus that of the second (nats; 0 for a tie)."""
     top2 = log_probs.topk(2, dim=1).values  # [B, 2]
     return top2[:, 0] - top2[:, 1]
+
+
+def preference_margin(log_probs: Tensor, choice: Tensor, other: Tensor) -> Tensor:
+    """[B] log_probs[choice] - log_probs[other] (nats) from ``log_probs`` [B, M] and candidate indices [B]: with
+    the members' mean policy, the plan it picks and the generalist's plan, how much more the specialist prefers
+    its own plan (>= 0; 0 where the two plans are the same)."""
+    return (log_probs.gather(1, choice.long()[:, None]) - log_probs.gather(1, other.long()[:, None])).squeeze(1)
