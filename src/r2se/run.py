@@ -126,6 +126,18 @@ def _gate_keyed(gate) -> dict:
     return d
 
 
+def _condition_grid(values, grid: tuple, given: float, choose: bool, name: str, needs: str, lacks: str) -> tuple:
+    """The thresholds the calibrate stage tries for one of the gate's extra conditions (D or M): (0, *grid) when
+    it chooses on val, else the configured one; (0,) with a warning when the planner does not give ``values``."""
+    if values is not None:
+        return (0.0, *grid) if choose else (given,)
+    if given > 0:
+        raise ConfigError(f"gate.{name} = {given} needs {needs}; set gate.{name}=0")
+    if grid:
+        log.warning("gate: this planner %s: the gate goes without it", lacks)
+    return (0.0,)
+
+
 def _key(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -660,22 +672,12 @@ class Run:
         g, sp = self.pair_pdms("val", ov)
         p = tails[gc.tail].cdf(ov["uncertainty"])  # the gate's tail, fitted above
         grid = gate_grid(gc.sigma_grid, gc.forget_budget, gc.specialist_when)
-        doubt = ov.get("doubt")
-        doubt_grid = (0.0, *gc.doubt_grid) if gc.choose_sigma else (gc.doubt_min,)
-        if doubt is None and (gc.doubt_grid or gc.doubt_min > 0):
-            if gc.doubt_min > 0:
-                raise ConfigError(f"gate.doubt_min = {gc.doubt_min} needs a planner with a sub-score head; set "
-                                  "gate.doubt_min=0 (the paper's gate)")
-            log.warning("gate: this planner has no sub-score head, so no plan doubt: the gate uses U alone")
-            doubt_grid = (0.0,)
-        margin = ov.get("margin")
-        margin_grid = (0.0, *gc.margin_grid) if gc.choose_sigma else (gc.margin_min,)
-        if margin is None and (gc.margin_grid or gc.margin_min > 0):
-            if gc.margin_min > 0:
-                raise ConfigError(f"gate.margin_min = {gc.margin_min} needs the members' log-probabilities over shared "
-                                  "candidates; this planner samples its own plans: set gate.margin_min=0")
-            log.warning("gate: this planner samples its own plans, so no preference margin: the gate goes without it")
-            margin_grid = (0.0,)
+        doubt, margin = ov.get("doubt"), ov.get("margin")
+        doubt_grid = _condition_grid(doubt, gc.doubt_grid, gc.doubt_min, gc.choose_sigma, "doubt_min",
+                                     "a planner with a sub-score head", "has no sub-score head, so no plan doubt")
+        margin_grid = _condition_grid(margin, gc.margin_grid, gc.margin_min, gc.choose_sigma, "margin_min",
+                                      "the members' log-probabilities over shared candidates",
+                                      "samples its own plans, so no preference margin")
         sweep = sigma_sweep(p, sp, g, tuple(sorted(set(grid) | {gc.sigma})), gc.specialist_when, doubt, doubt_grid,
                             margin, margin_grid)
         if gc.choose_sigma:
