@@ -32,6 +32,7 @@ from r2se.config import from_dict
 from r2se.eval.stats import paired_bootstrap
 from r2se.expansion.gate import choose_on_val, decide
 from r2se.expansion.gpd import TailModel
+from r2se.report import load_test_pdms
 from r2se.run import Run, RunConfig
 
 FAMILIES = ("U", "U+D", "U+D+M", "M")
@@ -51,22 +52,20 @@ def family_config(gc, name: str):
     raise ValueError(name)
 
 
-def gated(o: dict, fit: np.ndarray, ev: np.ndarray, cfg, g: np.ndarray, s: np.ndarray,
-          o_ev: dict | None = None, g_ev: np.ndarray | None = None, s_ev: np.ndarray | None = None):
-    """Choose the family ``cfg`` on the ``fit`` scenes of ``o`` (val) and return (PDMS [n_ev], use [n_ev], params)
-    on the ``ev`` scenes of ``o_ev`` (default: ``o`` itself)."""
-    o_ev = o if o_ev is None else o_ev
-    g_ev = g if g_ev is None else g_ev
-    s_ev = s if s_ev is None else s_ev
+def choose(o: dict, fit: np.ndarray, cfg, g: np.ndarray, s: np.ndarray) -> tuple[float, float, float]:
+    """(sigma, doubt_min, margin_min) of the family ``cfg``, chosen on the ``fit`` scenes of ``o`` (val)."""
     doubt, margin = o.get("doubt"), o.get("margin")
-    params = choose_on_val(o["p"][fit], s[fit], g[fit], cfg, None if doubt is None else doubt[fit],
-                           None if margin is None else margin[fit])
+    return choose_on_val(o["p"][fit], s[fit], g[fit], cfg, None if doubt is None else doubt[fit],
+                         None if margin is None else margin[fit])
+
+
+def apply(o: dict, idx: np.ndarray, params: tuple, cfg, g: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(gated PDMS, use) [n] on the ``idx`` scenes of ``o`` with the chosen ``params``."""
     sigma, dmin, mmin = params
-    d_ev = o_ev.get("doubt")
-    m_ev = o_ev.get("margin")
-    use = decide(o_ev["p"][ev], sigma, cfg.specialist_when, None if d_ev is None else d_ev[ev], dmin,
-                 None if m_ev is None else m_ev[ev], mmin)
-    return np.where(use, s_ev[ev], g_ev[ev]), use, params
+    doubt, margin = o.get("doubt"), o.get("margin")
+    use = decide(o["p"][idx], sigma, cfg.specialist_when, None if doubt is None else doubt[idx], dmin,
+                 None if margin is None else margin[idx], mmin)
+    return np.where(use, s[idx], g[idx]), use
 
 
 def study(run_dir: Path, test: bool) -> dict:
@@ -95,7 +94,8 @@ def study(run_dir: Path, test: bool) -> dict:
                    test_gen=gt.tolist(), test_spec=st.tolist())
     for name in FAMILIES:
         fc = family_config(gc, name)
-        pd, use, params = gated(ov, every, every, fc, gv, sv)
+        params = choose(ov, every, fc, gv, sv)
+        pd, use = apply(ov, every, params, fc, gv, sv)
         row = {"params": params, "val_in_sample": pd.mean(), "val_in_sample_forget": float(np.mean(pd < gv - 1e-9)),
                "val_share": float(use.mean())}
         cf = []
@@ -103,21 +103,15 @@ def study(run_dir: Path, test: bool) -> dict:
             fold = np.random.default_rng(rep).permutation(len(gv)) % 2
             out = np.empty(len(gv))
             for f in (0, 1):
-                out[fold != f] = gated(ov, fold == f, fold != f, fc, gv, sv)[0]
+                out[fold != f] = apply(ov, fold != f, choose(ov, fold == f, fc, gv, sv), fc, gv, sv)[0]
             cf.append((out.mean(), np.mean(out < gv - 1e-9)))
         row["val_cross_fit"], row["val_cross_fit_forget"] = (float(x) for x in np.mean(cf, 0))
         if test:
-            t_all = np.ones(len(gt), dtype=bool)
-            pt, ut, _ = gated(ov, every, t_all, fc, gv, sv, ot, gt, st)
+            pt, ut = apply(ot, np.ones(len(gt), dtype=bool), params, fc, gt, st)  # the val choice, once on test
             row.update(test_PDMS=pt.mean(), test_forget=float(np.mean(pt < gt - 1e-9)), test_share=float(ut.mean()),
                        test_per_scene=pt.tolist())
         res["families"][name] = row
     return res
-
-
-def log_of(token: str) -> str:
-    """The log (episode) of a benchmark token ``<family>_<episode seed>_<frame>``."""
-    return token.rsplit("_", 1)[0]
 
 
 def main() -> None:
@@ -159,7 +153,11 @@ def main() -> None:
         order = np.argsort(results[0]["test_tokens"])
         if any(r["test_tokens"] != results[0]["test_tokens"] for r in results):
             raise SystemExit("paired differences need the same test scenes in every run")
-        logs = np.array([log_of(results[0]["test_tokens"][i]) for i in order])
+        tokens, _, logs, _ = load_test_pdms(args.runs)  # sorted tokens and their logs, from evaluate/per_scene.csv
+        if tokens != [results[0]["test_tokens"][i] for i in order] or not all(logs):
+            raise SystemExit(f"{args.runs[0]}/evaluate/per_scene.csv: its test scenes or log column do not match the "
+                             "run's test features; rerun its evaluate stage (r2se run ... --force evaluate)")
+        logs = np.array(logs)
         gen = np.array([np.asarray(r["test_gen"])[order] for r in results])  # [S, N]
         spec = np.array([np.asarray(r["test_spec"])[order] for r in results])
         fails = gen < 0.5
