@@ -293,6 +293,8 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     as it finishes (a rerun skips it), and experiments.md with the tables, the claims and the plot."""
     import shutil
 
+    import numpy as np
+
     from r2se.experiments import Experiments
 
     run = tmp_path / "run"
@@ -335,6 +337,15 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     agreed = rows["full FT, RL objective, agreeing with ID4, + gate (D)"]  # only where it agrees with R2SE's ID4
     assert agreed["gate"] == "closed" or agreed["gate"] == f"agrees with ID4 and D > {agreed['doubt_min']:g}"
     assert rows["full FT, RL objective"]["gated_rows"] == ["full FT, RL objective + gate (D)", agreed["name"]]
+    # each grid point keeps its margin M over the generalist's plan and its doubt D of it (the margin gate's signals)
+    gen_val = ex.id4_outputs("val")["generalist_choice"]
+    for lr in FT_LR_GRID:
+        with np.load(run / "experiments" / "baseline_ft_rl" / f"lr{lr:g}_lambda0.npz") as z:
+            same = z["val"] == gen_val
+            assert len(z["val_margin"]) == len(z["val_doubt"]) == len(gen_val) == len(z["val"])
+            assert len(z["test_margin"]) == len(z["test"]) and np.all(z["test_margin"] >= -1e-6)
+            assert np.all(z["val_margin"][same] == 0) and np.all(z["val_margin"][~same] >= 0)  # its argmax over gen's
+            assert np.all((z["val_doubt"] >= 0) & (z["val_doubt"] <= 1))
     # every row's per-scene test PDMS is kept, and its mean is the row's PDMS; the claims get intervals
     from r2se.experiments import load_per_scene
 

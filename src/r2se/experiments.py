@@ -181,13 +181,28 @@ class Experiments:
         return rows
 
     def _choices(self, planner, fs) -> np.ndarray:
+        return self._plans(planner, fs)["choice"]
+
+    def _plans(self, planner, fs, other: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """A planner's plan on ``fs`` ("choice" [N]); given ``other`` (the generalist's plan [N]), also its
+        preference margin over it ("margin" [N], nats: log pi(choice) - log pi(other), as the gate's M) and its
+        sub-score head's doubt of it ("doubt" [N]: 1 - its predicted PDMS of ``other``, as the gate's D)."""
+        from r2se.expansion.uncertainty import plan_doubt, preference_margin
         from r2se.planner.imitation import observation
 
-        out = []
+        out: dict[str, list] = {"choice": [], "margin": [], "doubt": []}
         with torch.no_grad():
             for s in range(0, len(fs), 256):
-                out.append(planner(observation(fs, np.arange(s, min(s + 256, len(fs))))).log_probs.argmax(1).numpy())
-        return np.concatenate(out)
+                idx = np.arange(s, min(s + 256, len(fs)))
+                o = planner(observation(fs, idx))
+                c = o.log_probs.argmax(1)
+                out["choice"].append(c.numpy())
+                if other is not None:
+                    ot = torch.as_tensor(np.asarray(other)[idx])
+                    out["margin"].append(preference_margin(o.log_probs, c, ot).double().numpy())
+                    if "subscore_logits" in o.aux:
+                        out["doubt"].append(plan_doubt(o.aux["subscore_logits"][None], ot).double().numpy())
+        return {k: np.concatenate(v) for k, v in out.items() if v}
 
     def _finetune_candidate(self, out: Path, method: str, lr: float, ewc_lambda: float) -> dict:
         """One grid point of a fine-tuning baseline: its val PDMS and its test row, kept in ``out`` as it
@@ -195,26 +210,32 @@ class Experiments:
         from r2se.refine import baselines as B
 
         f = out / f"lr{lr:g}_lambda{ewc_lambda:g}.json"
-        fc = f.with_suffix(".npz")  # its val and test choices, for the gated row
+        fc = f.with_suffix(".npz")  # its val and test choices (and margins, doubts), for the gated rows
         if f.exists() and fc.exists():
             rec = json.loads(f.read_text())
             with np.load(fc) as z:
-                return {**rec, "val_choice": z["val"], "test_choice": z["test"]}
+                if "val_margin" in z.files:
+                    return {**rec, **{k: z[k] for k in z.files if k not in ("val", "test")},
+                            "val_choice": z["val"], "test_choice": z["test"]}
+            log.info("experiments: %s was made before the margin gate (no val_margin): retraining it", fc)
         fs, scores = self.r.features("train"), self.r.train_scores()
         rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
         t0 = time.perf_counter()
         planner, hist = B.finetune(method, self.r.cfg.refine, self.r.generalist_path, fs, rl, scores, hard,
                                    lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
         sec = time.perf_counter() - t0
-        cv, ct = self._choices(planner, self.val), self._choices(planner, self.test)
+        pv = self._plans(planner, self.val, self.id4_outputs("val")["generalist_choice"])
+        pt = self._plans(planner, self.test, self.base_choice)
+        cv, ct = pv.pop("choice"), pt.pop("choice")
+        sig = {f"{sp}_{k}": v for sp, p in (("val", pv), ("test", pt)) for k, v in p.items()}  # val_margin ...
         rec = {"lr": lr, "ewc_lambda": ewc_lambda, "val_PDMS": float(self._pdms(cv, "val").mean()),
                "row": self._row(FT_NAMES[method], ct, B.trainable_parameters(planner),
                                 sec, {"lr": lr, "last_epoch": hist[-1]} | ({"ewc_lambda": ewc_lambda}
                                                                             if method == "ewc" else {}))}
         out.mkdir(parents=True, exist_ok=True)
-        _save_npz(fc, {"val": cv, "test": ct})
+        _save_npz(fc, {"val": cv, "test": ct, **sig})
         atomic_write_bytes(f, json.dumps(rec, indent=2).encode())
-        return {**rec, "val_choice": cv, "test_choice": ct}
+        return {**rec, **sig, "val_choice": cv, "test_choice": ct}
 
     def _fixed_gate_row(self, name: str, uses_val: dict[float, np.ndarray], uses_test, test_choice: np.ndarray,
                         val_choice: np.ndarray, params: int, seconds: float, label) -> dict:
