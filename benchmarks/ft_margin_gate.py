@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se.eval.stats import paired_bootstrap
-from r2se.expansion.gate import choose_on_val, decide
+from r2se.expansion.gate import choose_fallback, choose_on_val, decide
 from r2se.expansion.gpd import TailModel
 from r2se.experiments import FT_LR_GRID, Experiments
 from r2se.report import load_test_pdms
@@ -106,23 +106,15 @@ def apply(name: str, o: dict, idx: np.ndarray, params: tuple, gc) -> tuple[np.nd
 
 def chain_choice(o: dict, idx: np.ndarray, gc) -> tuple:
     """``R2SE, else FT D+M``: R2SE's gate as chosen on these scenes; where it keeps the generalist, the fine-tuned
-    plan where D_ft > doubt_min and M_ft > margin_min. (lr, doubt_min, margin_min) is chosen over FT_LR_GRID x
-    (0, *doubt_grid) x (0, *margin_grid) by the best PDMS whose forget rate (of the whole chain, against the
-    generalist) is <= ``gate.forget_budget``; R2SE alone (lr None) competes and wins ties, then the fewest
-    fine-tuned plans; if nothing is within the budget, the least forgetting."""
+    plan where D_ft > doubt_min and M_ft > margin_min, (lr, doubt_min, margin_min) over FT_LR_GRID x (0,
+    *doubt_grid) x (0, *margin_grid) chosen by :func:`r2se.expansion.gate.choose_fallback` (the best PDMS of the
+    whole chain under ``gate.forget_budget``; R2SE alone wins ties)."""
     r2se = choose_on_val(o["p"][idx], o["s"][idx], o["g"][idx], gc, o["doubt"][idx], o["margin"][idx])
-    cands = [(None, 0.0, 0.0)] + [(lr, d, m) for lr in FT_LR_GRID for d in (0.0, *gc.doubt_grid)
-                                  for m in (0.0, *gc.margin_grid)]
-    g, rows = o["g"][idx], []
-    for c in cands:
-        pd, use = apply("R2SE, else FT D+M", o, idx, (r2se, c), gc)
-        rows.append((pd.mean(), float(np.mean(pd < g - 1e-9)), -use.sum(), c))
-    budget = gc.forget_budget if gc.forget_budget is not None else 1.0
-    ok = [r for r in rows if r[1] <= budget + 1e-12] or [r for r in rows if r[1] <= min(x[1] for x in rows) + 1e-12]
-    best = max(r[0] for r in ok)
-    tied = [r for r in ok if r[0] >= best - 1e-12]
-    pick = tied[0] if tied[0][3][0] is None else max(tied, key=lambda r: r[2])  # R2SE alone, else the fewest plays
-    return r2se, pick[3]
+    first, use_r = apply("R2SE", o, idx, r2se, gc)
+    cands = {(lr, d, m): ((o["ft"][lr]["d_ft"][idx] > d) & (o["ft"][lr]["m_ft"][idx] > m), o["ft"][lr]["pdms"][idx])
+             for lr in FT_LR_GRID for d in (0.0, *gc.doubt_grid) for m in (0.0, *gc.margin_grid)}
+    key = choose_fallback(first, use_r, o["g"][idx], cands, gc.forget_budget)
+    return r2se, (None, 0.0, 0.0) if key is None else key
 
 
 def split_signals(ex: Experiments, tail: TailModel, split: str) -> dict:

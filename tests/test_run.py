@@ -329,6 +329,7 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     assert (run / "experiments" / "baseline_ewc" / "result.json").stat().st_mtime_ns == stamp  # skipped
     md = (run / "experiments" / "experiments.md").read_text()
     assert "## Refinement methods" in md and "## The paper's claims, here" in md and "R2SE improves the generalist" in md
+    assert "- R2SE, else full FT, RL objective (D, M) beats R2SE ID0" in md
     # each fine-tuning baseline also behind a gate on the generalist's own doubt, its doubt_min chosen on val
     for name in ("full FT, imitation", "full FT, RL objective", "EWC"):
         gated = rows[f"{name} + gate (D)"]
@@ -336,7 +337,19 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
         assert (gated["specialist_share"] == 0.0) == (gated["gate"] == "closed")
     agreed = rows["full FT, RL objective, agreeing with ID4, + gate (D)"]  # only where it agrees with R2SE's ID4
     assert agreed["gate"] == "closed" or agreed["gate"] == f"agrees with ID4 and D > {agreed['doubt_min']:g}"
-    assert rows["full FT, RL objective"]["gated_rows"] == ["full FT, RL objective + gate (D)", agreed["name"]]
+    chain = rows["R2SE, else full FT, RL objective (D, M)"]  # R2SE's gate first, the fine-tuned plan where it keeps gen
+    assert rows["full FT, RL objective"]["gated_rows"] == ["full FT, RL objective + gate (D)", agreed["name"],
+                                                           chain["name"]]
+    assert chain["specialist_share"] == rows["R2SE ID0"]["specialist_share"]
+    assert chain["ft_share"] <= 1 - chain["specialist_share"] + 1e-12
+    assert (chain["gate"] == "R2SE alone") == (chain["ft_share"] == 0.0 and chain["lr"] is None)
+    if chain["gate"] == "R2SE alone":
+        assert chain["PDMS"] == rows["R2SE ID0"]["PDMS"]
+    else:
+        assert chain["gate"] == (f"R2SE, else FT lr {chain['lr']:g} where D > {chain['doubt_min']:g} and "
+                                 f"M > {chain['margin_min']:g}") and chain["lr"] in FT_LR_GRID
+    played = ex.choices["R2SE ID0"] != ex.base_choice  # where ID0 plays a plan other than the generalist's, so does the chain
+    assert np.array_equal(ex.choices[chain["name"]][played], ex.choices["R2SE ID0"][played])
     # each grid point keeps its margin M over the generalist's plan and its doubt D of it (the margin gate's signals)
     gen_val = ex.id4_outputs("val")["generalist_choice"]
     for lr in FT_LR_GRID:

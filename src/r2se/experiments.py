@@ -43,7 +43,7 @@ FT_LR_GRID = (5e-5, 2e-4, 1e-3)  # full fine-tuning's lr, chosen on val (2e-4: a
 EWC_LAMBDA_GRID = (0.1, 1.0, 10.0)  # EWC's lambda, chosen on val at ft_rl's chosen lr
 # cached results made before a setting was chosen on val lack this key and are redone
 STALE_WITHOUT = {f"baseline_{m}": "val_grid" for m in ("ft_imitation", "ft_rl", "ewc")}
-STALE_WITHOUT["baseline_ft_rl"] = "gated_rows"  # since 2026-12-22: + the agreement gate (redone from the cached grid points)
+STALE_WITHOUT["baseline_ft_rl"] = "chain_row"  # since 2026-12-23: + R2SE, else FT (D, M) (grid points retrained for M)
 AGREE_GRID = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8)  # D_gen thresholds of the agreement gate
 # a paper claim holds only when every seed supports it by more than these (claims, seed_verdict)
 PDMS_LEVEL = 0.1  # [PDMS x100] a per-seed difference smaller than this is "level"
@@ -127,6 +127,19 @@ class Experiments:
         from r2se.expansion.gate import choose_on_val, decide
         from r2se.expansion.gpd import fit_tail
 
+        ov, ot, (sigma, doubt_min, margin_min), _, use = self._gate_uses(ens)
+        gated = np.where(use, ot["specialist_choice"], ot["generalist_choice"])
+        return [self._row(f"{name} ID4", ot["specialist_choice"], params, seconds),
+                self._row(f"{name} ID0", gated, params, seconds, {"sigma": sigma, "doubt_min": doubt_min,
+                                                                  "margin_min": margin_min,
+                                                                  "specialist_share": float(use.mean())})]
+
+    def _gate_uses(self, ens) -> tuple[dict, dict, tuple[float, float, float], np.ndarray, np.ndarray]:
+        """An ensemble's gate as the calibrate stage chooses it (GPD on the val hard cases; sigma, doubt_min and
+        margin_min on val): (val outputs, test outputs, the parameters, use on val [N_val], use on test [N])."""
+        from r2se.expansion.gate import choose_on_val, decide
+        from r2se.expansion.gpd import fit_tail
+
         gc = self.r.cfg.gate
         ov, ot = self.r.members_outputs(ens, self.val), self.r.members_outputs(ens, self.test)
         hv = np.asarray(self.gate.get("hard_val_index") or [], dtype=np.int64)
@@ -134,15 +147,43 @@ class Experiments:
             hv = np.argsort(-ov["uncertainty"], kind="stable")[:3]
         tail = fit_tail(ov["uncertainty"][hv], gc.tail, gc.u0)
         g, sp = self._pdms(ov["generalist_choice"], "val"), self._pdms(ov["specialist_choice"], "val")
-        sigma, doubt_min, margin_min = choose_on_val(tail.cdf(ov["uncertainty"]), sp, g, gc, ov.get("doubt"),
-                                                     ov.get("margin"))
-        use = decide(tail.cdf(ot["uncertainty"]), sigma, gc.specialist_when, ot.get("doubt"), doubt_min, ot.get("margin"),
-                     margin_min)
-        gated = np.where(use, ot["specialist_choice"], ot["generalist_choice"])
-        return [self._row(f"{name} ID4", ot["specialist_choice"], params, seconds),
-                self._row(f"{name} ID0", gated, params, seconds, {"sigma": sigma, "doubt_min": doubt_min,
-                                                                  "margin_min": margin_min,
-                                                                  "specialist_share": float(use.mean())})]
+        params = choose_on_val(tail.cdf(ov["uncertainty"]), sp, g, gc, ov.get("doubt"), ov.get("margin"))
+        uses = [decide(tail.cdf(o["uncertainty"]), params[0], gc.specialist_when, o.get("doubt"), params[1],
+                       o.get("margin"), params[2]) for o in (ov, ot)]
+        return ov, ot, params, uses[0], uses[1]
+
+    def _chain_row(self, name: str, recs: list[dict], params: int, seconds: float) -> dict:
+        """R2SE's gated plan (the run's ID4 ensemble and its gate, as ID0); where that gate keeps the generalist,
+        a fine-tuned model's plan where its doubt of the generalist's plan D_ft > doubt_min and its margin over it
+        M_ft > margin_min. (lr, doubt_min, margin_min) over the grid points ``recs`` x (0, *gate.doubt_grid) x (0,
+        *gate.margin_grid), chosen on val by :func:`r2se.expansion.gate.choose_fallback` under
+        ``gate.forget_budget`` (R2SE alone competes and wins ties). Chosen on val of seeds 0-4
+        (benchmarks/ft_margin_gate.py) and pre-registered (docs/preregistered.md)."""
+        from r2se.expansion.gate import choose_fallback
+
+        gc = self.r.cfg.gate
+        ov, ot, _, use_v, use_t = self._gate_uses(self.r.ensemble("ID4"))
+        gv = self._pdms(ov["generalist_choice"], "val")
+        first_v = np.where(use_v, self._pdms(ov["specialist_choice"], "val"), gv)
+        by_lr, cands = {r["lr"]: r for r in recs}, {}
+        for r in recs:
+            doubt = r.get("val_doubt", np.ones(len(gv)))  # a planner without sub-score heads: no D condition
+            for d in (0.0, *gc.doubt_grid) if "val_doubt" in r else (0.0,):
+                for m in (0.0, *gc.margin_grid):
+                    cands[(r["lr"], d, m)] = ((doubt > d) & (r["val_margin"] > m), self._pdms(r["val_choice"], "val"))
+        key = choose_fallback(first_v, use_v, gv, cands, gc.forget_budget)
+        choice = np.where(use_t, ot["specialist_choice"], ot["generalist_choice"])
+        use_f = np.zeros(len(choice), dtype=bool)
+        if key is not None:
+            lr, d, m = key
+            r = by_lr[lr]
+            use_f = ~use_t & (r.get("test_doubt", np.ones(len(choice))) > d) & (r["test_margin"] > m)
+            choice = np.where(use_f, r["test_choice"], choice)
+        label = "R2SE alone" if key is None else f"R2SE, else FT lr {key[0]:g} where D > {key[1]:g} and M > {key[2]:g}"
+        return self._row(name, choice, params, seconds,
+                         {"gate": label, **({"lr": None} if key is None else {"lr": key[0], "doubt_min": key[1],
+                                                                                "margin_min": key[2]}),
+                          "specialist_share": float(use_t.mean()), "ft_share": float(use_f.mean())})
 
     def _cached(self, name: str, fn) -> list[dict]:
         """``fn``'s rows, kept in ``<name>/result.json`` (written last: the row is done) beside their per-scene
@@ -282,6 +323,7 @@ class Experiments:
         chosen for ``ft_rl`` and chooses lambda on val from EWC_LAMBDA_GRID (the best val PDMS; the first
         grid value wins a tie). The row records the grid's val PDMS."""
         def fn(out: Path) -> list[dict]:
+            from r2se.adapters.lora import adapter_parameters
             from r2se.refine import baselines as B
 
             if method != "dynamic":
@@ -303,8 +345,13 @@ class Experiments:
                 gated = [self._doubt_gated_row(f"{row['name']} + gate (D)", *args)]
                 if method == "ft_rl":
                     gated.append(self._agreement_gated_row(f"{row['name']}, agreeing with ID4, + gate (D)", *args))
+                    ens_params = sum(p.numel() for p in adapter_parameters(self.r.ensemble("ID4").generalist))
+                    gated.append(self._chain_row(f"R2SE, else {row['name']} (D, M)", recs,
+                                                 row["trainable_params"] + ens_params,
+                                                 sum(r["row"]["train_s"] for r in recs)))
+                    row["chain_row"] = gated[-1]["name"]
                 row["gated_rows"] = [r["name"] for r in gated]
-                return [row] + [{**r, "lr": row["lr"], "chosen_on": "val"} for r in gated]
+                return [row] + [{"lr": row["lr"], **r, "chosen_on": "val"} for r in gated]
             fs, scores = self.r.features("train"), self.r.train_scores()
             rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
             t0 = time.perf_counter()
@@ -324,8 +371,6 @@ class Experiments:
                        tensorboard=False, hard_index=hard)
                 ens, _ = load_ensemble(self.r.generalist_path, out / f"cluster_{j}" / "adapters.safetensors")
                 chooser.append(self.r.members_outputs(ens, self.test)["specialist_choice"])
-                from r2se.adapters.lora import adapter_parameters
-
                 params += sum(p.numel() for p in adapter_parameters(ens.generalist))
             which = B.nearest(B.embeddings(gen, self.test) / scale, cent)  # c = normal: the generalist
             choice = np.where(which == c, self.base_choice,
@@ -770,6 +815,14 @@ def claims(per: list[dict], names: list[str], scenes: dict | None = None) -> lis
             out.append(f"- R2SE beats {n} (r2se's question, not the paper's: {what}): {word} (PDMS ID0 - it: "
                        f"{fmt(d)}{text}; forget rate "
                        f"{np.mean(v(n, 'forget_rate')):.1f} % against {np.mean(v(r0, 'forget_rate')):.1f} %).")
+    chain = f"R2SE, else {FT_NAMES['ft_rl']} (D, M)"
+    if chain in names and r0 in names:  # r2se's question: does a second specialist behind the margin add to R2SE?
+        d = v(chain, "PDMS") - v(r0, "PDMS")
+        word, text = higher(d, sub(pd(chain), pd(r0)))
+        out.append(f"- {chain} beats R2SE ID0 (r2se's question, not the paper's: the fine-tuned plan where R2SE's gate "
+                   f"keeps the generalist and the fine-tuned model prefers its plan clearly): {word} (PDMS it - ID0: "
+                   f"{fmt(d)}{text}; forget rate {np.mean(v(chain, 'forget_rate')):.1f} % against "
+                   f"{np.mean(v(r0, 'forget_rate')):.1f} %).")
     allnames = set(per[0])
     base4 = "R2SE ID4 (no test-time adaptation)"
     for n in sorted(allnames):

@@ -283,3 +283,30 @@ def test_choose_threshold_hand_values():
     assert choose_threshold({0.1: np.array([False, False, False, True])}, sp, g, None) is None
     # nothing within the budget: the gate stays closed
     assert choose_threshold({0.1: uses[0.1]}, sp, g, 0.1) is None
+
+
+def test_choose_fallback_hand_values():
+    from r2se.expansion.gate import choose_fallback
+
+    g = np.array([0.5, 0.5, 0.5, 0.5])
+    first_use = np.array([True, False, False, False])
+    first = np.array([0.9, 0.5, 0.5, 0.5])  # the first gate's chain: 0.6 mean, no forgetting
+    b = (np.array([True, True, False, False]), np.array([0.0, 0.9, 0.5, 0.4]))  # +0.1 on scene 1 (scene 0 stays first's)
+    c = (np.array([False, True, True, True]), np.array([0.0, 0.9, 0.9, 0.0]))  # +0.1 +0.1 -0.125: forgets scene 3
+    # means: None 0.6, b 0.7, c 0.6875 -> b; with no budget too (b is still the best)
+    assert choose_fallback(first, first_use, g, {"b": b, "c": c}, 0.0) == "b"
+    assert choose_fallback(first, first_use, g, {"b": b, "c": c}, None) == "b"
+    # c alone: forgets 1 of 4 = 25 % > 10 %: the first gate alone
+    assert choose_fallback(first, first_use, g, {"c": c}, 0.1) is None
+    assert choose_fallback(first, first_use, g, {"c": c}, 0.25) == "c"
+    # a tie with the first gate alone: None wins; a tie between two keys: the fewer plays
+    same = (np.array([False, True, False, False]), np.array([0.0, 0.5, 0.5, 0.5]))
+    assert choose_fallback(first, first_use, g, {"same": same}, 0.0) is None
+    b2 = (np.array([True, True, True, False]), np.array([0.0, 0.9, 0.5, 0.4]))  # b's gain with one more play
+    assert choose_fallback(first, first_use, g, {"b2": b2, "b": b}, 0.0) == "b"
+    # nothing within the budget (the first gate forgets on scene 0 already): the least forgetting, then the best
+    bad_first, one = np.array([0.4, 0.5, 0.5, 0.5]), np.array([True, False, False, False])
+    x = (np.array([False, True, False, False]), np.array([0.0, 0.4, 0.5, 0.5]))  # forgets 2 of 4
+    y = (np.array([False, True, False, False]), np.array([0.0, 0.9, 0.5, 0.5]))  # forgets 1 of 4, as None, but better
+    assert choose_fallback(bad_first, one, g, {"x": x, "y": y}, 0.0) == "y"
+    assert choose_fallback(bad_first, one, g, {"x": x}, 0.0) is None

@@ -185,3 +185,30 @@ class R2SEPlanner(Planner):
         if margin is not None:
             aux["margin"] = torch.from_numpy(margin).float()
         return PlannerOutput(cand, log_probs, aux)
+
+
+def choose_fallback(first_pdms: np.ndarray, first_use: np.ndarray, pdms_generalist: np.ndarray,
+                    candidates: dict, forget_budget: float | None) -> object | None:
+    """A second specialist where the first gate keeps the generalist: of ``candidates`` ({key: (use [N],
+    pdms_second [N])}, use True where the second specialist would play), the key whose chain (the first
+    gate's plan where ``first_use``, else the second's where ``use``, else the generalist's) has the best mean
+    PDMS among those whose forget rate against ``pdms_generalist`` is <= ``forget_budget``. None (the first gate
+    alone, PDMS ``first_pdms`` [N]) competes and wins ties, then the fewest second-specialist plans, then the
+    first key. If nothing is within the budget: the least forgetting, then as above. Not in the paper."""
+    g = np.asarray(pdms_generalist, dtype=np.float64)
+    first_use = np.asarray(first_use, dtype=bool)
+    rows = [(None, np.asarray(first_pdms, dtype=np.float64), 0)]
+    for key, (use, pdms) in candidates.items():
+        second = np.asarray(use, dtype=bool) & ~first_use
+        rows.append((key, np.where(second, pdms, first_pdms), int(second.sum())))
+    scored = [(key, float(pd.mean()), float(np.mean(pd < g - 1e-9)), n) for key, pd, n in rows]
+    budget = np.inf if forget_budget is None else forget_budget + 1e-12
+    ok = [r for r in scored if r[2] <= budget]
+    if not ok:
+        least = min(r[2] for r in scored)
+        ok = [r for r in scored if r[2] <= least + 1e-12]
+    best = max(r[1] for r in ok)
+    tied = [r for r in ok if r[1] >= best - 1e-12]
+    if tied[0][0] is None and scored[0] in tied:
+        return None
+    return min(tied, key=lambda r: r[3])[0]  # min keeps the first of equal counts
