@@ -219,7 +219,7 @@ def main() -> None:
         order = np.argsort(results[0]["test_tokens"])
         if any(r["test_tokens"] != results[0]["test_tokens"] for r in results):
             raise SystemExit("paired differences need the same test scenes in every run")
-        tokens, _, logs, _ = load_test_pdms(args.runs)  # sorted tokens and their logs, from evaluate/per_scene.csv
+        tokens, _, logs, evaluated = load_test_pdms(args.runs)  # sorted tokens, their logs and the runs' own ID0
         if tokens != [results[0]["test_tokens"][i] for i in order] or not all(logs):
             raise SystemExit(f"{args.runs[0]}/evaluate/per_scene.csv: its test scenes or log column do not match the "
                              "run's test features; rerun its evaluate stage (r2se run ... --force evaluate)")
@@ -229,6 +229,10 @@ def main() -> None:
         fam = {name: np.array([np.asarray(r["families"][name]["test_per_scene"])[order] for r in results])
                for name in FAMILIES}
         fails = gen < 0.5
+        same = np.abs(fam["R2SE"] - evaluated["ID0"]).max(1) < 1e-6  # the float32 score cache
+        if not same.all():
+            print(f"note: the R2SE family differs from evaluate/per_scene.csv's ID0 on "
+                  f"{[str(r) for r, ok in zip(args.runs, same) if not ok]} (a gate chosen by older code)")
 
         def cell(d: np.ndarray, **kw) -> str:
             b = paired_bootstrap(d, **kw)
