@@ -14,7 +14,7 @@ puts the fine-tuned model behind the same conditions, computed from its own poli
 * D_ft = 1 - its sub-score head's predicted PDMS of the generalist's plan (the gate's D, from one model);
 * D_gen = 1 - the generalist's own predicted PDMS of its plan.
 
-For each finished run the fine-tuning is trained at each lr of ``FT_LR_GRID`` (or read: kept in
+For each finished run the fine-tuning is trained at each lr of ``FT_LR_GRID`` (``--lrs`` narrows it) (or read: kept in
 ``<run>/experiments/baseline_ft_rl/``, shared with ``r2se experiments``). Families, each chosen on val
 under the run's ``gate.forget_budget`` with the calibrate stage's rule (``choose_on_val``: best val PDMS,
 ties to the fewest specialist plans; the closed gate competes), with the lr chosen jointly (the best
@@ -43,9 +43,11 @@ import numpy as np
 from r2se.eval.stats import paired_bootstrap
 from r2se.expansion.gate import choose_fallback, choose_on_val, decide
 from r2se.expansion.gpd import TailModel
-from r2se.experiments import FT_LR_GRID, Experiments
+from r2se import experiments as E
+from r2se.experiments import Experiments
 from r2se.report import load_test_pdms
 
+LRS = E.FT_LR_GRID  # the fine-tuning lrs the families choose among (--lrs narrows it)
 FT_FAMILIES = ("FT D_gen", "FT M", "FT D+M", "FT D_gen+M")
 FAMILIES = ("R2SE", "FT always", *FT_FAMILIES, "R2SE, else FT D+M")
 REPS = 5
@@ -64,12 +66,12 @@ def family_choice(name: str, o: dict, idx: np.ndarray, gc) -> tuple:
     if name == "R2SE":
         return choose_on_val(o["p"][idx], o["s"][idx], g, gc, o["doubt"][idx], o["margin"][idx])
     if name == "FT always":
-        return (max(FT_LR_GRID, key=lambda lr: o["ft"][lr]["pdms"][idx].mean()),)
+        return (max(LRS, key=lambda lr: o["ft"][lr]["pdms"][idx].mean()),)
     if name == "R2SE, else FT D+M":
         return chain_choice(o, idx, gc)
     best = None
     fc = replace(gc, sigma_grid=(0.0,))  # no U: sigma 0 (always) or 1 (closed)
-    for lr in FT_LR_GRID:
+    for lr in LRS:
         f = o["ft"][lr]
         d, m = signals(name, f | {"d_gen": o["d_gen"]})
         params = choose_on_val(np.ones(len(g)), f["pdms"][idx], g, fc, None if d is None else d[idx],
@@ -106,13 +108,13 @@ def apply(name: str, o: dict, idx: np.ndarray, params: tuple, gc) -> tuple[np.nd
 
 def chain_choice(o: dict, idx: np.ndarray, gc) -> tuple:
     """``R2SE, else FT D+M``: R2SE's gate as chosen on these scenes; where it keeps the generalist, the fine-tuned
-    plan where D_ft > doubt_min and M_ft > margin_min, (lr, doubt_min, margin_min) over FT_LR_GRID x (0,
+    plan where D_ft > doubt_min and M_ft > margin_min, (lr, doubt_min, margin_min) over the lrs x (0,
     *doubt_grid) x (0, *margin_grid) chosen by :func:`r2se.expansion.gate.choose_fallback` (the best PDMS of the
     whole chain under ``gate.forget_budget``; R2SE alone wins ties)."""
     r2se = choose_on_val(o["p"][idx], o["s"][idx], o["g"][idx], gc, o["doubt"][idx], o["margin"][idx])
     first, use_r = apply("R2SE", o, idx, r2se, gc)
     cands = {(lr, d, m): ((o["ft"][lr]["d_ft"][idx] > d) & (o["ft"][lr]["m_ft"][idx] > m), o["ft"][lr]["pdms"][idx])
-             for lr in FT_LR_GRID for d in (0.0, *gc.doubt_grid) for m in (0.0, *gc.margin_grid)}
+             for lr in LRS for d in (0.0, *gc.doubt_grid) for m in (0.0, *gc.margin_grid)}
     key = choose_fallback(first, use_r, o["g"][idx], cands, gc.forget_budget)
     return r2se, (None, 0.0, 0.0) if key is None else key
 
@@ -122,7 +124,7 @@ def split_signals(ex: Experiments, tail: TailModel, split: str) -> dict:
     o = {"g": ex._pdms(o4["generalist_choice"], split), "s": ex._pdms(o4["specialist_choice"], split),
          "p": tail.cdf(o4["uncertainty"]), "doubt": o4["doubt"], "margin": o4["margin"], "d_gen": o4["generalist_doubt"],
          "ft": {}}
-    for lr in FT_LR_GRID:
+    for lr in LRS:
         rec = ex._finetune_candidate(ex.out / "baseline_ft_rl", "ft_rl", lr, 0.0)  # trained once, then read
         c = rec[f"{split}_choice"]
         o["ft"][lr] = {"pdms": ex._pdms(c, split), "m_ft": rec[f"{split}_margin"], "d_ft": rec[f"{split}_doubt"]}
@@ -138,7 +140,7 @@ def study(run: Path, test: bool) -> dict:
     every = np.ones(n, dtype=bool)
     res = {"run": str(run), "seed": ex.r.cfg.seed, "val_ID1": ov["g"].mean(), "val_ID4": ov["s"].mean(),
            "val_ft": {f"{lr:g}": (ov["ft"][lr]["pdms"].mean(), float(np.mean(ov["ft"][lr]["pdms"] < ov["g"] - 1e-9)),
-                                  np.maximum(ov["ft"][lr]["pdms"], ov["g"]).mean()) for lr in FT_LR_GRID},
+                                  np.maximum(ov["ft"][lr]["pdms"], ov["g"]).mean()) for lr in LRS},
            "families": {}}
     if test:
         ot = split_signals(ex, tail, "test")
@@ -183,7 +185,12 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--test", action="store_true", help="also score each family's val choice once on test")
     ap.add_argument("--json")
+    ap.add_argument("--lrs", type=float, nargs="+", help=f"fine-tuning lrs to train and choose among (default "
+                    f"{' '.join(f'{x:g}' for x in E.FT_LR_GRID)}, r2se experiments' grid)")
     args = ap.parse_args()
+    if args.lrs:
+        global LRS
+        LRS = tuple(args.lrs)
     results = []
     for run in args.runs:
         res = study(run, args.test)
