@@ -40,12 +40,12 @@ from pathlib import Path
 
 import numpy as np
 
-from r2se.eval.stats import paired_bootstrap
 from r2se.expansion.gate import choose_fallback, choose_on_val, decide
 from r2se.expansion.gpd import TailModel
 from r2se import experiments as E
 from r2se.experiments import Experiments
-from r2se.report import load_test_pdms
+
+from margin_gate import cell, family_table, test_logs  # this folder is on sys.path
 
 LRS = E.FT_LR_GRID  # the fine-tuning lrs the families choose among (--lrs narrows it)
 FT_FAMILIES = ("FT D_gen", "FT M", "FT D+M", "FT D_gen+M")
@@ -207,30 +207,9 @@ def main() -> None:
                   f"{100 * f['val_cross_fit']:.2f} ({100 * f['val_cross_fit_forget']:.1f} %){t}", flush=True)
     print(f"\nmeans over {len(results)} runs, val PDMS x100 (forget): ID1 "
           f"{100 * np.mean([r['val_ID1'] for r in results]):.2f}, ID4 {100 * np.mean([r['val_ID4'] for r in results]):.2f}")
-    print("| family | in-sample | cross-fitted | cross-fitted - R2SE, per run |" + (" test | test forget |" if args.test else ""))
-    print("|---|---|---|---|" + ("---|---|" if args.test else ""))
-    for name in FAMILIES:
-        fs = [r["families"][name] for r in results]
-        diff = [100 * (f["val_cross_fit"] - r["families"]["R2SE"]["val_cross_fit"]) for f, r in zip(fs, results)]
-        line = (f"| {name} | {100 * np.mean([f['val_in_sample'] for f in fs]):.2f} "
-                f"({100 * np.mean([f['val_in_sample_forget'] for f in fs]):.1f} %) | "
-                f"{100 * np.mean([f['val_cross_fit'] for f in fs]):.2f} "
-                f"({100 * np.mean([f['val_cross_fit_forget'] for f in fs]):.1f} %) | "
-                f"{np.mean(diff):+.2f} ({' / '.join(f'{d:+.2f}' for d in diff)}) |")
-        if args.test:
-            per_run = " / ".join(f"{100 * f['test_forget']:.1f}" for f in fs)
-            line += (f" {100 * np.mean([f['test_PDMS'] for f in fs]):.2f} | "
-                     f"{100 * np.mean([f['test_forget'] for f in fs]):.1f} % (per run {per_run}) |")
-        print(line)
+    family_table(results, FAMILIES, "R2SE", args.test)
     if args.test:
-        order = np.argsort(results[0]["test_tokens"])
-        if any(r["test_tokens"] != results[0]["test_tokens"] for r in results):
-            raise SystemExit("paired differences need the same test scenes in every run")
-        tokens, _, logs, evaluated = load_test_pdms(args.runs)  # sorted tokens, their logs and the runs' own ID0
-        if tokens != [results[0]["test_tokens"][i] for i in order] or not all(logs):
-            raise SystemExit(f"{args.runs[0]}/evaluate/per_scene.csv: its test scenes or log column do not match the "
-                             "run's test features; rerun its evaluate stage (r2se run ... --force evaluate)")
-        logs = np.array(logs)
+        order, logs, evaluated = test_logs(args.runs, results)  # the runs' own ID0 too
         gen = np.array([np.asarray(r["test_gen"])[order] for r in results])  # [S, N]
         spec = np.array([np.asarray(r["test_spec"])[order] for r in results])
         fam = {name: np.array([np.asarray(r["families"][name]["test_per_scene"])[order] for r in results])
@@ -240,10 +219,6 @@ def main() -> None:
         if not same.all():
             print(f"note: the R2SE family differs from evaluate/per_scene.csv's ID0 on "
                   f"{[str(r) for r, ok in zip(args.runs, same) if not ok]} (a gate chosen by older code)")
-
-        def cell(d: np.ndarray, **kw) -> str:
-            b = paired_bootstrap(d, **kw)
-            return f"{100 * b['mean']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
 
         print(f"\ntest, paired per scene over {len(results)} runs x {gen.shape[1]} scenes ({len(set(logs))} logs); "
               f"FT oracle - ID1 {100 * np.mean([r['test_ft_oracle'] for r in results]) - 100 * gen.mean():+.2f}; "

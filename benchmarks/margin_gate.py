@@ -114,6 +114,45 @@ def study(run_dir: Path, test: bool) -> dict:
     return res
 
 
+def family_table(results: list[dict], families: tuple, ref: str, test: bool) -> None:
+    """Print the families' val means (in-sample, cross-fitted, cross-fitted minus ``ref`` per run) and, with
+    ``test``, their test PDMS and forget rates, one markdown row per family."""
+    print(f"| family | in-sample | cross-fitted | cross-fitted - {ref}, per run |" + (" test | test forget |" if test else ""))
+    print("|---|---|---|---|" + ("---|---|" if test else ""))
+    for name in families:
+        fs = [r["families"][name] for r in results]
+        diff = [100 * (f["val_cross_fit"] - r["families"][ref]["val_cross_fit"]) for f, r in zip(fs, results)]
+        line = (f"| {name} | {100 * np.mean([f['val_in_sample'] for f in fs]):.2f} "
+                f"({100 * np.mean([f['val_in_sample_forget'] for f in fs]):.1f} %) | "
+                f"{100 * np.mean([f['val_cross_fit'] for f in fs]):.2f} "
+                f"({100 * np.mean([f['val_cross_fit_forget'] for f in fs]):.1f} %) | "
+                f"{np.mean(diff):+.2f} ({' / '.join(f'{d:+.2f}' for d in diff)}) |")
+        if test:
+            per_run = " / ".join(f"{100 * f['test_forget']:.1f}" for f in fs)
+            line += (f" {100 * np.mean([f['test_PDMS'] for f in fs]):.2f} | "
+                     f"{100 * np.mean([f['test_forget'] for f in fs]):.1f} % (per run {per_run}) |")
+        print(line)
+
+
+def test_logs(runs: list[Path], results: list[dict]) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(the order that sorts the runs' test scenes by token [N], each sorted scene's log [N], the runs' own
+    evaluated PDMS {ID: [S, N]}), checked against evaluate/per_scene.csv."""
+    order = np.argsort(results[0]["test_tokens"])
+    if any(r["test_tokens"] != results[0]["test_tokens"] for r in results):
+        raise SystemExit("paired differences need the same test scenes in every run")
+    tokens, _, logs, evaluated = load_test_pdms(runs)  # sorted tokens and their logs, from evaluate/per_scene.csv
+    if tokens != [results[0]["test_tokens"][i] for i in order] or not all(logs):
+        raise SystemExit(f"{runs[0]}/evaluate/per_scene.csv: its test scenes or log column do not match the "
+                         "run's test features; rerun its evaluate stage (r2se run ... --force evaluate)")
+    return order, np.array(logs), evaluated
+
+
+def cell(d: np.ndarray, **kw) -> str:
+    """The "mean [lo, hi]" x100 of :func:`r2se.eval.stats.paired_bootstrap` on the differences ``d``."""
+    b = paired_bootstrap(d, **kw)
+    return f"{100 * b['mean']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", type=Path)
@@ -134,37 +173,12 @@ def main() -> None:
     print(f"\nmeans over {len(results)} runs, val PDMS x100 (forget): ID1 "
           f"{100 * np.mean([r['val_ID1'] for r in results]):.2f}, ID4 {100 * np.mean([r['val_ID4'] for r in results]):.2f}"
           f", oracle {100 * np.mean([r['val_oracle'] for r in results]):.2f}")
-    print("| family | in-sample | cross-fitted | cross-fitted - U+D, per run |" + (" test | test forget |" if args.test else ""))
-    print("|---|---|---|---|" + ("---|---|" if args.test else ""))
-    for name in FAMILIES:
-        fs = [r["families"][name] for r in results]
-        diff = [100 * (f["val_cross_fit"] - r["families"]["U+D"]["val_cross_fit"]) for f, r in zip(fs, results)]
-        line = (f"| {name} | {100 * np.mean([f['val_in_sample'] for f in fs]):.2f} "
-                f"({100 * np.mean([f['val_in_sample_forget'] for f in fs]):.1f} %) | "
-                f"{100 * np.mean([f['val_cross_fit'] for f in fs]):.2f} "
-                f"({100 * np.mean([f['val_cross_fit_forget'] for f in fs]):.1f} %) | "
-                f"{np.mean(diff):+.2f} ({' / '.join(f'{d:+.2f}' for d in diff)}) |")
-        if args.test:
-            per_run = " / ".join(f"{100 * f['test_forget']:.1f}" for f in fs)
-            line += (f" {100 * np.mean([f['test_PDMS'] for f in fs]):.2f} | "
-                     f"{100 * np.mean([f['test_forget'] for f in fs]):.1f} % (per run {per_run}) |")
-        print(line)
+    family_table(results, FAMILIES, "U+D", args.test)
     if args.test:
-        order = np.argsort(results[0]["test_tokens"])
-        if any(r["test_tokens"] != results[0]["test_tokens"] for r in results):
-            raise SystemExit("paired differences need the same test scenes in every run")
-        tokens, _, logs, _ = load_test_pdms(args.runs)  # sorted tokens and their logs, from evaluate/per_scene.csv
-        if tokens != [results[0]["test_tokens"][i] for i in order] or not all(logs):
-            raise SystemExit(f"{args.runs[0]}/evaluate/per_scene.csv: its test scenes or log column do not match the "
-                             "run's test features; rerun its evaluate stage (r2se run ... --force evaluate)")
-        logs = np.array(logs)
+        order, logs, _ = test_logs(args.runs, results)
         gen = np.array([np.asarray(r["test_gen"])[order] for r in results])  # [S, N]
         spec = np.array([np.asarray(r["test_spec"])[order] for r in results])
         fails = gen < 0.5
-
-        def cell(d: np.ndarray, **kw) -> str:
-            b = paired_bootstrap(d, **kw)
-            return f"{100 * b['mean']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
 
         print(f"\ntest, paired per scene over {len(results)} runs x {gen.shape[1]} scenes ({len(set(logs))} logs); "
               "intervals over scenes | over logs and seeds")
