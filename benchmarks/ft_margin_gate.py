@@ -45,7 +45,7 @@ from r2se.expansion.gpd import TailModel
 from r2se import experiments as E
 from r2se.experiments import Experiments
 
-from margin_gate import cell, family_table, test_logs  # this folder is on sys.path
+from margin_gate import family_table, pairs_table, test_logs  # this folder is on sys.path
 
 LRS = E.FT_LR_GRID  # the fine-tuning lrs the families choose among (--lrs narrows it)
 FT_FAMILIES = ("FT D_gen", "FT M", "FT D+M", "FT D_gen+M")
@@ -223,15 +223,10 @@ def main() -> None:
         print(f"\ntest, paired per scene over {len(results)} runs x {gen.shape[1]} scenes ({len(set(logs))} logs); "
               f"FT oracle - ID1 {100 * np.mean([r['test_ft_oracle'] for r in results]) - 100 * gen.mean():+.2f}; "
               "intervals over scenes | over logs and seeds")
-        print("| pair | all scenes | over logs and seeds | on the generalist's failures | per run |")
-        print("|---|---|---|---|---|")
         pairs = [("ID4 - ID1", spec - gen)] + [(f"{n} - ID1", fam[n] - gen) for n in FAMILIES]
         pairs += [(f"{n} - R2SE", fam[n] - fam["R2SE"]) for n in FAMILIES[1:]]
         pairs += [(f"{n} - ID4", fam[n] - spec) for n in FAMILIES if n != "FT always"]
-        for label, d in pairs:
-            per_run = " / ".join(f"{100 * x:+.2f}" for x in d.mean(1))
-            print(f"| {label} | {cell(d)} | {cell(d, groups=logs, resample_seeds=True)} | {cell(d, mask=fails)} | "
-                  f"{per_run} |")
+        pairs_table(pairs, logs, fails)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=float))
 

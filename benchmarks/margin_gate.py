@@ -153,6 +153,17 @@ def cell(d: np.ndarray, **kw) -> str:
     return f"{100 * b['mean']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
 
 
+def pairs_table(pairs: list[tuple[str, np.ndarray]], logs: np.ndarray, fails: np.ndarray) -> None:
+    """Print one markdown row per (label, per-scene differences [S, N]): intervals over scenes, over logs and
+    seeds, on the generalist's failures ``fails`` [S, N], and the per-run means."""
+    print("| pair | all scenes | over logs and seeds | on the generalist's failures | per run |")
+    print("|---|---|---|---|---|")
+    for label, d in pairs:
+        per_run = " / ".join(f"{100 * x:+.2f}" for x in d.mean(1))
+        print(f"| {label} | {cell(d)} | {cell(d, groups=logs, resample_seeds=True)} | {cell(d, mask=fails)} | "
+              f"{per_run} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", type=Path)
@@ -182,8 +193,6 @@ def main() -> None:
 
         print(f"\ntest, paired per scene over {len(results)} runs x {gen.shape[1]} scenes ({len(set(logs))} logs); "
               "intervals over scenes | over logs and seeds")
-        print("| pair | all scenes | over logs and seeds | on the generalist's failures | per run |")
-        print("|---|---|---|---|---|")
         ud = np.array([np.asarray(r["families"]["U+D"]["test_per_scene"])[order] for r in results])
         pairs = [("ID4 - ID1", spec - gen)]
         for name in FAMILIES:
@@ -192,10 +201,7 @@ def main() -> None:
             pairs.append((f"{name} - ID4", x - spec))
             if name != "U+D":
                 pairs.append((f"{name} - U+D", x - ud))
-        for label, d in pairs:
-            per_run = " / ".join(f"{100 * x:+.2f}" for x in d.mean(1))
-            print(f"| {label} | {cell(d)} | {cell(d, groups=logs, resample_seeds=True)} | {cell(d, mask=fails)} | "
-                  f"{per_run} |")
+        pairs_table(pairs, logs, fails)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=float))
 
