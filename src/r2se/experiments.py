@@ -124,24 +124,22 @@ class Experiments:
     def _ensemble_rows(self, name: str, ens, params: int, seconds: float) -> list[dict]:
         """ID4 (always on) and ID0 (gated: GPD on the val hard cases, sigma, doubt_min and margin_min chosen on val) of
         an ensemble."""
-        from r2se.expansion.gate import choose_on_val, decide
-        from r2se.expansion.gpd import fit_tail
-
-        ov, ot, (sigma, doubt_min, margin_min), _, use = self._gate_uses(ens)
+        ov, ot = self.r.members_outputs(ens, self.val), self.r.members_outputs(ens, self.test)
+        (sigma, doubt_min, margin_min), _, use = self._gate_uses(ov, ot)
         gated = np.where(use, ot["specialist_choice"], ot["generalist_choice"])
         return [self._row(f"{name} ID4", ot["specialist_choice"], params, seconds),
                 self._row(f"{name} ID0", gated, params, seconds, {"sigma": sigma, "doubt_min": doubt_min,
                                                                   "margin_min": margin_min,
                                                                   "specialist_share": float(use.mean())})]
 
-    def _gate_uses(self, ens) -> tuple[dict, dict, tuple[float, float, float], np.ndarray, np.ndarray]:
+    def _gate_uses(self, ov: dict, ot: dict) -> tuple[tuple[float, float, float], np.ndarray, np.ndarray]:
         """An ensemble's gate as the calibrate stage chooses it (GPD on the val hard cases; sigma, doubt_min and
-        margin_min on val): (val outputs, test outputs, the parameters, use on val [N_val], use on test [N])."""
+        margin_min on val), from its val and test outputs (``Run.members_outputs``): (the parameters, use on val
+        [N_val], use on test [N])."""
         from r2se.expansion.gate import choose_on_val, decide
         from r2se.expansion.gpd import fit_tail
 
         gc = self.r.cfg.gate
-        ov, ot = self.r.members_outputs(ens, self.val), self.r.members_outputs(ens, self.test)
         hv = np.asarray(self.gate.get("hard_val_index") or [], dtype=np.int64)
         if len(hv) < 3:
             hv = np.argsort(-ov["uncertainty"], kind="stable")[:3]
@@ -150,7 +148,7 @@ class Experiments:
         params = choose_on_val(tail.cdf(ov["uncertainty"]), sp, g, gc, ov.get("doubt"), ov.get("margin"))
         uses = [decide(tail.cdf(o["uncertainty"]), params[0], gc.specialist_when, o.get("doubt"), params[1],
                        o.get("margin"), params[2]) for o in (ov, ot)]
-        return ov, ot, params, uses[0], uses[1]
+        return params, uses[0], uses[1]
 
     def _chain_row(self, name: str, recs: list[dict], params: int, seconds: float) -> dict:
         """R2SE's gated plan (the run's ID4 ensemble and its gate, as ID0); where that gate keeps the generalist,
@@ -162,7 +160,8 @@ class Experiments:
         from r2se.expansion.gate import choose_fallback
 
         gc = self.r.cfg.gate
-        ov, ot, _, use_v, use_t = self._gate_uses(self.r.ensemble("ID4"))
+        ov, ot = self.id4_outputs("val"), self.id4_outputs("test")  # computed once per run
+        _, use_v, use_t = self._gate_uses(ov, ot)
         gv = self._pdms(ov["generalist_choice"], "val")
         first_v = np.where(use_v, self._pdms(ov["specialist_choice"], "val"), gv)
         by_lr, cands = {r["lr"]: r for r in recs}, {}

@@ -209,6 +209,4 @@ def choose_fallback(first_pdms: np.ndarray, first_use: np.ndarray, pdms_generali
         ok = [r for r in scored if r[2] <= least + 1e-12]
     best = max(r[1] for r in ok)
     tied = [r for r in ok if r[1] >= best - 1e-12]
-    if tied[0][0] is None and scored[0] in tied:
-        return None
-    return min(tied, key=lambda r: r[3])[0]  # min keeps the first of equal counts
+    return min(tied, key=lambda r: r[3])[0]  # the fewest plays; min keeps the first (None, 0 plays) of equal counts
