@@ -359,6 +359,10 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
             assert len(z["test_margin"]) == len(z["test"]) and np.all(z["test_margin"] >= -1e-6)
             assert np.all(z["val_margin"][same] == 0) and np.all(z["val_margin"][~same] >= 0)  # its argmax over gen's
             assert np.all((z["val_doubt"] >= 0) & (z["val_doubt"] <= 1))
+            val_plans = z["val"]
+        # its weights are kept: the planner read back plays the grid point's val plans
+        assert (run / "experiments" / "baseline_ft_rl" / f"lr{lr:g}_lambda0.safetensors").exists()
+        assert np.array_equal(ex._plans(ex.finetuned_planner("ft_rl", lr), ex.val)["choice"], val_plans)
     # every row's per-scene test PDMS is kept, and its mean is the row's PDMS; the claims get intervals
     from r2se.experiments import load_per_scene
 

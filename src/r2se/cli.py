@@ -763,7 +763,9 @@ def build_parser() -> argparse.ArgumentParser:
     dsub = pd.add_subparsers(dest="data_command", metavar="ACTION")
     dsub.required = True
     pb = dsub.add_parser("build", help="generate a preset's splits as resumable, parallel shards")
-    pb.add_argument("--preset", default="default", choices=["smoke", "default", "large"])
+    pb.add_argument("--preset", default="default", choices=["smoke", "default", "large", "default-heldout"],
+                    help="default-heldout: 9 further val episodes per family (no train or test), for choosing "
+                    "between systems tuned on val")
     pb.add_argument("--out", help="output folder (default data/<preset>)")
     pb.add_argument("--seed", type=int, default=0)
     pb.add_argument("--workers", type=int, help="processes (default: one per core)")

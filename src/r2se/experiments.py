@@ -244,6 +244,38 @@ class Experiments:
                         out["doubt"].append(plan_doubt(o.aux["subscore_logits"][None], ot).double().numpy())
         return {k: np.concatenate(v) for k, v in out.items() if v}
 
+    def _train_finetuned(self, out: Path, method: str, lr: float, ewc_lambda: float):
+        """(planner, history) of one fine-tuning on the run's RL set; its weights are kept next to its grid
+        point (``lr<lr>_lambda<l>.safetensors``, the generalist's metadata plus the fine-tuning's)."""
+        from r2se.planner.checkpoint import read_checkpoint, save_checkpoint
+        from r2se.refine import baselines as B
+
+        fs, scores = self.r.features("train"), self.r.train_scores()
+        rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
+        planner, hist = B.finetune(method, self.r.cfg.refine, self.r.generalist_path, fs, rl, scores, hard,
+                                   lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
+        meta = read_checkpoint(self.r.generalist_path)[2]
+        meta = {k: v for k, v in meta.items() if k != "format"} | {
+            "finetuned": {"method": method, "lr": lr, "ewc_lambda": ewc_lambda, "history": hist}}
+        out.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(out / f"lr{lr:g}_lambda{ewc_lambda:g}.safetensors", planner, meta)
+        return planner, hist
+
+    def finetuned_planner(self, method: str, lr: float, ewc_lambda: float = 0.0):
+        """The planner of one fine-tuning grid point (``method`` in ``FT_NAMES``), read from its kept weights, or
+        trained (same seed, same model) and kept when a grid point made before 2026-12-24 has none."""
+        from r2se.planner.imitation import load_planner
+
+        out = self.out / f"baseline_{method}"
+        path = out / f"lr{lr:g}_lambda{ewc_lambda:g}.safetensors"
+        if path.exists():
+            planner = load_planner(path)[0]
+        else:
+            log.info("experiments: %s not kept yet: training it (seed %d)", path, self.r.cfg.seed)
+            planner = self._train_finetuned(out, method, lr, ewc_lambda)[0]
+        planner.eval()
+        return planner
+
     def _finetune_candidate(self, out: Path, method: str, lr: float, ewc_lambda: float) -> dict:
         """One grid point of a fine-tuning baseline: its val PDMS and its test row, kept in ``out`` as it
         finishes (a rerun skips it)."""
@@ -258,11 +290,8 @@ class Experiments:
                     return {**rec, **{k: z[k] for k in z.files if k not in ("val", "test")},
                             "val_choice": z["val"], "test_choice": z["test"]}
             log.info("experiments: %s was made before the margin gate (no val_margin): retraining it", fc)
-        fs, scores = self.r.features("train"), self.r.train_scores()
-        rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
         t0 = time.perf_counter()
-        planner, hist = B.finetune(method, self.r.cfg.refine, self.r.generalist_path, fs, rl, scores, hard,
-                                   lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
+        planner, hist = self._train_finetuned(out, method, lr, ewc_lambda)
         sec = time.perf_counter() - t0
         pv = self._plans(planner, self.val, self.id4_outputs("val")["generalist_choice"])
         pt = self._plans(planner, self.test, self.base_choice)

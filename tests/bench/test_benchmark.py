@@ -72,6 +72,23 @@ def test_splits_by_episode_with_disjoint_seeds(smoke):
     assert episode_seed(0, "train", "merge", 0) != episode_seed(1, "train", "merge", 0)
 
 
+def test_heldout_preset_draws_further_val_episodes(tmp_path):
+    """default-heldout: val episodes 3..11 of default's val seed stream, disjoint from every default split, and
+    no train or test; default keeps the hash it had before ``first_episode`` existed (every built benchmark and
+    every run recording it stay valid)."""
+    held, default = PRESETS["default-heldout"], PRESETS["default"]
+    assert default.config_hash(0) == "f31b389dab3f8680" and "first_episode" not in default.as_dict()
+    tasks = plan_shards(held, tmp_path, 0)
+    mine = {x for t in tasks for x in t.seeds}
+    assert all(t.split == "val" for t in tasks)
+    assert mine == {episode_seed(0, "val", f, i) for f in held.families for i in range(3, 12)}
+    assert not mine & {x for t in plan_shards(default, tmp_path, 0) for x in t.seeds}
+    with pytest.raises(ValueError, match="at least one"):
+        BenchPreset("empty", {"train": 0, "val": 0, "test": 0})
+    with pytest.raises(ValueError, match="first_episode"):
+        BenchPreset("neg", first_episode=-1)
+
+
 def test_rerun_skips_finished_and_rebuilds_broken(smoke):
     out, man = smoke
     victim = out / man["shards"][3]["path"]

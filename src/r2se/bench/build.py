@@ -44,6 +44,9 @@ class BenchPreset:
     stride_frames: int = 5  # [0.1 s] between window starts (0.5 s)
     episodes_per_shard: int = 2
     families: tuple[str, ...] = tuple(FAMILIES)
+    # index of each split's first episode: a held-out preset draws further episodes of a split's own seed
+    # stream (``default-heldout``: val episodes 3..11, after the 3 of ``default``), disjoint from its scenes
+    first_episode: int = 0
 
     def __post_init__(self) -> None:
         unknown = [f for f in self.families if f not in FAMILIES]
@@ -51,15 +54,26 @@ class BenchPreset:
             raise ValueError(f"BenchPreset {self.name}: unknown families {unknown}; known: {sorted(FAMILIES)}")
         if self.episode_s < 7.1:
             raise ValueError(f"BenchPreset {self.name}: episode_s must be >= 7.1 s (2 s history + 5 s future)")
-        if set(self.episodes) != set(SPLITS) or any(int(v) < 1 for v in self.episodes.values()):
-            raise ValueError(f"BenchPreset {self.name}: episodes needs >= 1 for each of {SPLITS}")
+        if set(self.episodes) != set(SPLITS) or any(int(v) < 0 for v in self.episodes.values()) \
+                or not any(int(v) for v in self.episodes.values()):
+            raise ValueError(f"BenchPreset {self.name}: episodes needs a count >= 0 for each of {SPLITS}, "
+                             "at least one of them > 0")
+        if self.first_episode < 0:
+            raise ValueError(f"BenchPreset {self.name}: first_episode must be >= 0")
         if self.stride_frames < 1 or self.episodes_per_shard < 1:
             raise ValueError(f"BenchPreset {self.name}: stride_frames and episodes_per_shard must be >= 1")
+
+    def as_dict(self) -> dict:
+        """The preset's fields, as the manifest records them and the hash reads them."""
+        d = asdict(self)
+        if not d["first_episode"]:  # a field added later: every benchmark built before keeps its hash and manifest
+            del d["first_episode"]
+        return d
 
     def config_hash(self, seed: int) -> str:
         # format 2: the sound benchmark (curve-speed expert, 1.5 m shoulder, lane-change routes, static
         # objects, causal accelerations, no windows reaching an expert collision)
-        blob = json.dumps({"preset": asdict(self), "seed": seed, "format": 2}, sort_keys=True).encode()
+        blob = json.dumps({"preset": self.as_dict(), "seed": seed, "format": 2}, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
@@ -68,6 +82,11 @@ PRESETS: dict[str, BenchPreset] = {
     "default": BenchPreset("default", {"train": 16, "val": 3, "test": 6}, episode_s=30.0, episodes_per_shard=2),
     # navtrain-sized (about 10^5 scenes): for a cluster (--engine ray) and GPUs; configs/large.yaml sets M = 8192
     "large": BenchPreset("large", {"train": 420, "val": 42, "test": 84}, episode_s=30.0, episodes_per_shard=8),
+    # a second, larger held-out sample of default's val distribution (val episodes 3..11 per family, about
+    # 1,800 scenes), for choosing between whole systems after each was tuned on val (benchmarks/heldout_choice.py);
+    # not a run preset: it has no train split
+    "default-heldout": BenchPreset("default-heldout", {"train": 0, "val": 9, "test": 0}, episode_s=30.0,
+                                   episodes_per_shard=2, first_episode=3),
 }
 
 
@@ -92,7 +111,7 @@ def plan_shards(preset: BenchPreset, out: Path, seed: int) -> list[ShardTask]:
     tasks = []
     for split in SPLITS:
         for family in preset.families:
-            seeds = [episode_seed(seed, split, family, i) for i in range(preset.episodes[split])]
+            seeds = [episode_seed(seed, split, family, preset.first_episode + i) for i in range(preset.episodes[split])]
             for c in range(0, len(seeds), preset.episodes_per_shard):
                 chunk = c // preset.episodes_per_shard
                 tasks.append(ShardTask(split, family, chunk, tuple(seeds[c:c + preset.episodes_per_shard]),
@@ -175,7 +194,7 @@ def build(preset_name: str = "default", out: str | Path | None = None, seed: int
                        "seeds": list(t.seeds)})
     n_new = sum(b["scenes"] for b in built)
     manifest = {"format": "r2se.benchmark/1", "preset": preset_name, "seed": seed,
-                "config_hash": preset.config_hash(seed), "preset_config": asdict(preset), "scenes": counts,
+                "config_hash": preset.config_hash(seed), "preset_config": preset.as_dict(), "scenes": counts,
                 "shards": shards, "built_now": {"shards": len(built), "scenes": n_new, "wall_s": round(wall, 2),
                                                 "scenes_per_s": round(n_new / wall, 1) if built and wall > 0 else None,
                                                 "workers": workers}}
