@@ -18,6 +18,8 @@ seeds. The held-out rule that picks a system per run: FT M when its held-out PDM
 forget rate is within ``gate.forget_budget``, R2SE otherwise. ``--test`` also scores the picked system on
 test (only on runs whose test is pre-registered for it: docs/preregistered.md).
 
+Each run's FT M choice (lr, margin_min) and its held-out scores are kept in
+``<run>/experiments/ft_margin_gate.json``; ``r2se closedloop --run <run>`` then drives it as ``ft_margin``.
 The fine-tuned weights are kept in ``<run>/experiments/baseline_ft_rl/lr<lr>_lambda0.safetensors``
 (trained once, about 2.5 min per run on 2 cores, when a grid point made before 2026-12-24 has none); a
 retrained model is checked against its cached val plans.
@@ -31,6 +33,7 @@ import numpy as np
 
 from r2se import pipeline
 from r2se.expansion.gpd import TailModel
+from r2se import experiments as E
 from r2se.experiments import Experiments
 
 import ft_margin_gate as F  # this folder is on sys.path
@@ -67,7 +70,14 @@ def heldout_signals(ex: Experiments, tail: TailModel, data: Path, lrs: tuple) ->
     return o
 
 
-def study(run: Path, data: Path, lrs: tuple, test: bool) -> dict:
+def cached_lrs(run: Path) -> tuple:
+    """The fine-tuning lrs whose grid point ``run`` holds (``r2se experiments``' grid when it holds none)."""
+    have = [lr for lr in E.FT_LR_GRID if (run / "experiments" / "baseline_ft_rl" / f"lr{lr:g}_lambda0.npz").exists()]
+    return tuple(have) or E.FT_LR_GRID
+
+
+def study(run: Path, data: Path, lrs: tuple | None, test: bool) -> dict:
+    F.LRS = lrs or cached_lrs(run)  # the lrs FT M chooses among on val
     ex = Experiments(run, progress=True)
     gc = ex.r.cfg.gate
     tail = TailModel.load(run / "calibrate" / f"tail_{gc.tail}.json")
@@ -82,7 +92,8 @@ def study(run: Path, data: Path, lrs: tuple, test: bool) -> dict:
     need = [lr_of("FT M")]  # one fine-tuned model per run: FT M's; a system whose val lr differs is skipped
     oh = heldout_signals(ex, tail, data, tuple(need))
     ot = F.split_signals(ex, tail, "test") if test else None
-    res = {"run": str(run), "seed": ex.r.cfg.seed, "budget": gc.forget_budget, "heldout_ID1": oh["g"].mean(),
+    res = {"run": str(run), "seed": ex.r.cfg.seed, "lrs": list(F.LRS), "budget": gc.forget_budget,
+           "heldout_ID1": oh["g"].mean(),
            "heldout_ID4": oh["s"].mean(), "heldout_tokens": oh["tokens"], "heldout_gen": oh["g"].tolist(),
            "heldout_episode": oh["episode"].tolist(), "trained_lrs": need, "systems": {},
            "val_same": {f"{lr:g}": oh["ft"][lr]["val_same"] for lr in need}}
@@ -106,6 +117,11 @@ def study(run: Path, data: Path, lrs: tuple, test: bool) -> dict:
     s = res["systems"]
     pick_ft = s["FT M"]["heldout_PDMS"] > s["R2SE"]["heldout_PDMS"] and s["FT M"]["heldout_forget"] <= gc.forget_budget
     res["pick"] = "FT M" if pick_ft else "R2SE"
+    lr, (_, _, mmin) = params["FT M"]
+    ex.write_ft_margin_gate(lr, mmin, {"val_PDMS": s["FT M"]["val_PDMS"], "heldout": {
+        "data": str(data), "scenes": len(oh["g"]), "PDMS": s["FT M"]["heldout_PDMS"],
+        "forget": s["FT M"]["heldout_forget"], "R2SE_PDMS": s["R2SE"]["heldout_PDMS"],
+        "ID1_PDMS": res["heldout_ID1"], "pick": res["pick"]}})  # closed loop's ft_margin planner reads it
     return res
 
 
@@ -115,18 +131,16 @@ def main() -> None:
     ap.add_argument("--heldout", type=Path, default=HELDOUT, help=f"the held-out benchmark (default {HELDOUT}; "
                     "build it with r2se data build --preset default-heldout)")
     ap.add_argument("--lrs", type=float, nargs="+", help="fine-tuning lrs FT M chooses among on val (default: "
-                    "r2se experiments' grid)")
+                    "those each run's experiments/baseline_ft_rl holds, else r2se experiments' grid)")
     ap.add_argument("--test", action="store_true", help="also score each system and the held-out pick on test")
     ap.add_argument("--json")
     args = ap.parse_args()
     if not (args.heldout / "manifest.json").exists():
         raise SystemExit(f"{args.heldout}/manifest.json: no held-out benchmark; build it with "
                          f"`r2se data build --preset default-heldout --out {args.heldout}`")
-    if args.lrs:
-        F.LRS = tuple(args.lrs)
     results = []
     for run in args.runs:
-        r = study(run, args.heldout, F.LRS, args.test)
+        r = study(run, args.heldout, tuple(args.lrs) if args.lrs else None, args.test)
         results.append(r)
         print(f"\n{run} (seed {r['seed']}): held-out ID1 {100 * r['heldout_ID1']:.2f}, ID4 {100 * r['heldout_ID4']:.2f}; "
               f"pick {r['pick']}", flush=True)

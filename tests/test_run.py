@@ -294,6 +294,7 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     import shutil
 
     import numpy as np
+    import torch
 
     from r2se.experiments import Experiments
 
@@ -363,6 +364,18 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
         # its weights are kept: the planner read back plays the grid point's val plans
         assert (run / "experiments" / "baseline_ft_rl" / f"lr{lr:g}_lambda0.safetensors").exists()
         assert np.array_equal(ex._plans(ex.finetuned_planner("ft_rl", lr), ex.val)["choice"], val_plans)
+    # a kept choice of FT behind its margin makes closed loop drive it (planner ft_margin)
+    from r2se.closedloop.planners import planner_key, run_planners
+    from r2se.planner.imitation import observation
+
+    ex.write_ft_margin_gate(FT_LR_GRID[0], 0.5, {"pick": "FT M"})
+    found = run_planners(run)
+    assert {"generalist", "r2se", "ft_margin"} <= set(found) and found["ft_margin"].margin_min == 0.5
+    with torch.no_grad():
+        o = found["ft_margin"](observation(ex.val, np.arange(4)))
+    assert o.log_probs.shape == (4, len(found["generalist"].vocabulary)) and set(o.aux) == {"margin", "use_specialist"}
+    ex.write_ft_margin_gate(FT_LR_GRID[0], 1.0)
+    assert planner_key(run_planners(run)["ft_margin"]) != planner_key(found["ft_margin"])  # the threshold is in its key
     # every row's per-scene test PDMS is kept, and its mean is the row's PDMS; the claims get intervals
     from r2se.experiments import load_per_scene
 

@@ -868,7 +868,7 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
                                    "and r2se_online once r2se refine --online has run")
     pcl.add_argument("--run-planners", nargs="+", metavar="NAME",
-                     help="with --run: only these of its planners (ego_mlp, generalist, r2se, r2se_online)")
+                     help="with --run: only these of its planners (ego_mlp, generalist, r2se, r2se_online, ft_margin)")
     pcl.add_argument("--preset", default="default", choices=["smoke", "default", "long"],
                      help="routes per ability and route length: smoke 1 x 8 s, default 20 x 20 s, long 20 x 60 s")
     pcl.add_argument("--routes-per-ability", type=int, help="override the preset's routes per ability")

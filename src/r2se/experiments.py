@@ -276,6 +276,20 @@ class Experiments:
         planner.eval()
         return planner
 
+    def write_ft_margin_gate(self, lr: float, margin_min: float, extra: dict | None = None) -> Path:
+        """Keep the choice of the fine-tuned specialist behind its margin (``ft_rl`` at ``lr``, playing where
+        M_ft > ``margin_min`` nats, both chosen on val) as ``experiments/ft_margin_gate.json``, so that closed
+        loop drives it (:func:`r2se.closedloop.planners.run_planners`, planner ``ft_margin``)."""
+        weights = self.out / "baseline_ft_rl" / f"lr{lr:g}_lambda0.safetensors"
+        if not weights.exists():
+            raise FileNotFoundError(f"{weights}: no kept fine-tuned weights; Experiments.finetuned_planner('ft_rl', "
+                                    f"{lr:g}) trains them")
+        rec = {"format": "r2se.ft_margin_gate/1", "method": "ft_rl", "lr": float(lr), "margin_min": float(margin_min),
+               "weights": weights.name, "chosen_on": "val", **(extra or {})}
+        path = self.out / "ft_margin_gate.json"
+        atomic_write_bytes(path, json.dumps(rec, indent=2, default=float).encode())
+        return path
+
     def _finetune_candidate(self, out: Path, method: str, lr: float, ewc_lambda: float) -> dict:
         """One grid point of a fine-tuning baseline: its val PDMS and its test row, kept in ``out`` as it
         finishes (a rerun skips it)."""

@@ -310,3 +310,43 @@ def test_choose_fallback_hand_values():
     y = (np.array([False, True, False, False]), np.array([0.0, 0.9, 0.5, 0.5]))  # forgets 1 of 4, as None, but better
     assert choose_fallback(bad_first, one, g, {"x": x, "y": y}, 0.0) == "y"
     assert choose_fallback(bad_first, one, g, {"x": x}, 0.0) is None
+
+
+class _FixedPolicy(torch.nn.Module):
+    """A planner whose policy over a 3-entry vocabulary is given per scene (for hand values)."""
+
+    own_plans = False
+
+    def __init__(self, probs):
+        super().__init__()
+        self.register_buffer("vocabulary", torch.arange(3 * 8 * 3, dtype=torch.float32).reshape(3, 8, 3))
+        self.lp = torch.log(torch.tensor(probs, dtype=torch.float32))
+
+    def forward(self, obs):
+        from r2se.planner.base import PlannerOutput
+
+        return PlannerOutput(self.vocabulary.expand(obs.batch_size, -1, -1, -1), self.lp, {})
+
+
+def test_margin_gated_planner_hand_values():
+    """M_s = log pi_s(a_s) - log pi_s(a_gen): scene 0 the specialist picks entry 1 over the generalist's 0,
+    log 0.7 - log 0.2 = 1.2528 nats; scene 1 both pick 1 (M = 0); scene 2 it picks 0 over 2, log 0.5 - log 0.4 =
+    0.2231. With margin_min 0.5 only scene 0 gets the specialist's policy."""
+    from r2se.expansion.gate import MarginGatedPlanner
+    from r2se.planner.base import Observation
+
+    gen = _FixedPolicy([[0.6, 0.3, 0.1], [0.2, 0.5, 0.3], [0.1, 0.2, 0.7]])
+    spec = _FixedPolicy([[0.2, 0.7, 0.1], [0.3, 0.6, 0.1], [0.5, 0.1, 0.4]])
+    obs = Observation(torch.zeros(3, 1, 2, 2), torch.zeros(3, 6))
+    out = MarginGatedPlanner(gen, spec, 0.5)(obs)
+    assert np.allclose(out.aux["margin"].numpy(), [np.log(0.7 / 0.2), 0.0, np.log(0.5 / 0.4)], atol=1e-6)
+    assert out.aux["use_specialist"].numpy().tolist() == [1.0, 0.0, 0.0]
+    assert torch.equal(out.log_probs[0], spec.lp[0]) and torch.equal(out.log_probs[1:], gen.lp[1:])
+    assert out.log_probs.argmax(-1).tolist() == [1, 1, 2]
+    assert MarginGatedPlanner(gen, spec, 0.2)(obs).aux["use_specialist"].numpy().tolist() == [1.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match="margin_min"):
+        MarginGatedPlanner(gen, spec, -1.0)
+    other = _FixedPolicy([[1 / 3] * 3] * 3)
+    other.vocabulary = other.vocabulary + 1
+    with pytest.raises(ValueError, match="vocabularies differ"):
+        MarginGatedPlanner(gen, other, 0.5)

@@ -10,8 +10,10 @@ from pathlib import Path
 def run_planners(run_dir: str | Path) -> dict:
     """{name: planner module} for a finished run: ``ego_mlp``, ``generalist`` (the refined planner,
     whatever its class), ``r2se`` (ID0: the
-    ID4 ensemble gated by the calibrated tail) and, once ``r2se refine --online`` has run,
-    ``r2se_online``. Raises ValueError naming the folder when it is not a finished run."""
+    ID4 ensemble gated by the calibrated tail), once ``r2se refine --online`` has run,
+    ``r2se_online``, and once ``benchmarks/heldout_choice.py`` has kept its choice, ``ft_margin`` (the
+    generalist fine-tuned with the RL objective, behind its preference margin:
+    :class:`r2se.expansion.gate.MarginGatedPlanner`). Raises ValueError naming the folder when it is not a finished run."""
     from r2se.config import GateConfig, from_dict
     from r2se.expansion.gate import R2SEPlanner
     from r2se.expansion.gpd import TailModel
@@ -35,6 +37,17 @@ def run_planners(run_dir: str | Path) -> dict:
            "generalist": load_planner(gen)[0]}
     ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")
     out["r2se"] = R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate)
+    ftm = run / "experiments" / "ft_margin_gate.json"  # benchmarks/heldout_choice.py keeps FT M's val choice here
+    if ftm.exists():
+        from r2se.expansion.gate import MarginGatedPlanner
+
+        f = json.loads(ftm.read_text())
+        try:
+            spec = load_planner(ftm.parent / "baseline_ft_rl" / f["weights"])[0]
+            out["ft_margin"] = MarginGatedPlanner(out["generalist"], spec.eval(), float(f["margin_min"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{ftm}: field 'weights' or 'margin_min' missing or wrong ({exc}); rerun "
+                             "benchmarks/heldout_choice.py on this run") from None
     online = run / "refine_online"
     if (online / "ID4" / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
         ens_on, _ = load_ensemble(gen, online / "ID4" / "adapters.safetensors")
@@ -44,7 +57,8 @@ def run_planners(run_dir: str | Path) -> dict:
 
 def planner_key(obj, code: str = "") -> str:
     """A short hash of what decides a planner's closed-loop driving: for a torch module its weights
-    (state dict), its tail model and gate config where it has them (``R2SEPlanner``); for a plain
+    (state dict), its tail model and gate config where it has them (``R2SEPlanner``) or its margin_min
+    (``MarginGatedPlanner``); for a plain
     function its qualified name; None is the built-in expert. ``code`` (e.g. the git commit) is
     mixed in so a journal of another code version is not reused."""
     import hashlib
@@ -64,6 +78,8 @@ def planner_key(obj, code: str = "") -> str:
             h.update(json.dumps([tail.kind, tail.params, tail.n], sort_keys=True,
                                 default=lambda x: np.asarray(x).tolist()).encode())
         h.update(repr(getattr(obj, "cfg", None)).encode())
+        if hasattr(obj, "margin_min"):  # MarginGatedPlanner's threshold (not in its state dict)
+            h.update(repr(float(obj.margin_min)).encode())
     else:
         h.update(f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', repr(obj))}".encode())
     return h.hexdigest()[:16]

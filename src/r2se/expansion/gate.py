@@ -187,6 +187,42 @@ class R2SEPlanner(Planner):
         return PlannerOutput(cand, log_probs, aux)
 
 
+
+class MarginGatedPlanner(Planner):
+    """A whole second planner (e.g. the generalist fine-tuned with R2SE's RL objective, ``r2se experiments``'
+    ``ft_rl`` row) behind its own preference margin over the generalist's plan (not in the paper):
+
+        use = M_s > margin_min,   M_s = log pi_s(a_s) - log pi_s(a_gen)   [nats]
+
+    with a_s and a_gen the two planners' top vocabulary plans; the scene gets the specialist's policy where
+    ``use``, the generalist's elsewhere. Both must score the same vocabulary."""
+
+    name = "ft_margin"
+
+    def __init__(self, generalist: Planner, specialist: Planner, margin_min: float):
+        super().__init__()
+        if getattr(generalist, "own_plans", False) or getattr(specialist, "own_plans", False):
+            raise ValueError("MarginGatedPlanner: both planners must score a shared vocabulary (own_plans = False)")
+        vg, vs = getattr(generalist, "vocabulary", None), getattr(specialist, "vocabulary", None)
+        if vg is None or vs is None or vg.shape != vs.shape or not torch.equal(vg, vs):
+            raise ValueError("MarginGatedPlanner: the two planners' vocabularies differ; fine-tune the specialist "
+                             "from this generalist")
+        if not np.isfinite(margin_min) or margin_min < 0:
+            raise ValueError(f"MarginGatedPlanner: margin_min = {margin_min} must be a finite number >= 0 [nats]")
+        self.generalist, self.specialist, self.margin_min = generalist, specialist, float(margin_min)
+
+    @property
+    def vocabulary(self) -> torch.Tensor:
+        return self.generalist.vocabulary
+
+    def forward(self, obs: Observation) -> PlannerOutput:
+        g, s = self.generalist(obs), self.specialist(obs)
+        a_gen = g.log_probs.argmax(-1)
+        margin = preference_margin(s.log_probs, s.log_probs.argmax(-1), a_gen)  # [B] nats
+        use = margin > self.margin_min
+        log_probs = torch.where(use[:, None], s.log_probs, g.log_probs)
+        return PlannerOutput(g.candidates, log_probs, {"margin": margin.float(), "use_specialist": use.float()})
+
 def choose_fallback(first_pdms: np.ndarray, first_use: np.ndarray, pdms_generalist: np.ndarray,
                     candidates: dict, forget_budget: float | None) -> object | None:
     """A second specialist where the first gate keeps the generalist: of ``candidates`` ({key: (use [N],
