@@ -446,15 +446,16 @@ class AgentConfig:
     """The CARLA leaderboard agent (``r2se.closedloop.leaderboard.agent``): which planner drives."""
 
     run: str | None = None  # a finished r2se run folder ...
-    planner: str = "r2se"  # ... and which of its planners: generalist | r2se | r2se_online | ego_mlp
+    planner: str = "r2se"  # ... and which of its planners: generalist | r2se | r2se_online | ft_margin | ego_mlp
     checkpoint: str | None = None  # or one planner checkpoint (.safetensors) instead of run + planner
     sensor_seed: int = 0  # seed of the sensor model's noise
 
     def __post_init__(self) -> None:
         if (self.run is None) == (self.checkpoint is None):
             raise ConfigError("give either 'run' (with 'planner') or 'checkpoint', not both or neither")
-        if self.planner not in ("generalist", "r2se", "r2se_online", "ego_mlp"):
-            raise ConfigError(f"field 'planner' = {self.planner!r}: generalist, r2se, r2se_online or ego_mlp")
+        if self.planner not in ("generalist", "r2se", "r2se_online", "ft_margin", "ego_mlp"):
+            raise ConfigError(f"field 'planner' = {self.planner!r}: generalist, r2se, r2se_online, ft_margin or "
+                              "ego_mlp")
         if not isinstance(self.sensor_seed, int) or isinstance(self.sensor_seed, bool):
             raise ConfigError(f"field 'sensor_seed' = {self.sensor_seed!r}: an integer")
 
