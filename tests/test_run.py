@@ -376,6 +376,13 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     assert o.log_probs.shape == (4, len(found["generalist"].vocabulary)) and set(o.aux) == {"margin", "use_specialist"}
     ex.write_ft_margin_gate(FT_LR_GRID[0], 1.0)
     assert planner_key(run_planners(run)["ft_margin"]) != planner_key(found["ft_margin"])  # the threshold is in its key
+    kept = run / "experiments" / "baseline_ft_rl" / f"lr{FT_LR_GRID[0]:g}_lambda0.safetensors"
+    stamp = kept.stat().st_mtime_ns
+    ex.finetuned_planner("ft_rl", FT_LR_GRID[0])
+    assert kept.stat().st_mtime_ns == stamp  # read back, not trained again
+    ex.man["rl_index"] = ex.man["rl_index"][:-1]  # another RL set: the kept model is stale and trained again
+    ex.finetuned_planner("ft_rl", FT_LR_GRID[0])
+    assert kept.stat().st_mtime_ns != stamp
     # every row's per-scene test PDMS is kept, and its mean is the row's PDMS; the claims get intervals
     from r2se.experiments import load_per_scene
 

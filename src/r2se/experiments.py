@@ -256,7 +256,8 @@ class Experiments:
                                    lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
         meta = read_checkpoint(self.r.generalist_path)[2]
         meta = {k: v for k, v in meta.items() if k != "format"} | {
-            "finetuned": {"method": method, "lr": lr, "ewc_lambda": ewc_lambda, "history": hist}}
+            "finetuned": {"method": method, "lr": lr, "ewc_lambda": ewc_lambda, "history": hist,
+                          "from": self._finetune_origin()}}
         out.mkdir(parents=True, exist_ok=True)
         save_checkpoint(out / f"lr{lr:g}_lambda{ewc_lambda:g}.safetensors", planner, meta)
         return planner, hist
@@ -268,13 +269,26 @@ class Experiments:
 
         out = self.out / f"baseline_{method}"
         path = out / f"lr{lr:g}_lambda{ewc_lambda:g}.safetensors"
+        planner = None
         if path.exists():
-            planner = load_planner(path)[0]
+            planner, meta = load_planner(path)
+            if meta.get("finetuned", {}).get("from") != self._finetune_origin():
+                log.info("experiments: %s was fine-tuned from another generalist or RL set: training it again", path)
+                planner = None
         else:
             log.info("experiments: %s not kept yet: training it (seed %d)", path, self.r.cfg.seed)
+        if planner is None:
             planner = self._train_finetuned(out, method, lr, ewc_lambda)[0]
         planner.eval()
         return planner
+
+    def _finetune_origin(self) -> dict:
+        """What a kept fine-tuning started from: the generalist checkpoint's and the RL set's SHA-256."""
+        import hashlib
+
+        rl = np.ascontiguousarray(np.asarray(self.man["rl_index"], dtype=np.int64))
+        return {"generalist_sha256": hashlib.sha256(Path(self.r.generalist_path).read_bytes()).hexdigest(),
+                "rl_index_sha256": hashlib.sha256(rl.tobytes()).hexdigest()}
 
     def write_ft_margin_gate(self, lr: float, margin_min: float, extra: dict | None = None) -> Path:
         """Keep the choice of the fine-tuned specialist behind its margin (``ft_rl`` at ``lr``, playing where
