@@ -383,6 +383,8 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
     ex.man["rl_index"] = ex.man["rl_index"][:-1]  # another RL set: the kept model is stale and trained again
     ex.finetuned_planner("ft_rl", FT_LR_GRID[0])
     assert kept.stat().st_mtime_ns != stamp
+    with pytest.raises(ValueError, match="another generalist or RL set"):  # closed loop refuses the stale choice
+        run_planners(run)
     # every row's per-scene test PDMS is kept, and its mean is the row's PDMS; the claims get intervals
     from r2se.experiments import load_per_scene
 

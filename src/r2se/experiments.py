@@ -66,6 +66,16 @@ def _metrics(pdms: np.ndarray, base: np.ndarray, hard: np.ndarray) -> dict:
             **shift_stats(pdms, base)}
 
 
+def finetune_origin(generalist_path: str | Path, rl_index) -> dict:
+    """What a kept fine-tuning started from: the generalist checkpoint's and the RL set's SHA-256 (recorded in its
+    weights' metadata, ``finetuned.from``; a kept model whose origin differs is stale)."""
+    import hashlib
+
+    rl = np.ascontiguousarray(np.asarray(rl_index, dtype=np.int64))
+    return {"generalist_sha256": hashlib.sha256(Path(generalist_path).read_bytes()).hexdigest(),
+            "rl_index_sha256": hashlib.sha256(rl.tobytes()).hexdigest()}
+
+
 def check_vocabulary_planner(planner: str, where: str) -> None:
     """ConfigError for a planner with its own plans (diffusion): the experiments read the vocabulary score cache."""
     from r2se.config import ConfigError
@@ -283,12 +293,7 @@ class Experiments:
         return planner
 
     def _finetune_origin(self) -> dict:
-        """What a kept fine-tuning started from: the generalist checkpoint's and the RL set's SHA-256."""
-        import hashlib
-
-        rl = np.ascontiguousarray(np.asarray(self.man["rl_index"], dtype=np.int64))
-        return {"generalist_sha256": hashlib.sha256(Path(self.r.generalist_path).read_bytes()).hexdigest(),
-                "rl_index_sha256": hashlib.sha256(rl.tobytes()).hexdigest()}
+        return finetune_origin(self.r.generalist_path, self.man["rl_index"])
 
     def write_ft_margin_gate(self, lr: float, margin_min: float, extra: dict | None = None) -> Path:
         """Keep the choice of the fine-tuned specialist behind its margin (``ft_rl`` at ``lr``, playing where

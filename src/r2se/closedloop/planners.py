@@ -41,13 +41,20 @@ def run_planners(run_dir: str | Path) -> dict:
     if ftm.exists():
         from r2se.expansion.gate import MarginGatedPlanner
 
+        from r2se.experiments import finetune_origin
+
         f = json.loads(ftm.read_text())
         try:
-            spec = load_planner(ftm.parent / "baseline_ft_rl" / f["weights"])[0]
+            spec, meta = load_planner(ftm.parent / "baseline_ft_rl" / f["weights"])
             out["ft_margin"] = MarginGatedPlanner(out["generalist"], spec.eval(), float(f["margin_min"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{ftm}: field 'weights' or 'margin_min' missing or wrong ({exc}); rerun "
                              "benchmarks/heldout_choice.py on this run") from None
+        origin = meta.get("finetuned", {}).get("from")  # None: kept before origins were recorded (2026-12-23)
+        if origin is not None and origin != finetune_origin(gen, json.loads((run / "mine" / "manifest.json")
+                                                                               .read_text())["rl_index"]):
+            raise ValueError(f"{ftm}: its fine-tuned model started from another generalist or RL set than this "
+                             "run's; rerun benchmarks/heldout_choice.py on this run")
     online = run / "refine_online"
     if (online / "ID4" / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
         ens_on, _ = load_ensemble(gen, online / "ID4" / "adapters.safetensors")
