@@ -866,7 +866,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "pdm_closed (through the same tracker as the learned ones), or a planner class as "
                           "module:Class (built as Class(vocabulary of data/default), untrained)")
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
-                                   "and r2se_online once r2se refine --online has run")
+                                   "r2se_online once r2se refine --online has run, and ft_margin once "
+                                   "benchmarks/heldout_choice.py has kept its choice")
     pcl.add_argument("--run-planners", nargs="+", metavar="NAME",
                      help="with --run: only these of its planners (ego_mlp, generalist, r2se, r2se_online, ft_margin)")
     pcl.add_argument("--preset", default="default", choices=["smoke", "default", "long"],
