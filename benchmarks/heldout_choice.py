@@ -110,15 +110,15 @@ def study(run: Path, data: Path, lrs: tuple | None, test: bool) -> dict:
                "heldout_forget": float(np.mean(ph < oh["g"] - 1e-9)), "heldout_share": float(uh.mean()),
                "heldout_per_scene": ph.tolist()}
         if test:
-            pt, ut = F.apply(name, ot, np.ones(len(ot["g"]), dtype=bool), params[name], gc)
+            pt = F.apply(name, ot, np.ones(len(ot["g"]), dtype=bool), params[name], gc)[0]
             row.update(test_PDMS=pt.mean(), test_forget=float(np.mean(pt < ot["g"] - 1e-9)),
                        test_per_scene=pt.tolist())
         res["systems"][name] = row
     s = res["systems"]
     pick_ft = s["FT M"]["heldout_PDMS"] > s["R2SE"]["heldout_PDMS"] and s["FT M"]["heldout_forget"] <= gc.forget_budget
     res["pick"] = "FT M" if pick_ft else "R2SE"
-    lr, (_, _, mmin) = params["FT M"]
-    ex.write_ft_margin_gate(lr, mmin, {"val_PDMS": s["FT M"]["val_PDMS"], "heldout": {
+    lr, (sigma, _, mmin) = params["FT M"]
+    ex.write_ft_margin_gate(lr, mmin, closed=sigma >= 1, extra={"val_PDMS": s["FT M"]["val_PDMS"], "heldout": {
         "data": str(data), "scenes": len(oh["g"]), "PDMS": s["FT M"]["heldout_PDMS"],
         "forget": s["FT M"]["heldout_forget"], "R2SE_PDMS": s["R2SE"]["heldout_PDMS"],
         "ID1_PDMS": res["heldout_ID1"], "pick": res["pick"]}})  # closed loop's ft_margin planner reads it

@@ -274,7 +274,8 @@ class Experiments:
 
     def finetuned_planner(self, method: str, lr: float, ewc_lambda: float = 0.0):
         """The planner of one fine-tuning grid point (``method`` in ``FT_NAMES``), read from its kept weights, or
-        trained (same seed, same model) and kept when a grid point made before 2026-12-24 has none."""
+        trained (same seed, same model) and kept when none are kept or they started from another generalist or
+        RL set."""
         from r2se.planner.imitation import load_planner
 
         out = self.out / f"baseline_{method}"
@@ -295,16 +296,18 @@ class Experiments:
     def _finetune_origin(self) -> dict:
         return finetune_origin(self.r.generalist_path, self.man["rl_index"])
 
-    def write_ft_margin_gate(self, lr: float, margin_min: float, extra: dict | None = None) -> Path:
+    def write_ft_margin_gate(self, lr: float, margin_min: float, extra: dict | None = None,
+                             closed: bool = False) -> Path:
         """Keep the choice of the fine-tuned specialist behind its margin (``ft_rl`` at ``lr``, playing where
-        M_ft > ``margin_min`` nats, both chosen on val) as ``experiments/ft_margin_gate.json``, so that closed
-        loop drives it (:func:`r2se.closedloop.planners.run_planners`, planner ``ft_margin``)."""
+        M_ft > ``margin_min`` nats, both chosen on val; ``closed``: val chose the closed gate, so it never plays)
+        as ``experiments/ft_margin_gate.json``, so that closed loop drives it
+        (:func:`r2se.closedloop.planners.run_planners`, planner ``ft_margin``)."""
         weights = self.out / "baseline_ft_rl" / f"lr{lr:g}_lambda0.safetensors"
         if not weights.exists():
             raise FileNotFoundError(f"{weights}: no kept fine-tuned weights; Experiments.finetuned_planner('ft_rl', "
                                     f"{lr:g}) trains them")
         rec = {"format": "r2se.ft_margin_gate/1", "method": "ft_rl", "lr": float(lr), "margin_min": float(margin_min),
-               "weights": weights.name, "chosen_on": "val", **(extra or {})}
+               "closed": bool(closed), "weights": weights.name, "chosen_on": "val", **(extra or {})}
         path = self.out / "ft_margin_gate.json"
         atomic_write_bytes(path, json.dumps(rec, indent=2, default=float).encode())
         return path

@@ -344,6 +344,7 @@ def test_margin_gated_planner_hand_values():
     assert torch.equal(out.log_probs[0], spec.lp[0]) and torch.equal(out.log_probs[1:], gen.lp[1:])
     assert out.log_probs.argmax(-1).tolist() == [1, 1, 2]
     assert MarginGatedPlanner(gen, spec, 0.2)(obs).aux["use_specialist"].numpy().tolist() == [1.0, 0.0, 1.0]
+    assert MarginGatedPlanner(gen, spec, float("inf"))(obs).aux["use_specialist"].sum() == 0  # the closed gate
     with pytest.raises(ValueError, match="margin_min"):
         MarginGatedPlanner(gen, spec, -1.0)
     other = _FixedPolicy([[1 / 3] * 3] * 3)

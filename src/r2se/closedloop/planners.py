@@ -40,13 +40,13 @@ def run_planners(run_dir: str | Path) -> dict:
     ftm = run / "experiments" / "ft_margin_gate.json"  # benchmarks/heldout_choice.py keeps FT M's val choice here
     if ftm.exists():
         from r2se.expansion.gate import MarginGatedPlanner
-
         from r2se.experiments import finetune_origin
 
         f = json.loads(ftm.read_text())
         try:
             spec, meta = load_planner(ftm.parent / "baseline_ft_rl" / f["weights"])
-            out["ft_margin"] = MarginGatedPlanner(out["generalist"], spec.eval(), float(f["margin_min"]))
+            mmin = float("inf") if f.get("closed") else float(f["margin_min"])  # val closed the gate: never plays
+            out["ft_margin"] = MarginGatedPlanner(out["generalist"], spec.eval(), mmin)
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{ftm}: field 'weights' or 'margin_min' missing or wrong ({exc}); rerun "
                              "benchmarks/heldout_choice.py on this run") from None

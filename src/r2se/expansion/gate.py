@@ -187,7 +187,6 @@ class R2SEPlanner(Planner):
         return PlannerOutput(cand, log_probs, aux)
 
 
-
 class MarginGatedPlanner(Planner):
     """A whole second planner (e.g. the generalist fine-tuned with R2SE's RL objective, ``r2se experiments``'
     ``ft_rl`` row) behind its own preference margin over the generalist's plan (not in the paper):
@@ -195,7 +194,8 @@ class MarginGatedPlanner(Planner):
         use = M_s > margin_min,   M_s = log pi_s(a_s) - log pi_s(a_gen)   [nats]
 
     with a_s and a_gen the two planners' top vocabulary plans; the scene gets the specialist's policy where
-    ``use``, the generalist's elsewhere. Both must score the same vocabulary."""
+    ``use``, the generalist's elsewhere. Both must score the same vocabulary. ``margin_min`` = inf is the gate
+    closed (the generalist everywhere), as val may choose it."""
 
     name = "ft_margin"
 
@@ -207,8 +207,8 @@ class MarginGatedPlanner(Planner):
         if vg is None or vs is None or vg.shape != vs.shape or not torch.equal(vg, vs):
             raise ValueError("MarginGatedPlanner: the two planners' vocabularies differ; fine-tune the specialist "
                              "from this generalist")
-        if not np.isfinite(margin_min) or margin_min < 0:
-            raise ValueError(f"MarginGatedPlanner: margin_min = {margin_min} must be a finite number >= 0 [nats]")
+        if np.isnan(margin_min) or margin_min < 0:
+            raise ValueError(f"MarginGatedPlanner: margin_min = {margin_min} must be a number >= 0 [nats] (inf: closed)")
         self.generalist, self.specialist, self.margin_min = generalist, specialist, float(margin_min)
 
     @property
@@ -222,6 +222,7 @@ class MarginGatedPlanner(Planner):
         use = margin > self.margin_min
         log_probs = torch.where(use[:, None], s.log_probs, g.log_probs)
         return PlannerOutput(g.candidates, log_probs, {"margin": margin.float(), "use_specialist": use.float()})
+
 
 def choose_fallback(first_pdms: np.ndarray, first_use: np.ndarray, pdms_generalist: np.ndarray,
                     candidates: dict, forget_budget: float | None) -> object | None:
