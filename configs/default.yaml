@@ -23,3 +23,6 @@ refine:
 gate: {tail: gpd, specialist_when: cdf_above, fit_on: val, choose_sigma: true, forget_budget: 0.02,
        doubt_grid: [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5],
        margin_grid: [0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1, 1.5, 2]}
+# the second specialist (the whole planner fine-tuned with the RL objective, behind its margin) and the pick
+# between it and ID0 on data/default-heldout (built on demand); docs/refinement.md
+finetune: {enabled: true, lr: 5.0e-5, pick_on: heldout}

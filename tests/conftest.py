@@ -34,9 +34,11 @@ def rng():
 
 @pytest.fixture(scope="session")
 def smoke_data(tmp_path_factory):
-    """The smoke preset of the embedded benchmark (seed 0), built once per test session. Read-only."""
+    """The smoke preset of the embedded benchmark (seed 0), built once per test session, with its held-out sample
+    beside it (``smoke-heldout``, which a run on this benchmark picks its specialist on). Read-only."""
     from r2se.bench.build import build
 
     out = tmp_path_factory.mktemp("smoke_session") / "smoke"
     build("smoke", out, seed=0, workers=2, progress=False)
+    build("smoke-heldout", out.with_name("smoke-heldout"), seed=0, workers=2, progress=False)
     return out

@@ -41,6 +41,40 @@ def test_run_writes_every_stage_and_the_report(smoke_run):
     assert list((smoke_run / "report").glob("scene_*.png"))
 
 
+def test_run_finetunes_a_second_specialist_and_picks_on_the_heldout_sample(smoke_run, smoke_data):
+    """The finetune stage keeps the fine-tuned planner with its origin; calibrate chooses its margin on val and
+    picks ID0 or FT_M on the held-out sample beside the benchmark; evaluate scores FT, FT_M and the pick."""
+    import csv
+
+    from r2se.experiments import finetune_origin
+    from r2se.planner.checkpoint import read_checkpoint
+
+    meta = read_checkpoint(smoke_run / "finetune" / "model.safetensors")[2]
+    rl = json.loads((smoke_run / "mine" / "manifest.json").read_text())["rl_index"]
+    assert meta["finetuned"]["from"] == finetune_origin(smoke_run / "pretrain" / "generalist" / "model.safetensors", rl)
+    assert meta["finetuned"]["method"] == "ft_rl" and meta["finetuned"]["lr"] == 5e-5
+    sp = json.loads((smoke_run / "calibrate" / "specialist.json").read_text())
+    held = json.loads((smoke_data.with_name("smoke-heldout") / "manifest.json").read_text())
+    assert sp["picked_on"] == "heldout" and sp["heldout"]["scenes"] == held["scenes"]["val"]
+    assert sp["picked"] in ("ID0", "FT_M") and sp["closed"] == (sp["margin_min"] is None)
+    h = sp["heldout"]  # the pick rule on the recorded held-out numbers
+    assert (sp["picked"] == "FT_M") == (h["PDMS_FT_M"] > h["PDMS_ID0"] and h["forget_FT_M"] <= sp["forget_budget"])
+    assert (smoke_run / "derived-heldout" / "features").is_dir()  # the given benchmark's sibling is never written to
+    s = json.loads((smoke_run / "report" / "summary.json").read_text())
+    assert s["pick"] == s[sp["picked"]] and s["specialist"]["picked"] == sp["picked"]
+    rows = list(csv.DictReader(open(smoke_run / "evaluate" / "ft_gate.csv", newline="")))
+    share = sum(r["use_ft"] == "1" for r in rows) / len(rows)
+    assert (share == 0) if sp["closed"] else all((float(r["ft_margin"]) > sp["margin_min"]) == (r["use_ft"] == "1")
+                                                 for r in rows)
+    assert "so the run picked" in (smoke_run / "report" / "report.md").read_text()
+    # closed loop and CARLA drive both: ft_margin and pick (r2se or ft_margin, as picked)
+    from r2se.closedloop.planners import run_planners
+
+    found = run_planners(smoke_run)
+    assert found["pick"] is (found["ft_margin"] if sp["picked"] == "FT_M" else found["r2se"])
+    assert found["ft_margin"].margin_min == (float("inf") if sp["closed"] else sp["margin_min"])
+
+
 def test_rerun_skips_finished_stages(smoke_run, smoke_data):
     before = json.loads((smoke_run / "report" / "summary.json").read_text())
     stamps = {st: (smoke_run / st / "done.json").stat().st_mtime_ns for st in STAGES if st != "report"}
@@ -115,7 +149,7 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
     assert main(["closedloop", "--run", str(smoke_run), "--planners", "--preset", "smoke", "--out", str(out),
                  "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == ["ego_mlp", "generalist", "r2se", "r2se_online"]
+    assert list(summary) == ["ego_mlp", "generalist", "r2se", "ft_margin", "r2se_online"]  # pick only when named
 
 
 def test_carla_check_drives_a_run_planner_through_the_adapter(smoke_run, tmp_path, capsys):
@@ -238,6 +272,8 @@ def test_preset_uses_its_config_file():
     ("ablations=1", "field 'ablations' = 1: expected true or false"),
     ("refine.imitation_on_hard=0", "expected true or false"),
     ("refine.nope=1", "unknown field 'refine.nope'"),
+    ("finetune.lr=0", "finetune.lr = 0"),
+    ("finetune.pick_on=test", "finetune.pick_on = 'test'"),
 ])
 def test_bad_values_are_named_before_any_work(override, needle, tmp_path, capsys):
     assert main(["run", "--set", override, "--out", str(tmp_path / "x")]) == 2
@@ -364,9 +400,14 @@ def test_experiments_rows_and_resume(smoke_run, tmp_path):
         # its weights are kept: the planner read back plays the grid point's val plans
         assert (run / "experiments" / "baseline_ft_rl" / f"lr{lr:g}_lambda0.safetensors").exists()
         assert np.array_equal(ex._plans(ex.finetuned_planner("ft_rl", lr), ex.val)["choice"], val_plans)
-    # a kept choice of FT behind its margin makes closed loop drive it (planner ft_margin)
+    # the finetune stage's model is this grid point's (same seed, same objective): the same val plans
+    assert np.array_equal(ex._plans(ex.r.finetuned(), ex.val)["choice"], ex._plans(ex.finetuned_planner("ft_rl", 5e-5),
+                                                                                    ex.val)["choice"])
+    # on a run without the finetune stage, a kept choice of FT behind its margin makes closed loop drive it
     from r2se.closedloop.planners import planner_key, run_planners
     from r2se.planner.imitation import observation
+
+    (run / "calibrate" / "specialist.json").unlink()
 
     ex.write_ft_margin_gate(FT_LR_GRID[0], 0.5, {"pick": "FT M"})
     found = run_planners(run)

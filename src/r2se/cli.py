@@ -574,7 +574,8 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         unknown = [n for n in args.run_planners or [] if n not in found]
         if unknown:
             raise BadInput(f"--run-planners: {unknown[0]!r} is not a planner of {args.run}; it has {', '.join(found)}")
-        raw.update({n: p for n, p in found.items() if not args.run_planners or n in args.run_planners})
+        # pick is r2se or ft_margin under another name: driven only when --run-planners names it
+        raw.update({n: p for n, p in found.items() if (n in args.run_planners if args.run_planners else n != "pick")})
     device = args.device or "cpu"
     if device != "cpu":  # a missing GPU is named here, before any route is driven (the workers resolve it again)
         from r2se.planner.device import resolve_device
@@ -866,10 +867,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "pdm_closed (through the same tracker as the learned ones), or a planner class as "
                           "module:Class (built as Class(vocabulary of data/default), untrained)")
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
-                                   "r2se_online once r2se refine --online has run, and ft_margin once "
-                                   "benchmarks/heldout_choice.py has kept its choice")
+                                   "r2se_online once r2se refine --online has run, ft_margin (the fine-tuned specialist behind "
+                                   "its margin) and, named in --run-planners, pick (r2se or ft_margin, as the run picked "
+                                   "them on its held-out sample) with the finetune stage")
     pcl.add_argument("--run-planners", nargs="+", metavar="NAME",
-                     help="with --run: only these of its planners (ego_mlp, generalist, r2se, r2se_online, ft_margin)")
+                     help="with --run: only these of its planners (ego_mlp, generalist, r2se, r2se_online, ft_margin, "
+                          "pick)")
     pcl.add_argument("--preset", default="default", choices=["smoke", "default", "long"],
                      help="routes per ability and route length: smoke 1 x 8 s, default 20 x 20 s, long 20 x 60 s")
     pcl.add_argument("--routes-per-ability", type=int, help="override the preset's routes per ability")

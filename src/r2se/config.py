@@ -442,20 +442,43 @@ class RefineConfig:
 
 
 @dataclass(frozen=True)
+class FinetuneConfig:
+    """The second specialist (not in the paper): the whole generalist fine-tuned with R2SE's own RL objective
+    on the RL set, behind its preference margin M_ft (docs/refinement.md). The calibrate stage chooses its
+    margin on val, then picks between it and the gated LoRA ensemble (ID0) on a held-out sample."""
+
+    enabled: bool = True
+    # full fine-tuning's lr: 5e-5 was val's choice on 9 of the 10 seeds that tried 5e-5, 2e-4 and 1e-3
+    lr: float = 5e-5
+    # where the pick between ID0 and FT_M is made: "heldout" (a second held-out benchmark's val split:
+    # ``heldout``, or when empty the preset's own ``<preset>-heldout``, built on demand) or "val"
+    pick_on: str = "heldout"
+    heldout: str = ""  # a benchmark folder whose val split is the held-out sample; empty: data/<preset>-heldout
+
+    def __post_init__(self) -> None:
+        if not 0 < self.lr < 1:
+            raise ConfigError(f"finetune.lr = {self.lr}: a learning rate in (0, 1), e.g. 5e-5")
+        if self.pick_on not in ("heldout", "val"):
+            raise ConfigError(f"finetune.pick_on = {self.pick_on!r}: 'heldout' (a larger sample than val) or 'val'")
+        if self.heldout and self.pick_on != "heldout":
+            raise ConfigError(f"finetune.heldout = {self.heldout!r} is read only with finetune.pick_on = 'heldout'")
+
+
+@dataclass(frozen=True)
 class AgentConfig:
     """The CARLA leaderboard agent (``r2se.closedloop.leaderboard.agent``): which planner drives."""
 
     run: str | None = None  # a finished r2se run folder ...
-    planner: str = "r2se"  # ... and which of its planners: generalist | r2se | r2se_online | ft_margin | ego_mlp
+    planner: str = "r2se"  # ... and which of its planners: generalist | r2se | r2se_online | ft_margin | pick | ego_mlp
     checkpoint: str | None = None  # or one planner checkpoint (.safetensors) instead of run + planner
     sensor_seed: int = 0  # seed of the sensor model's noise
 
     def __post_init__(self) -> None:
         if (self.run is None) == (self.checkpoint is None):
             raise ConfigError("give either 'run' (with 'planner') or 'checkpoint', not both or neither")
-        if self.planner not in ("generalist", "r2se", "r2se_online", "ft_margin", "ego_mlp"):
-            raise ConfigError(f"field 'planner' = {self.planner!r}: generalist, r2se, r2se_online, ft_margin or "
-                              "ego_mlp")
+        if self.planner not in ("generalist", "r2se", "r2se_online", "ft_margin", "pick", "ego_mlp"):
+            raise ConfigError(f"field 'planner' = {self.planner!r}: generalist, r2se, r2se_online, ft_margin, pick "
+                              "or ego_mlp")
         if not isinstance(self.sensor_seed, int) or isinstance(self.sensor_seed, bool):
             raise ConfigError(f"field 'sensor_seed' = {self.sensor_seed!r}: an integer")
 

@@ -234,25 +234,10 @@ class Experiments:
         return self._plans(planner, fs)["choice"]
 
     def _plans(self, planner, fs, other: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """A planner's plan on ``fs`` ("choice" [N]); given ``other`` (the generalist's plan [N]), also its
-        preference margin over it ("margin" [N], nats: log pi(choice) - log pi(other), as the gate's M) and its
-        sub-score head's doubt of it ("doubt" [N]: 1 - its predicted PDMS of ``other``, as the gate's D)."""
-        from r2se.expansion.uncertainty import plan_doubt, preference_margin
-        from r2se.planner.imitation import observation
+        """:func:`r2se.expansion.gate.specialist_plans`: "choice" [N], and given ``other``, "margin" and "doubt"."""
+        from r2se.expansion.gate import specialist_plans
 
-        out: dict[str, list] = {"choice": [], "margin": [], "doubt": []}
-        with torch.no_grad():
-            for s in range(0, len(fs), 256):
-                idx = np.arange(s, min(s + 256, len(fs)))
-                o = planner(observation(fs, idx))
-                c = o.log_probs.argmax(1)
-                out["choice"].append(c.numpy())
-                if other is not None:
-                    ot = torch.as_tensor(np.asarray(other)[idx])
-                    out["margin"].append(preference_margin(o.log_probs, c, ot).double().numpy())
-                    if "subscore_logits" in o.aux:
-                        out["doubt"].append(plan_doubt(o.aux["subscore_logits"][None], ot).double().numpy())
-        return {k: np.concatenate(v) for k, v in out.items() if v}
+        return specialist_plans(planner, fs, other)
 
     def _train_finetuned(self, out: Path, method: str, lr: float, ewc_lambda: float):
         """(planner, history) of one fine-tuning on the run's RL set; its weights are kept next to its grid

@@ -24,7 +24,9 @@ from r2se.machine import describe
 log = logging.getLogger("r2se.report")
 
 KEYS = ("NC", "DAC", "TTC", "C", "EP", "PDMS")
-IDS = ("ID0", "ID1", "ID2", "ID3", "ID4")
+# the paper's roadmap, then r2se's second specialist (the finetune stage): FT always on, FT_M behind its margin, and
+# pick, the one of ID0 and FT_M the calibrate stage picked on a held-out sample
+IDS = ("ID0", "ID1", "ID2", "ID3", "ID4", "FT", "FT_M", "pick")
 BASELINE_ROWS = ("constant_velocity", "ego_mlp", "expert", "pdm_closed")
 
 
@@ -202,6 +204,9 @@ def write_report(run) -> dict:
                        "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
     summary["seed"] = run.cfg.seed
     summary["planner"] = run.cfg.planner
+    spec = run.specialist()
+    if spec is not None:
+        summary["specialist"] = {k: v for k, v in spec.items() if k != "format"}
     from r2se.planner.checkpoint import git_commit
 
     summary["git_commit"] = git_commit()
@@ -209,8 +214,9 @@ def write_report(run) -> dict:
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
     _plots(run, out, summary, tokens, rows, s1, s4)
     pics = "\n".join(f"![{p.stem}]({p.name})" for p in sorted(out.glob("scene_*.png")))
-    atomic_write_bytes(out / "report.md", (markdown(summary) + "\nMost improved / degraded test scenes (ID0 vs ID1; "
-                       "plans: generalist, specialist):\n\n" + pics + "\n").encode())
+    atomic_write_bytes(out / "report.md", (markdown(summary) + "\nMost improved / degraded test scenes (ID0 vs ID1, or "
+                       "ID4 vs ID1 where the gate kept the generalist everywhere; plans: generalist, specialist):\n\n"
+                       + pics + "\n").encode())
     return summary
 
 
@@ -305,8 +311,11 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
     atomic_savefig(fig, out / "sigma_sweep.png")
     plt.close(fig)
     d0 = np.array([rows["ID0"][t]["PDMS"] for t in tokens]) - s1["PDMS"]
+    if not np.any(np.abs(d0) > 1e-9):  # the gate kept the generalist everywhere: show what the specialist would change
+        d0 = s4["PDMS"] - s1["PDMS"]
     order = np.argsort(d0, kind="stable")
-    picks = [("improved", i) for i in order[::-1][:3] if d0[i] > 0] + [("degraded", i) for i in order[:3] if d0[i] < 0]
+    picks = [("improved", i) for i in order[::-1][:3] if d0[i] > 1e-9] + \
+        [("degraded", i) for i in order[:3] if d0[i] < -1e-9]
     gen_plans = {r["token"]: r for r in csv.DictReader(open(run.out / "evaluate" / "gate.csv", newline=""))}
     plans_of = _test_plans(run, gen_plans)
     for n, (what, i) in enumerate(picks):
@@ -374,8 +383,18 @@ def findings(s: dict) -> str:
     if tf:
         out.append(f" Of the {tf['n']} test scenes ID1 fails (PDMS < 0.5), ID0 fixes {tf['fixed_ID0']} and breaks "
                    f"{tf['broken_ID0']} that ID1 passed.")
-    best = max((k for k in IDS if k in s), key=lambda k: s[k]["test"]["PDMS"])
-    out.append(f" Best roadmap row: {best} ({pd(best):.1f}).")
+    sp = s.get("specialist")
+    if sp and "pick" in s:
+        on = sp.get("heldout", sp.get("val", {}))
+        out.append(f" The second specialist, the whole planner fine-tuned with the same objective behind its margin "
+                   f"(FT_M), scores {pd('FT_M'):.1f} (FT always on {pd('FT'):.1f}, forget "
+                   f"{100 * s['shifts']['FT']['forget_rate']:.1f} %). On the {sp['picked_on']} sample "
+                   f"({on.get('scenes', '?')} scenes) ID0 scored {100 * on.get('PDMS_ID0', float('nan')):.1f} and FT_M "
+                   f"{100 * on.get('PDMS_FT_M', float('nan')):.1f} (forget {100 * on.get('forget_FT_M', float('nan')):.1f} "
+                   f"%), so the run picked {sp['picked']}: {pd('pick'):.1f} on test ({pd('pick') - pd('ID1'):+.1f} over "
+                   f"ID1).")
+    best = max((k for k in IDS if k in s and k != "pick"), key=lambda k: s[k]["test"]["PDMS"])
+    out.append(f" Best row on test (known only after the fact): {best} ({pd(best):.1f}).")
     return "".join(out)
 
 
@@ -390,7 +409,9 @@ def markdown(s: dict) -> str:
     lines = [f"# R2SE run report (seed {s.get('seed')})", "", findings(s), "",
              f"Refined planner: `{planner}` (ID1: it as pretrained; 'generalist' below means this planner).", "",
              "Roadmap (x100): ID1 IL | ID2 IL + GRPO-cost | ID3 GRPO-cost + RL, no IL | ID4 IL + cost + RL | "
-             "ID0 ID4 + expansion", "", "**test**", ""]
+             "ID0 ID4 + expansion" + (" | FT the whole planner fine-tuned with the RL objective | FT_M FT behind its "
+                                       "margin | pick ID0 or FT_M, picked on the held-out sample" if "pick" in s else ""),
+             "", "**test**", ""]
     lines += _table({k: s[k]["test"] for k in IDS if k in s})
     lines += ["", "**hard subset of test**", ""]
     lines += _table({k: s[k]["hard"] for k in IDS if k in s})
@@ -563,7 +584,8 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
 
 
 # ID3 - ID1 and ID4 - ID3 (no imitation kept, and what keeping it adds) since 2026-12-22
-PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"), ("ID3", "ID1"), ("ID4", "ID3"))
+PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"), ("ID3", "ID1"), ("ID4", "ID3"),
+         ("FT_M", "ID0"), ("pick", "ID1"), ("pick", "ID0"))  # the last three where the runs have a finetune stage
 # the oracle gate (per scene the better of ID1 and ID4) minus ID1: the upper bound of ID0 - ID1 (2026-12-22)
 ORACLE_PAIR = "oracle gate - ID1"
 

@@ -1,6 +1,6 @@
 """``r2se run``: the whole R2SE pipeline on an embedded benchmark preset, stage by stage.
 
-    data -> pretrain -> mine -> refine -> calibrate -> evaluate -> report
+    data -> pretrain -> mine -> refine -> finetune -> calibrate -> evaluate -> report
 
 Each stage writes ``<out>/<stage>/`` with its artifact, its ``config.json`` and a ``done.json``
 marker carrying a key of its config and inputs. A rerun skips stages whose marker matches;
@@ -11,6 +11,8 @@ rerun reaches the same final numbers.
 Roadmap variants (the paper's Table "Roadmap from Hydra-MDP to R2SE-MDP"):
   ID1 IL (the generalist) | ID2 IL + GRPO-cost (no reward term) | ID3 GRPO-cost + GRPO-RL (no IL)
   ID4 IL + cost + RL (specialist always on) | ID0 = ID4 + self-aware expansion (the gate)
+and, not in the paper (``finetune``; docs/refinement.md): FT the whole generalist fine-tuned with the same
+RL objective | FT_M = FT behind its preference margin | pick = ID0 or FT_M, whichever a held-out sample picks
 """
 
 from __future__ import annotations
@@ -28,16 +30,17 @@ import numpy as np
 import torch
 
 from r2se import pipeline
-from r2se.config import (ConfigError, GateConfig, MineConfig, PretrainConfig, RefineConfig, from_dict, load_config,
-                         to_dict)
+from r2se.config import (ConfigError, FinetuneConfig, GateConfig, MineConfig, PretrainConfig, RefineConfig, from_dict,
+                         load_config, to_dict)
 from r2se.data.io import atomic_save_npy, atomic_write_bytes
 from r2se.planner.registry import check_spec
 
 log = logging.getLogger("r2se.run")
-STAGES = ("data", "pretrain", "mine", "refine", "calibrate", "evaluate", "report")
+STAGES = ("data", "pretrain", "mine", "refine", "finetune", "calibrate", "evaluate", "report")
 VARIANTS = {"ID4": {}, "ID2": {"w_reward": 0.0}, "ID3": {"alpha_pretrain": 0.0}}
-# stages recomputed from scratch when redone (pretrain and refine resume from their checkpoints instead)
-STATELESS_STAGES = ("mine", "calibrate", "evaluate", "report")
+# stages recomputed from scratch when redone (pretrain and refine resume from their checkpoints instead; finetune
+# trains again from the generalist, about 2.5 min on the default preset)
+STATELESS_STAGES = ("mine", "finetune", "calibrate", "evaluate", "report")
 
 
 @dataclass(frozen=True)
@@ -57,13 +60,14 @@ class RunConfig:
     mine: MineConfig = field(default_factory=MineConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     gate: GateConfig = field(default_factory=GateConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)  # the second specialist and the held-out pick
     ablations: bool = True  # also refine ID2 and ID3
     sigma_sweep: tuple[float, ...] = (0.05, 0.25, 0.5, 0.75, 0.9, 0.95)
     workers: int = 0  # 0: one per core
 
     def __post_init__(self) -> None:
         for name, cls in (("pretrain", PretrainConfig), ("mine", MineConfig), ("refine", RefineConfig),
-                          ("gate", GateConfig)):
+                          ("gate", GateConfig), ("finetune", FinetuneConfig)):
             if isinstance(getattr(self, name), dict):
                 object.__setattr__(self, name, from_dict(cls, getattr(self, name), name))
         object.__setattr__(self, "sigma_sweep", tuple(float(s) for s in self.sigma_sweep))
@@ -225,7 +229,7 @@ class Run:
         c = self.cfg
         parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [_keyed(c.pretrain), c.planner],
                  "mine": [to_dict(c.mine)], "refine": [_keyed(c.refine), c.ablations],
-                 "calibrate": [_gate_keyed(c.gate)], "evaluate": [_gate_keyed(c.gate), c.sigma_sweep], "report": [1]}
+                 "finetune": [to_dict(c.finetune)], "calibrate": [_gate_keyed(c.gate)], "evaluate": [_gate_keyed(c.gate), c.sigma_sweep], "report": [1]}
         return parts[stage]
 
     def _marker(self, stage: str) -> dict | None:
@@ -584,6 +588,151 @@ class Run:
                    progress=self.progress, hard_index=hard)
         return {}
 
+    def stage_finetune(self) -> dict:
+        """The second specialist: every weight of the generalist fine-tuned with R2SE's own RL objective on the
+        RL set (``r2se.refine.baselines.finetune``, method ``ft_rl``, at ``finetune.lr``), kept as
+        ``finetune/model.safetensors`` with the SHA-256 of the generalist and RL set it started from."""
+        from r2se.experiments import finetune_origin
+        from r2se.planner.checkpoint import read_checkpoint, save_checkpoint
+        from r2se.refine import baselines as B
+
+        fc = self.cfg.finetune
+        if not fc.enabled:
+            log.info("finetune: off (finetune.enabled = false): ID0 is the only specialist")
+            return {"enabled": False}
+        if self.own_plans:
+            log.warning("finetune: skipped: the %s planner samples its own plans, and the fine-tuned specialist's "
+                        "objective and margin need a shared vocabulary; ID0 is the only specialist", self.cfg.planner)
+            return {"enabled": False, "skipped": "a planner with its own plans"}
+        man = self.manifest()
+        rl, hard = np.asarray(man["rl_index"]), np.asarray(man["hard_index"])
+        planner, hist = B.finetune("ft_rl", self.cfg.refine, self.generalist_path, self.features("train"), rl,
+                                   self.train_scores(), hard, lr=fc.lr, ewc_lambda=0.0, progress=self.progress)
+        meta = {k: v for k, v in read_checkpoint(self.generalist_path)[2].items() if k != "format"} | {
+            "finetuned": {"method": "ft_rl", "lr": fc.lr, "ewc_lambda": 0.0, "history": hist,
+                          "from": finetune_origin(self.generalist_path, rl)}}
+        (self.out / "finetune").mkdir(parents=True, exist_ok=True)
+        save_checkpoint(self.out / "finetune" / "model.safetensors", planner, meta)
+        log.info("finetune: the whole planner fine-tuned on %d RL scenes at lr %g (%d epochs)", len(rl), fc.lr,
+                 len(hist))
+        return {"enabled": True, "lr": fc.lr, "rl_scenes": int(len(rl)), "last_epoch": hist[-1] if hist else {}}
+
+    def finetuned(self):
+        """The fine-tuned specialist of the finetune stage (``finetune/model.safetensors``), or None when it is off."""
+        from r2se.planner.imitation import load_planner
+
+        path = self.out / "finetune" / "model.safetensors"
+        if not path.exists():
+            return None
+        return load_planner(path)[0].eval()
+
+    def heldout_dir(self) -> tuple[Path | None, Path | None, str]:
+        """(benchmark folder, derived-cache folder, why) of the held-out sample the calibrate stage picks on:
+        ``finetune.heldout`` as given (verified, never written to), else ``<data>-heldout`` built on demand from
+        the preset's held-out preset (``default-heldout``) with the run's data seed; (None, None, why) when
+        there is none (a benchmark the run did not build, or a preset without one): the pick falls back to val."""
+        from r2se.bench.build import PRESETS, build, verify_benchmark
+
+        fc = self.cfg.finetune
+        if fc.pick_on == "val":
+            return None, None, "finetune.pick_on = 'val'"
+        if fc.heldout:
+            d = Path(fc.heldout)
+            if not (d / "manifest.json").exists():
+                raise ConfigError(f"finetune.heldout = {fc.heldout!r}: no benchmark there ({d / 'manifest.json'} is "
+                                  "missing); give a folder built by `r2se data build` (its val split is the held-out "
+                                  "sample), or leave it empty for the preset's own held-out sample")
+            man = verify_benchmark(d)
+            if man["scenes"].get("val", 0) < 1:
+                raise ConfigError(f"{d}/manifest.json: split 'val' is empty; finetune.heldout needs a benchmark with "
+                                  "val scenes (the held-out sample)")
+            return d, self.out / "derived-heldout", f"finetune.heldout = {fc.heldout}"
+        name = f"{self.cfg.preset}-heldout"
+        if name not in PRESETS:
+            return None, None, f"preset {self.cfg.preset} has no held-out preset and finetune.heldout is empty"
+        d = self.cfg.data_dir.with_name(self.cfg.data_dir.name + "-heldout")
+        mp = d / "manifest.json"
+        if self.uses_foreign_data():  # a benchmark the run did not build: its held-out sibling is used if it is there
+            if not mp.exists():
+                return None, None, (f"the run uses a benchmark it did not build and there is no {d} beside it "
+                                    f"(`r2se data build --preset {name} --out {d}`), and finetune.heldout is empty")
+            man, main_seed = verify_benchmark(d), json.loads((self.cfg.data_dir / "manifest.json").read_text()).get("seed")
+            if man.get("preset") != name or man.get("seed") != main_seed:
+                raise ConfigError(f"{mp}: preset {man.get('preset')!r}, seed {man.get('seed')}; the held-out sample "
+                                  f"beside {self.cfg.data_dir} must be preset {name!r} with its seed {main_seed}; "
+                                  "rebuild it, or set finetune.heldout (or finetune.pick_on=val)")
+            log.info("held-out sample: %s (beside the given benchmark; derived caches in %s)", d,
+                     self.out / "derived-heldout")
+            return d, self.out / "derived-heldout", f"{name} beside the given benchmark"
+        if mp.exists() and json.loads(mp.read_text()).get("seed") != self.cfg.data_seed:
+            raise ConfigError(f"{mp}: this held-out sample was built with another seed than data_seed "
+                              f"{self.cfg.data_seed}; remove {d} to rebuild it, or set finetune.heldout")
+        log.info("held-out sample: %s (preset %s, built when missing)", d, name)
+        build(name, d, seed=self.cfg.data_seed, workers=self.workers, progress=self.progress)
+        return d, d / "derived", f"preset {name}"
+
+    def choose_specialist(self, ov: dict, g: np.ndarray, use_val: np.ndarray, sp: np.ndarray, tail, gate_params
+                          ) -> dict | None:
+        """FT_M's margin chosen on val, then the pick between ID0 and FT_M on the held-out sample (or val).
+        ``ov``: the ensemble's val outputs; ``g`` / ``sp``: val PDMS [N] of the generalist's / ID4's plan;
+        ``use_val``: the chosen gate on val; ``tail``: its tail model; ``gate_params``: (sigma, doubt_min,
+        margin_min). None when there is no fine-tuned specialist."""
+        from r2se.expansion.gate import choose_margin_gate, decide, forget_rate, pick_system, specialist_plans
+
+        ft = self.finetuned()
+        if ft is None:
+            return None
+        gc = self.cfg.gate
+        g, sp = np.asarray(g, dtype=np.float64), np.asarray(sp, dtype=np.float64)
+        val = self.features("val")
+        n = np.arange(len(val))
+        fv = specialist_plans(ft, val, ov["generalist_choice"])
+        ft_val = self.split_scores("val")[n, fv["choice"], 6].astype(np.float64)
+        mmin = choose_margin_gate(ft_val, g, fv["margin"], gc)
+        ftm_val = np.where(fv["margin"] > mmin, ft_val, g)
+        r2se_val = np.where(use_val, sp, g)
+        rec = {"format": "r2se.specialist/1", "method": "ft_rl", "lr": self.cfg.finetune.lr, "weights": "model.safetensors",
+               "closed": bool(np.isinf(mmin)), "margin_min": None if np.isinf(mmin) else mmin,
+               "forget_budget": gc.forget_budget,
+               "val": {"scenes": int(len(n)), "PDMS_ID1": float(g.mean()), "PDMS_ID0": float(r2se_val.mean()),
+                       "PDMS_FT": float(ft_val.mean()), "PDMS_FT_M": float(ftm_val.mean()),
+                       "forget_ID0": forget_rate(r2se_val, g), "forget_FT_M": forget_rate(ftm_val, g),
+                       "share_FT_M": float(np.mean(fv["margin"] > mmin))}}
+        d, derived, why = self.heldout_dir()
+        if d is None:
+            log.warning("pick: no held-out sample (%s): ID0 and FT_M are compared on val, where their settings were "
+                        "chosen (optimistic; see docs/refinement.md)", why)
+            rec.update(picked_on="val", why=why)
+            a, b, base = r2se_val, ftm_val, g
+        else:
+            fs = pipeline.features(d, "val", self.cfg.pretrain.sensor_seed, workers=self.workers, progress=self.progress,
+                                   derived=derived)
+            sc = pipeline.score_cache(d, self.vocab(), "val", fs.tokens, workers=self.workers, progress=self.progress,
+                                      derived=derived)
+            nh = np.arange(len(fs))
+            oh = self.members_outputs(self.ensemble("ID4"), fs)
+            gh = sc[nh, oh["generalist_choice"], 6].astype(np.float64)
+            use_h = decide(tail.cdf(oh["uncertainty"]), gate_params[0], gc.specialist_when, oh.get("doubt"),
+                           gate_params[1], oh.get("margin"), gate_params[2])
+            a = np.where(use_h, sc[nh, oh["specialist_choice"], 6], gh)
+            fh = specialist_plans(ft, fs, oh["generalist_choice"])
+            b = np.where(fh["margin"] > mmin, sc[nh, fh["choice"], 6], gh)
+            base = gh
+            rec.update(picked_on="heldout", why=why, heldout={
+                "data": d.as_posix(), "scenes": int(len(nh)), "PDMS_ID1": float(gh.mean()), "PDMS_ID0": float(a.mean()),
+                "PDMS_FT_M": float(b.mean()), "forget_ID0": forget_rate(a, gh), "forget_FT_M": forget_rate(b, gh),
+                "share_ID0": float(use_h.mean()), "share_FT_M": float(np.mean(fh["margin"] > mmin))})
+        rec["picked"] = "FT_M" if pick_system(a, b, base, gc.forget_budget) else "ID0"
+        log.info("pick on %s (%d scenes): ID0 %.4f (forget %.1f %%), FT_M %.4f (forget %.1f %%, margin_min %s): %s",
+                 rec["picked_on"], len(a), a.mean(), 100 * forget_rate(a, base), b.mean(), 100 * forget_rate(b, base),
+                 "closed" if rec["closed"] else f"{mmin:g}", rec["picked"])
+        return rec
+
+    def specialist(self) -> dict | None:
+        """The calibrate stage's choice of the second specialist (``calibrate/specialist.json``), or None."""
+        p = self.out / "calibrate" / "specialist.json"
+        return json.loads(p.read_text()) if p.exists() else None
+
     def ensemble(self, variant: str):
         from r2se.refine.trainer import load_ensemble
 
@@ -633,7 +782,7 @@ class Run:
         ``gate.fit_on = "val"``: the hard cases are the validation scenes that the mining rule (same F,
         eps and ceiling filter) selects for the generalist, held out from refinement; "train": the mined
         training hard cases themselves (in-sample: the adapters were fitted on them)."""
-        from r2se.expansion.gate import choose_gate, gate_grid, sigma_sweep
+        from r2se.expansion.gate import choose_gate, decide, gate_grid, sigma_sweep
         from r2se.expansion.gpd import TAILS, fit_tail
         from r2se.report import plot_gpd
 
@@ -692,13 +841,18 @@ class Run:
                 "val_ID4": float(sp.mean()), "val_oracle": float(np.maximum(g, sp).mean()), "val_sweep": sweep,
                 "hard_val_index": hard_val.tolist() if gc.fit_on == "val" else None}
         _write_json(out / "gate.json", gate)
+        use_val = decide(p, chosen, gc.specialist_when, doubt, doubt_min, margin, margin_min)
+        spec = self.choose_specialist(ov, g, use_val, sp, tails[gc.tail], (chosen, doubt_min, margin_min))
+        if spec is not None:
+            _write_json(out / "specialist.json", spec)
         log.info("gate: tail %s on %d %s hard cases, sigma = %.2f, doubt_min = %.2f, margin_min = %.4g (%s); val PDMS "
                  "ID1 %.4f, ID4 %.4f, gated %.4f", gc.tail, len(u), gc.fit_on, chosen, doubt_min, margin_min,
                  gate["chosen_on"], g.mean(), sp.mean(),
                  next(r["PDMS"] for r in sweep if (r["sigma"], r["doubt_min"], r["margin_min"]) ==
                       (chosen, doubt_min, margin_min)))
         plot_gpd(u, out / "tail_gpd.json", chosen, out / "gpd_fit.png")
-        return {"n_hard": int(len(u)), "u_hard_mean": float(u.mean()), "gpd": fits["gpd"], "sigma": chosen}
+        return {"n_hard": int(len(u)), "u_hard_mean": float(u.mean()), "gpd": fits["gpd"], "sigma": chosen,
+                **({"picked": spec["picked"], "picked_on": spec["picked_on"]} if spec else {})}
 
     def gate_sigma(self) -> float:
         return self.gate_params()[0]
@@ -737,6 +891,21 @@ class Run:
         sigma, doubt_min, margin_min = self.gate_params()
         use = decide(p, sigma, self.cfg.gate.specialist_when, o4.get("doubt"), doubt_min, o4.get("margin"), margin_min)
         learned["ID0"] = {t: (learned["ID4"][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
+        spec, ft = self.specialist(), self.finetuned()
+        if spec is not None and ft is not None:  # the second specialist (FT, FT_M) and the held-out pick
+            from r2se.expansion.gate import specialist_plans
+
+            fp = specialist_plans(ft, fs, o4["generalist_choice"])
+            use_ft = np.zeros(len(tokens), dtype=bool) if spec["closed"] else fp["margin"] > float(spec["margin_min"])
+            learned["FT"] = dict(zip(tokens, voc[fp["choice"]]))
+            learned["FT_M"] = {t: (learned["FT"][t] if use_ft[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
+            learned["pick"] = learned[spec["picked"]]
+            buf = io.StringIO()
+            w = csv.writer(buf)
+            w.writerow(["token", "ft_choice", "ft_margin", "use_ft"])
+            for i, t in enumerate(tokens):
+                w.writerow([t, int(fp["choice"][i]), f"{fp['margin'][i]:.6f}", int(use_ft[i])])
+            atomic_write_bytes(self.out / "evaluate" / "ft_gate.csv", buf.getvalue().encode())
         rows = evaluate_baselines(self.cfg.data_dir, ["constant_velocity", "expert", "pdm_closed"], "test",
                                   self.workers, learned=learned)
         summary = summarize(rows)
@@ -760,7 +929,7 @@ class Run:
         np.savez(pb, tokens=np.array(tokens), ID1=np.stack([learned["ID1"][t] for t in tokens]),
                  ID4=np.stack([learned["ID4"][t] for t in tokens]))
         atomic_write_bytes(out / "plans.npz", pb.getvalue())
-        return {"specialist_share": float(use.mean())}
+        return {"specialist_share": float(use.mean()), **({"picked": spec["picked"]} if spec else {})}
 
     def stage_report(self) -> dict:
         from r2se.report import write_report

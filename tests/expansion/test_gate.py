@@ -6,7 +6,8 @@ import torch
 from scipy import stats
 
 from r2se.config import GateConfig
-from r2se.expansion.gate import choose_sigma, decide, gate_grid, sigma_sweep
+from r2se.expansion.gate import (choose_margin_gate, choose_sigma, decide, forget_rate, gate_grid, pick_system,
+                                 sigma_sweep)
 from r2se.expansion.gpd import TAILS, TailModel, fit_tail
 from r2se.expansion.uncertainty import ensemble_uncertainty
 
@@ -351,3 +352,28 @@ def test_margin_gated_planner_hand_values():
     other.vocabulary = other.vocabulary + 1
     with pytest.raises(ValueError, match="vocabularies differ"):
         MarginGatedPlanner(gen, other, 0.5)
+
+
+def test_choose_margin_gate_hand_values():
+    # four val scenes; the specialist fixes scene 0 (margin 2.0) and breaks scene 3 (margin 0.4)
+    g = np.array([0.0, 1.0, 1.0, 1.0])
+    ft = np.array([1.0, 1.0, 1.0, 0.0])
+    m = np.array([2.0, 0.0, 0.0, 0.4])
+    cfg = GateConfig(margin_grid=(0.3, 0.5, 1.0), forget_budget=0.0)
+    # always on (m = 0): PDMS 0.75, forget 1/4 (over budget); m = 0.3: the same; m = 0.5: PDMS 1.0, forget 0;
+    # m = 1.0: the same PDMS, fewer plays -> the larger margin wins the tie
+    assert choose_margin_gate(ft, g, m, cfg) == 1.0
+    # a specialist that only breaks: the closed gate (inf)
+    assert choose_margin_gate(np.array([0.0, 1.0, 1.0, 0.0]), g, m, cfg) == float("inf")
+    # no budget, and a tie between always on and the margins: the largest margin of the best PDMS
+    assert choose_margin_gate(ft, g, m, GateConfig(margin_grid=(0.3,), forget_budget=None)) == 0.3
+
+
+def test_pick_system_and_forget_rate_hand_values():
+    g = np.array([0.5, 0.5, 0.5, 0.5])
+    assert forget_rate(np.array([0.4, 0.5, 0.6, 0.5]), g) == 0.25
+    a = np.array([0.5, 0.6, 0.5, 0.5])  # mean 0.525
+    b = np.array([0.4, 0.9, 0.5, 0.5])  # mean 0.575, forgets 1 of 4
+    assert pick_system(a, b, g, 0.25) and not pick_system(a, b, g, 0.2) and pick_system(a, b, g, None)
+    assert not pick_system(a, a.copy(), g, None)  # a tie keeps the default
+    assert not pick_system(b, a, g, None)  # lower

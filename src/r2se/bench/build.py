@@ -87,6 +87,9 @@ PRESETS: dict[str, BenchPreset] = {
     # not a run preset: it has no train split
     "default-heldout": BenchPreset("default-heldout", {"train": 0, "val": 9, "test": 0}, episode_s=30.0,
                                    episodes_per_shard=2, first_episode=3),
+    # smoke's held-out sample (val episode 1 per family), so that CI exercises the held-out pick end to end
+    "smoke-heldout": BenchPreset("smoke-heldout", {"train": 0, "val": 1, "test": 0}, episode_s=12.0,
+                                 episodes_per_shard=2, first_episode=1),
 }
 
 

@@ -11,9 +11,10 @@ def run_planners(run_dir: str | Path) -> dict:
     """{name: planner module} for a finished run: ``ego_mlp``, ``generalist`` (the refined planner,
     whatever its class), ``r2se`` (ID0: the
     ID4 ensemble gated by the calibrated tail), once ``r2se refine --online`` has run,
-    ``r2se_online``, and once ``benchmarks/heldout_choice.py`` has kept its choice, ``ft_margin`` (the
-    generalist fine-tuned with the RL objective, behind its preference margin:
-    :class:`r2se.expansion.gate.MarginGatedPlanner`). Raises ValueError naming the folder when it is not a finished run."""
+    ``r2se_online``, and with the finetune stage (or once ``benchmarks/heldout_choice.py`` has kept its choice
+    on a run without it), ``ft_margin`` (the generalist fine-tuned with the RL objective, behind its preference
+    margin: :class:`r2se.expansion.gate.MarginGatedPlanner`) and, with the finetune stage, ``pick`` (``r2se`` or
+    ``ft_margin``, as the calibrate stage picked on the held-out sample). Raises ValueError naming the folder when it is not a finished run."""
     from r2se.config import GateConfig, from_dict
     from r2se.expansion.gate import R2SEPlanner
     from r2se.expansion.gpd import TailModel
@@ -37,8 +38,21 @@ def run_planners(run_dir: str | Path) -> dict:
            "generalist": load_planner(gen)[0]}
     ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")
     out["r2se"] = R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate)
+    spec = run / "calibrate" / "specialist.json"  # the finetune stage's specialist, its margin and the pick
     ftm = run / "experiments" / "ft_margin_gate.json"  # benchmarks/heldout_choice.py keeps FT M's val choice here
-    if ftm.exists():
+    if spec.exists() and (run / "finetune" / "model.safetensors").exists():
+        from r2se.expansion.gate import MarginGatedPlanner
+
+        f = json.loads(spec.read_text())
+        try:
+            mmin = float("inf") if f["closed"] else float(f["margin_min"])
+            ft = load_planner(run / "finetune" / f["weights"])[0].eval()
+            out["ft_margin"] = MarginGatedPlanner(out["generalist"], ft, mmin)
+            out["pick"] = out["ft_margin"] if f["picked"] == "FT_M" else out["r2se"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{spec}: field 'closed', 'margin_min', 'weights' or 'picked' missing or wrong ({exc}); "
+                             f"rerun `r2se run --out {run} --force calibrate`") from None
+    elif ftm.exists():
         from r2se.expansion.gate import MarginGatedPlanner
         from r2se.experiments import finetune_origin
 

@@ -247,3 +247,53 @@ def choose_fallback(first_pdms: np.ndarray, first_use: np.ndarray, pdms_generali
     best = max(r[1] for r in ok)
     tied = [r for r in ok if r[1] >= best - 1e-12]
     return min(tied, key=lambda r: r[3])[0]  # the fewest plays; min keeps the first (None, 0 plays) of equal counts
+
+
+def choose_margin_gate(pdms_specialist: np.ndarray, pdms_generalist: np.ndarray, margin: np.ndarray,
+                       cfg: GateConfig) -> float:
+    """margin_min [nats] of a single specialist behind its own preference margin (:class:`MarginGatedPlanner`),
+    chosen on val arrays [N] by the calibrate stage's rule (:func:`choose_gate` over (0, *``cfg.margin_grid``)
+    with the closed gate competing, under ``cfg.forget_budget``); inf when the closed gate wins."""
+    from dataclasses import replace
+
+    sigma, _, margin_min = choose_on_val(np.ones(len(margin)), pdms_specialist, pdms_generalist,
+                                         replace(cfg, sigma_grid=(0.0,)), None, margin)
+    return float("inf") if sigma >= 1 else float(margin_min)
+
+
+def forget_rate(pdms: np.ndarray, pdms_generalist: np.ndarray) -> float:
+    """The share of scenes whose PDMS [N] is below the generalist's (as the gate's budget counts it)."""
+    return float(np.mean(np.asarray(pdms) < np.asarray(pdms_generalist) - 1e-9))
+
+
+def pick_system(pdms_default: np.ndarray, pdms_challenger: np.ndarray, pdms_generalist: np.ndarray,
+                forget_budget: float | None) -> bool:
+    """True where the challenger replaces the default system, judged on one held-out sample [N]: its mean
+    PDMS is higher and its forget rate against the generalist is within ``forget_budget`` (None: no limit).
+    Ties keep the default."""
+    higher = float(np.mean(pdms_challenger)) > float(np.mean(pdms_default)) + 1e-12
+    within = forget_budget is None or forget_rate(pdms_challenger, pdms_generalist) <= forget_budget + 1e-12
+    return bool(higher and within)
+
+
+def specialist_plans(planner: Planner, fs, other: np.ndarray | None = None, batch: int = 256) -> dict[str, np.ndarray]:
+    """A vocabulary planner's top plan on a feature set ``fs`` ("choice" [N], vocabulary indices); given
+    ``other`` (the generalist's plan [N]), also its preference margin over it ("margin" [N], nats: log pi(choice)
+    - log pi(other), the gate's M) and, with a sub-score head, its doubt of it ("doubt" [N]: 1 - its predicted
+    PDMS of ``other``, the gate's D)."""
+    from r2se.planner.imitation import observation
+
+    out: dict[str, list] = {"choice": [], "margin": [], "doubt": []}
+    planner.eval()
+    with torch.no_grad():
+        for s in range(0, len(fs), batch):
+            idx = np.arange(s, min(s + batch, len(fs)))
+            o = planner(observation(fs, idx))
+            c = o.log_probs.argmax(1)
+            out["choice"].append(c.numpy())
+            if other is not None:
+                ot = torch.as_tensor(np.asarray(other)[idx])
+                out["margin"].append(preference_margin(o.log_probs, c, ot).double().numpy())
+                if "subscore_logits" in o.aux:
+                    out["doubt"].append(plan_doubt(o.aux["subscore_logits"][None], ot).double().numpy())
+    return {k: np.concatenate(v) for k, v in out.items() if v}

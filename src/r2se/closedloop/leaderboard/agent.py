@@ -9,7 +9,7 @@ Run it with Bench2Drive's evaluator (a CARLA 0.9.15 server, Bench2Drive's ``lead
 ``r2se_agent.yaml`` (``examples/r2se_agent.yaml`` in the repository)::
 
     run: runs/default-s0        # a finished r2se run ...
-    planner: r2se               # ... and which of its planners: generalist, r2se, r2se_online, ft_margin, ego_mlp
+    planner: r2se               # ... and which of its planners: generalist, r2se, r2se_online, ft_margin, pick, ego_mlp
     # checkpoint: path/model.safetensors   (instead of run/planner: one planner checkpoint)
     sensor_seed: 0
 
@@ -67,8 +67,8 @@ def planner_from_config(conf: AgentConfig):
         found = run_planners(conf.run)
         if conf.planner not in found:
             raise ConfigError(f"planner {conf.planner!r} not in {conf.run} (has {', '.join(found)}); "
-                              f"r2se_online needs `r2se refine --online --run {conf.run}` first, ft_margin "
-                              f"`benchmarks/heldout_choice.py {conf.run}`")
+                              f"r2se_online needs `r2se refine --online --run {conf.run}` first, ft_margin and "
+                              "pick a run with the finetune stage (finetune.enabled = true)")
         module = found[conf.planner]
     return contract_planner(module, sensor_seed=conf.sensor_seed)
 
