@@ -18,6 +18,11 @@ seeds. The held-out rule that picks a system per run: FT M when its held-out PDM
 forget rate is within ``gate.forget_budget``, R2SE otherwise. ``--test`` also scores the picked system on
 test (only on runs whose test is pre-registered for it: docs/preregistered.md).
 
+Since 2026-12-24 ``r2se run`` does this itself for new runs, at one lr (5e-5): its finetune stage trains the
+fine-tuned model and its calibrate stage picks on ``data/default-heldout`` (``calibrate/specialist.json``,
+docs/pipeline.md). This script stays for the study: it lets FT M choose its lr on val among the grid points a
+run holds, and it reports both systems with intervals.
+
 Each run's FT M choice (lr, margin_min) and its held-out scores are kept in
 ``<run>/experiments/ft_margin_gate.json``; ``r2se closedloop --run <run>`` then drives it as ``ft_margin``.
 The fine-tuned weights are kept in ``<run>/experiments/baseline_ft_rl/lr<lr>_lambda0.safetensors``

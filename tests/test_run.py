@@ -126,6 +126,11 @@ def test_report_aggregates_seeds(smoke_run, tmp_path, capsys):
     assert "Warning" not in (tmp_path / "agg" / "report.md").read_text()
     assert agg["losses_ID4"] == [first["story"]["losses_ID4"]] * 2  # each seed's loss anatomy, as its report has it
     assert "Where ID4 is worse than the generalist, per seed" in (tmp_path / "agg" / "report.md").read_text()
+    # the finetune stage's rows: each seed's pick, every row's forget rate, and the pick's paired differences
+    assert agg["picked"] == [first["specialist"]["picked"]] * 2 and agg["picked_on"] == ["heldout"] * 2
+    assert agg["forget_rates"]["pick"]["mean"] == first["shifts"]["pick"]["forget_rate"]
+    assert {"FT_M - ID0", "pick - ID1", "pick - ID0"} <= set(agg["paired"])
+    assert "Picked per seed (on heldout)" in (tmp_path / "agg" / "report.md").read_text()
     # a "seed" trained on another CPU's kernels: the aggregate says so
     s["platforms"]["pretrain"]["cpu_capability"] = "OTHER"
     (other / "report" / "summary.json").write_text(json.dumps(s))

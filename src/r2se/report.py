@@ -523,6 +523,11 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
     agg["ID0_minus_ID1"] = {"test_PDMS": ms(diff), "hard_PDMS": ms(dhard)}
     for k in ("forget_rate", "specialist_share", "fallback_share"):
         agg[k] = ms([r[k] for r in runs])
+    agg["forget_rates"] = {n: ms([r["shifts"][n]["forget_rate"] for r in runs]) for n in IDS
+                           if n != "ID1" and all(n in r.get("shifts", {}) for r in runs)}
+    if all("specialist" in r for r in runs):  # the finetune stage: which system each seed picked, and where
+        agg["picked"] = [r["specialist"]["picked"] for r in runs]
+        agg["picked_on"] = [r["specialist"]["picked_on"] for r in runs]
     loaded = load_test_pdms(run_dirs)  # every run's per_scene.csv, read once
     agg["paired"] = paired_differences(run_dirs, loaded=loaded)
     agg["per_log"] = per_log_differences(run_dirs, loaded=loaded)
@@ -546,6 +551,12 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
               f"hard PDMS {100 * d['hard_PDMS']['mean']:+.2f} ± {100 * d['hard_PDMS']['std']:.2f}; forget rate "
               f"{100 * agg['forget_rate']['mean']:.1f} ± {100 * agg['forget_rate']['std']:.1f}%; specialist share "
               f"{100 * agg['specialist_share']['mean']:.1f}%", ""]
+    if agg["forget_rates"]:
+        lines += ["Forget rate on test (mean ± std over seeds): " + ", ".join(
+            f"{n} {100 * v['mean']:.1f} ± {100 * v['std']:.1f}%" for n, v in agg["forget_rates"].items()) + ".", ""]
+    if "picked" in agg:
+        lines += [f"Picked per seed (on {', '.join(sorted(set(agg['picked_on'])))}): " + ", ".join(
+            f"seed {s} {p}" for s, p in zip(agg["seeds"], agg["picked"])) + ".", ""]
     lines += ["**Paired per-scene differences** (x100 PDMS; mean over seeds and scenes, bootstrap 95 % interval "
               "over scenes; 'failures': the scenes where that seed's generalist scores < 0.5; 'oracle gate': per "
               "scene the better of ID1 and ID4, the most any gate between the two can give; 'by log and seed': "
