@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from r2se import pipeline
+from r2se.expansion.gate import forget_rate, pick_system
 from r2se.expansion.gpd import TailModel
 from r2se import experiments as E
 from r2se.experiments import Experiments
@@ -112,15 +113,16 @@ def study(run: Path, data: Path, lrs: tuple | None, test: bool) -> dict:
         ph, uh = F.apply(name, oh, np.ones(len(oh["g"]), dtype=bool), params[name], gc)
         pv = F.apply(name, ov, every, params[name], gc)[0]
         row = {"params": params[name], "val_PDMS": pv.mean(), "heldout_PDMS": ph.mean(),
-               "heldout_forget": float(np.mean(ph < oh["g"] - 1e-9)), "heldout_share": float(uh.mean()),
+               "heldout_forget": forget_rate(ph, oh["g"]), "heldout_share": float(uh.mean()),
                "heldout_per_scene": ph.tolist()}
         if test:
             pt = F.apply(name, ot, np.ones(len(ot["g"]), dtype=bool), params[name], gc)[0]
-            row.update(test_PDMS=pt.mean(), test_forget=float(np.mean(pt < ot["g"] - 1e-9)),
+            row.update(test_PDMS=pt.mean(), test_forget=forget_rate(pt, ot["g"]),
                        test_per_scene=pt.tolist())
         res["systems"][name] = row
     s = res["systems"]
-    pick_ft = s["FT M"]["heldout_PDMS"] > s["R2SE"]["heldout_PDMS"] and s["FT M"]["heldout_forget"] <= gc.forget_budget
+    pick_ft = pick_system(np.asarray(s["R2SE"]["heldout_per_scene"]), np.asarray(s["FT M"]["heldout_per_scene"]), oh["g"],
+                          gc.forget_budget)  # the rule r2se run's calibrate stage applies
     res["pick"] = "FT M" if pick_ft else "R2SE"
     lr, (sigma, _, mmin) = params["FT M"]
     ex.write_ft_margin_gate(lr, mmin, closed=sigma >= 1, extra={"val_PDMS": s["FT M"]["val_PDMS"], "heldout": {

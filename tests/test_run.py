@@ -216,6 +216,18 @@ def test_a_changed_input_redoes_what_depends_on_it(smoke_run, smoke_data, tmp_pa
         json.loads((smoke_run / "report" / "summary.json").read_text())["ID0"]
 
 
+def test_where_the_pick_is_made_redoes_calibrate_not_the_finetuning(smoke_run, smoke_data, tmp_path):
+    """finetune.pick_on and finetune.heldout are the calibrate stage's inputs: changing them keeps the fine-tuned
+    model and redoes the pick."""
+    out = _copy(smoke_run, tmp_path)
+    before = _stamps(out)
+    assert _rerun(out, smoke_data, "--set", "finetune.pick_on=val") == 0
+    after = _stamps(out)
+    assert [s for s in STAGES if after[s] != before[s]] == ["calibrate", "evaluate", "report"]
+    sp = json.loads((out / "calibrate" / "specialist.json").read_text())
+    assert sp["picked_on"] == "val" and "heldout" not in sp
+
+
 def test_stale_report_files_are_removed(smoke_run, smoke_data, tmp_path):
     out = _copy(smoke_run, tmp_path)
     (out / "report" / "scene_old_config.png").write_bytes(b"old")

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from r2se.data.io import atomic_savefig, atomic_write_bytes
+from r2se.refine.baselines import finetune_origin  # where a kept fine-tuning started from (also importable here)
 
 log = logging.getLogger("r2se.experiments")
 EPS = (0.5, 1.0, 5.0, 10.0)
@@ -64,16 +65,6 @@ def _metrics(pdms: np.ndarray, base: np.ndarray, hard: np.ndarray) -> dict:
 
     return {"PDMS": float(pdms.mean()), "hard_PDMS": float(pdms[hard].mean()) if hard.any() else float("nan"),
             **shift_stats(pdms, base)}
-
-
-def finetune_origin(generalist_path: str | Path, rl_index) -> dict:
-    """What a kept fine-tuning started from: the generalist checkpoint's and the RL set's SHA-256 (recorded in its
-    weights' metadata, ``finetuned.from``; a kept model whose origin differs is stale)."""
-    import hashlib
-
-    rl = np.ascontiguousarray(np.asarray(rl_index, dtype=np.int64))
-    return {"generalist_sha256": hashlib.sha256(Path(generalist_path).read_bytes()).hexdigest(),
-            "rl_index_sha256": hashlib.sha256(rl.tobytes()).hexdigest()}
 
 
 def check_vocabulary_planner(planner: str, where: str) -> None:
@@ -241,21 +232,13 @@ class Experiments:
 
     def _train_finetuned(self, out: Path, method: str, lr: float, ewc_lambda: float):
         """(planner, history) of one fine-tuning on the run's RL set; its weights are kept next to its grid
-        point (``lr<lr>_lambda<l>.safetensors``, the generalist's metadata plus the fine-tuning's)."""
-        from r2se.planner.checkpoint import read_checkpoint, save_checkpoint
+        point (``lr<lr>_lambda<l>.safetensors``: :func:`r2se.refine.baselines.finetune_and_keep`)."""
         from r2se.refine import baselines as B
 
-        fs, scores = self.r.features("train"), self.r.train_scores()
-        rl, hard = np.asarray(self.man["rl_index"]), np.asarray(self.man["hard_index"])
-        planner, hist = B.finetune(method, self.r.cfg.refine, self.r.generalist_path, fs, rl, scores, hard,
-                                   lr=lr, ewc_lambda=ewc_lambda, progress=self.progress)
-        meta = read_checkpoint(self.r.generalist_path)[2]
-        meta = {k: v for k, v in meta.items() if k != "format"} | {
-            "finetuned": {"method": method, "lr": lr, "ewc_lambda": ewc_lambda, "history": hist,
-                          "from": self._finetune_origin()}}
-        out.mkdir(parents=True, exist_ok=True)
-        save_checkpoint(out / f"lr{lr:g}_lambda{ewc_lambda:g}.safetensors", planner, meta)
-        return planner, hist
+        return B.finetune_and_keep(out / f"lr{lr:g}_lambda{ewc_lambda:g}.safetensors", method, self.r.cfg.refine,
+                                   self.r.generalist_path, self.r.features("train"), np.asarray(self.man["rl_index"]),
+                                   self.r.train_scores(), np.asarray(self.man["hard_index"]), lr, ewc_lambda,
+                                   self.progress)
 
     def finetuned_planner(self, method: str, lr: float, ewc_lambda: float = 0.0):
         """The planner of one fine-tuning grid point (``method`` in ``FT_NAMES``), read from its kept weights, or

@@ -229,7 +229,9 @@ class Run:
         c = self.cfg
         parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [_keyed(c.pretrain), c.planner],
                  "mine": [to_dict(c.mine)], "refine": [_keyed(c.refine), c.ablations],
-                 "finetune": [to_dict(c.finetune)], "calibrate": [_gate_keyed(c.gate)], "evaluate": [_gate_keyed(c.gate), c.sigma_sweep], "report": [1]}
+                 "finetune": [c.finetune.enabled, c.finetune.lr],
+                 "calibrate": [_gate_keyed(c.gate), c.finetune.pick_on, c.finetune.heldout],
+                 "evaluate": [_gate_keyed(c.gate), c.sigma_sweep], "report": [1]}
         return parts[stage]
 
     def _marker(self, stage: str) -> dict | None:
@@ -592,8 +594,6 @@ class Run:
         """The second specialist: every weight of the generalist fine-tuned with R2SE's own RL objective on the
         RL set (``r2se.refine.baselines.finetune``, method ``ft_rl``, at ``finetune.lr``), kept as
         ``finetune/model.safetensors`` with the SHA-256 of the generalist and RL set it started from."""
-        from r2se.experiments import finetune_origin
-        from r2se.planner.checkpoint import read_checkpoint, save_checkpoint
         from r2se.refine import baselines as B
 
         fc = self.cfg.finetune
@@ -606,13 +606,9 @@ class Run:
             return {"enabled": False, "skipped": "a planner with its own plans"}
         man = self.manifest()
         rl, hard = np.asarray(man["rl_index"]), np.asarray(man["hard_index"])
-        planner, hist = B.finetune("ft_rl", self.cfg.refine, self.generalist_path, self.features("train"), rl,
-                                   self.train_scores(), hard, lr=fc.lr, ewc_lambda=0.0, progress=self.progress)
-        meta = {k: v for k, v in read_checkpoint(self.generalist_path)[2].items() if k != "format"} | {
-            "finetuned": {"method": "ft_rl", "lr": fc.lr, "ewc_lambda": 0.0, "history": hist,
-                          "from": finetune_origin(self.generalist_path, rl)}}
-        (self.out / "finetune").mkdir(parents=True, exist_ok=True)
-        save_checkpoint(self.out / "finetune" / "model.safetensors", planner, meta)
+        _, hist = B.finetune_and_keep(self.out / "finetune" / "model.safetensors", "ft_rl", self.cfg.refine,
+                                      self.generalist_path, self.features("train"), rl, self.train_scores(), hard,
+                                      fc.lr, progress=self.progress)
         log.info("finetune: the whole planner fine-tuned on %d RL scenes at lr %g (%d epochs)", len(rl), fc.lr,
                  len(hist))
         return {"enabled": True, "lr": fc.lr, "rl_scenes": int(len(rl)), "last_epoch": hist[-1] if hist else {}}

@@ -54,7 +54,7 @@ def run_planners(run_dir: str | Path) -> dict:
                              f"rerun `r2se run --out {run} --force calibrate`") from None
     elif ftm.exists():
         from r2se.expansion.gate import MarginGatedPlanner
-        from r2se.experiments import finetune_origin
+        from r2se.refine.baselines import finetune_origin
 
         f = json.loads(ftm.read_text())
         try:

@@ -69,7 +69,7 @@ def sigma_sweep(p_tail: np.ndarray, pdms_specialist: np.ndarray, pdms_generalist
                 pd = np.where(use, pdms_specialist, pdms_generalist)
                 out.append({"sigma": sigma, "doubt_min": dm, "margin_min": mm, "PDMS": float(pd.mean()),
                             "specialist_share": float(use.mean()),
-                            "forget": float(np.mean(pd < np.asarray(pdms_generalist) - 1e-9))})
+                            "forget": forget_rate(pd, pdms_generalist)})
     return out
 
 

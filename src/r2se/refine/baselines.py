@@ -37,6 +37,33 @@ log = logging.getLogger("r2se.refine")
 METHODS = ("ft_imitation", "ft_rl", "ewc", "dynamic")
 
 
+def finetune_origin(generalist_path: str | Path, rl_index) -> dict:
+    """What a kept fine-tuning started from: the generalist checkpoint's and the RL set's SHA-256 (recorded in its
+    weights' metadata, ``finetuned.from``; a kept model whose origin differs is stale)."""
+    import hashlib
+
+    rl = np.ascontiguousarray(np.asarray(rl_index, dtype=np.int64))
+    return {"generalist_sha256": hashlib.sha256(Path(generalist_path).read_bytes()).hexdigest(),
+            "rl_index_sha256": hashlib.sha256(rl.tobytes()).hexdigest()}
+
+
+def finetune_and_keep(path: str | Path, method: str, cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet,
+                      rl_index: np.ndarray, scores: np.ndarray, hard_index: np.ndarray, lr: float,
+                      ewc_lambda: float = 0.0, progress: bool = False):
+    """:func:`finetune`, its weights kept at ``path`` with the generalist's metadata plus the fine-tuning's
+    (``finetuned``: method, lr, ewc_lambda, history and :func:`finetune_origin`); (planner, history)."""
+    from r2se.planner.checkpoint import read_checkpoint, save_checkpoint
+
+    planner, hist = finetune(method, cfg, generalist_path, fs, rl_index, scores, hard_index, lr=lr,
+                             ewc_lambda=ewc_lambda, progress=progress)
+    meta = {k: v for k, v in read_checkpoint(generalist_path)[2].items() if k != "format"} | {
+        "finetuned": {"method": method, "lr": lr, "ewc_lambda": ewc_lambda, "history": hist,
+                      "from": finetune_origin(generalist_path, rl_index)}}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, planner, meta)
+    return planner, hist
+
+
 def fisher_diagonal(planner, fs: FeatureSet, pcfg: PretrainConfig, scores: np.ndarray, batches: int = 8,
                     batch_size: int = 32, seed: int = 0) -> dict[str, torch.Tensor]:
     """Diagonal Fisher of the pretraining loss [per parameter], mean of squared batch gradients, /mean."""
