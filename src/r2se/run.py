@@ -701,18 +701,22 @@ class Run:
             rec.update(picked_on="val", why=why)
             a, b, base = r2se_val, ftm_val, g
         else:
+            from r2se.eval.online import score_choices
+
             fs = pipeline.features(d, "val", self.cfg.pretrain.sensor_seed, workers=self.workers, progress=self.progress,
                                    derived=derived)
-            sc = pipeline.score_cache(d, self.vocab(), "val", fs.tokens, workers=self.workers, progress=self.progress,
-                                      derived=derived)
             nh = np.arange(len(fs))
             oh = self.members_outputs(self.ensemble("ID4"), fs)
-            gh = sc[nh, oh["generalist_choice"], 6].astype(np.float64)
+            fh = specialist_plans(ft, fs, oh["generalist_choice"])
+            # only the three plans the pick compares are scored (the rows of an M-wide score cache, exactly)
+            sc = score_choices(d, "val", fs.tokens, self.vocab().poses,
+                               np.stack([oh["generalist_choice"], oh["specialist_choice"], fh["choice"]], 1),
+                               workers=self.workers, progress=self.progress)[..., 6]  # [N, 3] PDMS
+            gh = sc[:, 0].astype(np.float64)
             use_h = decide(tail.cdf(oh["uncertainty"]), gate_params[0], gc.specialist_when, oh.get("doubt"),
                            gate_params[1], oh.get("margin"), gate_params[2])
-            a = np.where(use_h, sc[nh, oh["specialist_choice"], 6], gh)
-            fh = specialist_plans(ft, fs, oh["generalist_choice"])
-            b = np.where(fh["margin"] > mmin, sc[nh, fh["choice"], 6], gh)
+            a = np.where(use_h, sc[:, 1], gh)
+            b = np.where(fh["margin"] > mmin, sc[:, 2], gh)
             base = gh
             rec.update(picked_on="heldout", why=why, heldout={
                 "data": d.as_posix(), "scenes": int(len(nh)), "PDMS_ID1": float(gh.mean()), "PDMS_ID0": float(a.mean()),

@@ -50,3 +50,19 @@ def test_a_pool_of_workers_scores_the_same(smoke_data, smoke_cache):
         assert pool.plans_scored == len(rows) * 4
     np.testing.assert_array_equal(got, one.score_batch(rows, plans))
     np.testing.assert_array_equal(got[2], scores[2][:4])
+
+
+def test_score_choices_reads_like_the_score_cache(smoke_data, smoke_cache):
+    voc, tokens, scores = smoke_cache
+    from r2se.eval.online import score_choices
+
+    rng = np.random.default_rng(0)
+    choice = rng.integers(0, len(voc), size=(len(tokens), 3))
+    choice[:, 2] = choice[:, 0]  # a repeated entry is scored once and read twice
+    got = score_choices(smoke_data, "val", tokens, voc, choice, workers=2)
+    assert got.shape == (len(tokens), 3, 7)
+    np.testing.assert_array_equal(got, np.take_along_axis(scores, choice[..., None], 1))
+    with pytest.raises(ValueError, match=r"choice must be \[N, A\]"):
+        score_choices(smoke_data, "val", tokens, voc, choice[:2])
+    with pytest.raises(ValueError, match="tokens repeat"):
+        score_choices(smoke_data, "val", [tokens[0], tokens[0]], voc, choice[:2])

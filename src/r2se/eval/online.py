@@ -63,6 +63,24 @@ def score_candidates(benchmark: str | Path, split: str, plans: dict[str, np.ndar
     return out
 
 
+
+def score_choices(benchmark: str | Path, split: str, tokens, vocab: np.ndarray, choice: np.ndarray,
+                  workers: int | None = None, progress: bool = False) -> np.ndarray:
+    """Scores [N, A, 7] of the vocabulary entries ``choice`` [N, A] (indices into ``vocab`` [M, 8, 3]) on the
+    scenes ``tokens`` [N] of ``split``: the rows of the score cache those entries would read, computed for
+    them alone (each scene's distinct entries scored once). For a split that is scored a few plans per
+    scene, once (the held-out pick), this costs a tenth of the M-wide cache."""
+    tokens = [str(t) for t in tokens]
+    choice = np.asarray(choice, dtype=np.int64)
+    if choice.ndim != 2 or len(choice) != len(tokens):
+        raise ValueError(f"score_choices: choice must be [N, A] with N = {len(tokens)} tokens, got {choice.shape}")
+    if len(set(tokens)) != len(tokens):
+        raise ValueError("score_choices: tokens repeat; give each scene once")
+    vocab = np.asarray(vocab)
+    uniq = {t: np.unique(c, return_inverse=True) for t, c in zip(tokens, choice)}  # t -> (entries, where each goes)
+    sc = score_candidates(benchmark, split, {t: vocab[u] for t, (u, _) in uniq.items()}, workers, progress)
+    return np.stack([sc[t][uniq[t][1].reshape(-1)] for t in tokens])  # [N, A, 7]
+
 class OnlineScorer:
     """Scores plans of a fixed set of scenes, keeping each scene's MetricCache (built on first use).
 
