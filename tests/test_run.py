@@ -503,3 +503,41 @@ def test_run_refines_the_diffusion_planner_end_to_end(smoke_data, tmp_path):
     assert main(["experiments", "--preset", "smoke", "--seeds", "0", "--runs", str(tmp_path / "x"),
                  "--set", "planner=diffusion", "--no-progress"]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(tmp_path, caplog):
+    """A run that builds its own benchmark starts the held-out sample's build (nice 19, one worker) as pretraining
+    starts; calibrate waits for it and finds nothing left to build. A failed background build is logged with its
+    message and the foreground build does the work; a run that stops kills it; one already built is not rebuilt."""
+    import logging
+    import subprocess
+    import sys
+    import tempfile
+
+    from r2se.run import Run, RunConfig
+
+    cfg = RunConfig(preset="smoke", data=str(tmp_path / "data" / "smoke"))  # nothing there: the run's own benchmark
+    r = Run(cfg, tmp_path / "run", progress=False)
+    r._start_prebuild()
+    assert r._prebuild is not None
+    with caplog.at_level(logging.INFO, logger="r2se"):
+        d, derived, why = r.heldout_dir()
+    assert d == tmp_path / "data" / "smoke-heldout" and why == "preset smoke-heldout" and r._prebuild is None
+    assert json.loads((d / "manifest.json").read_text())["built_now"]["workers"] == 1  # the background's build
+    assert (derived / "features" / "val-s0.npz").exists()
+    assert "building it here" not in caplog.text
+    r2 = Run(cfg, tmp_path / "run2", progress=False)
+    r2._start_prebuild()
+    assert r2._prebuild is None  # built: nothing to start
+
+    err = tempfile.TemporaryFile()
+    r2._prebuild = (subprocess.Popen([sys.executable, "-c", "import sys; sys.stderr.write('boom'); sys.exit(3)"],
+                                     stderr=err), err)
+    with caplog.at_level(logging.WARNING, logger="r2se"):
+        r2._wait_prebuild()
+    assert "exited with 3 (boom); building it here" in caplog.text and r2._prebuild is None
+    err = tempfile.TemporaryFile()
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], stderr=err)
+    r2._prebuild = (proc, err)
+    r2._stop_prebuild()
+    assert proc.poll() is not None and r2._prebuild is None

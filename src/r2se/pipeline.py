@@ -72,3 +72,25 @@ def score_cache(data: str | Path, voc: Vocabulary, split: str, tokens: np.ndarra
     if missing:
         raise ValueError(f"{out}/{split}: score cache lacks {len(missing)} scenes (e.g. {missing[0]}); delete it to rebuild")
     return scores[[pos[str(t)] for t in tokens]]
+
+
+def prebuild_benchmark(preset: str, data: str | Path, seed: int, split: str, sensor_seed: int, workers: int = 1) -> None:
+    """Build benchmark ``preset`` at ``data`` and the features of one of its splits, at the lowest CPU priority
+    (nice 19), without progress bars: what ``r2se run`` starts in the background while the generalist trains,
+    for the held-out sample its calibrate stage reads later (every file is written atomically, so a prebuild
+    that is stopped half-way is completed by the next build)."""
+    import os
+
+    from r2se.bench.build import build
+
+    os.nice(19)
+    build(preset, data, seed=seed, workers=workers, progress=False)
+    features(data, split, sensor_seed, workers=workers, progress=False)
+
+
+if __name__ == "__main__":  # python -m r2se.pipeline PRESET DATA SEED SPLIT SENSOR_SEED (r2se.run's background build)
+    import sys
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    p, d, s, sp, ss = sys.argv[1:6]
+    prebuild_benchmark(p, d, int(s), sp, int(ss))

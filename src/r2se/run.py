@@ -206,6 +206,7 @@ class Run:
         self.speed: dict | None = None  # this invocation's speed probe (r2se.machine), measured when it starts
         self._cache: dict = {}
         self._lock_fh = None
+        self._prebuild = None  # (process, its stderr) of the held-out sample's background build
 
     # ------------------------------------------------------------------ bookkeeping
     def uses_foreign_data(self) -> bool:
@@ -322,6 +323,7 @@ class Run:
         try:
             return self._run(force)
         finally:
+            self._stop_prebuild()
             self.unlock()
 
     def _run(self, force: tuple[str, ...]) -> dict:
@@ -440,6 +442,7 @@ class Run:
 
         voc = self.vocab()
         train, val = self.features("train"), self.features("val")
+        self._start_prebuild()
         # the planner to refine, and the ego-status MLP (a baseline row of every report)
         kinds = [self.cfg.planner] + (["ego_mlp"] if self.cfg.planner != "ego_mlp" else [])
         for kind in kinds:
@@ -627,11 +630,24 @@ class Run:
         ``finetune.heldout`` as given (verified, never written to), else ``<data>-heldout`` built on demand from
         the preset's held-out preset (``default-heldout``) with the run's data seed; (None, None, why) when
         there is none (a benchmark the run did not build, or a preset without one): the pick falls back to val."""
-        from r2se.bench.build import PRESETS, build, verify_benchmark
+        from r2se.bench.build import build
+
+        d, derived, why, name = self._heldout_target()
+        if name is not None:
+            self._wait_prebuild()
+            log.info("held-out sample: %s (preset %s, built when missing)", d, name)
+            build(name, d, seed=self.cfg.data_seed, workers=self.workers, progress=self.progress)
+        elif d is not None:
+            log.info("held-out sample: %s (%s; derived caches in %s)", d, why, derived)
+        return d, derived, why
+
+    def _heldout_target(self) -> tuple[Path | None, Path | None, str, str | None]:
+        """:meth:`heldout_dir` without building: (folder, derived folder, why, the preset to build there or None)."""
+        from r2se.bench.build import PRESETS, verify_benchmark
 
         fc = self.cfg.finetune
         if fc.pick_on == "val":
-            return None, None, "finetune.pick_on = 'val'"
+            return None, None, "finetune.pick_on = 'val'", None
         if fc.heldout:
             d = Path(fc.heldout)
             if not (d / "manifest.json").exists():
@@ -642,30 +658,90 @@ class Run:
             if man["scenes"].get("val", 0) < 1:
                 raise ConfigError(f"{d}/manifest.json: split 'val' is empty; finetune.heldout needs a benchmark with "
                                   "val scenes (the held-out sample)")
-            return d, self.out / "derived-heldout", f"finetune.heldout = {fc.heldout}"
+            return d, self.out / "derived-heldout", f"finetune.heldout = {fc.heldout}", None
         name = f"{self.cfg.preset}-heldout"
         if name not in PRESETS:
-            return None, None, f"preset {self.cfg.preset} has no held-out preset and finetune.heldout is empty"
+            return None, None, f"preset {self.cfg.preset} has no held-out preset and finetune.heldout is empty", None
         d = self.cfg.data_dir.with_name(self.cfg.data_dir.name + "-heldout")
         mp = d / "manifest.json"
         if self.uses_foreign_data():  # a benchmark the run did not build: its held-out sibling is used if it is there
             if not mp.exists():
                 return None, None, (f"the run uses a benchmark it did not build and there is no {d} beside it "
-                                    f"(`r2se data build --preset {name} --out {d}`), and finetune.heldout is empty")
+                                    f"(`r2se data build --preset {name} --out {d}`), and finetune.heldout is empty"), None
             man, main_seed = verify_benchmark(d), json.loads((self.cfg.data_dir / "manifest.json").read_text()).get("seed")
             if man.get("preset") != name or man.get("seed") != main_seed:
                 raise ConfigError(f"{mp}: preset {man.get('preset')!r}, seed {man.get('seed')}; the held-out sample "
                                   f"beside {self.cfg.data_dir} must be preset {name!r} with its seed {main_seed}; "
                                   "rebuild it, or set finetune.heldout (or finetune.pick_on=val)")
-            log.info("held-out sample: %s (beside the given benchmark; derived caches in %s)", d,
-                     self.out / "derived-heldout")
-            return d, self.out / "derived-heldout", f"{name} beside the given benchmark"
+            return d, self.out / "derived-heldout", f"{name} beside the given benchmark", None
         if mp.exists() and json.loads(mp.read_text()).get("seed") != self.cfg.data_seed:
             raise ConfigError(f"{mp}: this held-out sample was built with another seed than data_seed "
                               f"{self.cfg.data_seed}; remove {d} to rebuild it, or set finetune.heldout")
-        log.info("held-out sample: %s (preset %s, built when missing)", d, name)
-        build(name, d, seed=self.cfg.data_seed, workers=self.workers, progress=self.progress)
-        return d, d / "derived", f"preset {name}"
+        return d, d / "derived", f"preset {name}", name
+
+    def _start_prebuild(self) -> None:
+        """Start building the held-out sample the calibrate stage will need (:meth:`heldout_dir`: the run's own
+        ``<data>-heldout``, when it is missing) in a background process at the lowest CPU priority, with one
+        worker (``python -m r2se.pipeline``, :func:`r2se.pipeline.prebuild_benchmark`). Called as pretraining
+        starts: its two torch threads leave part of a core idle (they scale 1.4-1.6x from one thread to two,
+        docs/scale.md), which the build takes without changing a float of the training."""
+        import subprocess
+        import sys
+        import tempfile
+
+        from r2se.parallel import engine_choice
+
+        fc = self.cfg.finetune
+        if not fc.enabled or self.own_plans or self._prebuild is not None:
+            return
+        try:
+            d, derived, _, name = self._heldout_target()
+        except ConfigError:  # the calibrate stage raises it, with its fix
+            return
+        ss = self.cfg.pretrain.sensor_seed
+        if name is None or ((d / "manifest.json").exists() and (derived / "features" / f"val-s{ss}.npz").exists()):
+            return
+        if engine_choice(None, None)[0] == "ray":  # the cluster builds it in calibrate, as every other split
+            return
+        err = tempfile.TemporaryFile()
+        cmd = [sys.executable, "-m", "r2se.pipeline", name, str(d), str(self.cfg.data_seed), "val", str(ss)]
+        self._prebuild = (subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err), err)
+        log.info("held-out sample: building %s in the background (nice 19, 1 worker) while the planner trains", d)
+
+    def _wait_prebuild(self) -> None:
+        """Wait for the background build of :meth:`_start_prebuild`; a failed one is logged (the foreground build
+        that follows completes or redoes what it left)."""
+        pre = self._prebuild
+        if pre is None:
+            return
+        proc, err = pre
+        if proc.poll() is None:
+            log.info("held-out sample: waiting for its background build")
+        t0 = time.perf_counter()
+        rc = proc.wait()
+        self._prebuild = None
+        err.seek(0)
+        tail = err.read().decode(errors="replace").strip().splitlines()[-5:]
+        err.close()
+        if rc:
+            log.warning("held-out sample: the background build exited with %s (%s); building it here",
+                        rc, " | ".join(tail) or "no message")
+        elif time.perf_counter() - t0 > 1:
+            log.info("held-out sample: background build done after %.1f s more", time.perf_counter() - t0)
+
+    def _stop_prebuild(self) -> None:
+        pre = self._prebuild
+        if pre is not None:
+            proc, err = pre
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=10)
+                except Exception:
+                    proc.kill()
+                    proc.wait()
+            err.close()
+            self._prebuild = None
 
     def choose_specialist(self, ov: dict, g: np.ndarray, use_val: np.ndarray, sp: np.ndarray, tail, gate_params
                           ) -> dict | None:
