@@ -507,7 +507,7 @@ def test_run_refines_the_diffusion_planner_end_to_end(smoke_data, tmp_path):
 
 def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(tmp_path, caplog):
     """A run that builds its own benchmark starts the held-out sample's build (nice 19, one worker) as pretraining
-    starts; calibrate waits for it and finds nothing left to build. A failed background build is logged with its
+    starts; calibrate finds nothing left to build, or stops one still running and builds the rest itself. A failed background build is logged with its
     message and the foreground build does the work; a run that stops kills it; one already built is not rebuilt."""
     import logging
     import subprocess
@@ -520,19 +520,29 @@ def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(
     r = Run(cfg, tmp_path / "run", progress=False)
     r._start_prebuild()
     assert r._prebuild is not None
+    assert r._prebuild[0].wait(timeout=300) == 0  # as when pretraining outlasts it
     with caplog.at_level(logging.INFO, logger="r2se"):
         d, derived, why = r.heldout_dir()
     assert d == tmp_path / "data" / "smoke-heldout" and why == "preset smoke-heldout" and r._prebuild is None
     assert json.loads((d / "manifest.json").read_text())["built_now"]["workers"] == 1  # the background's build
     assert (derived / "features" / "val-s0.npz").exists()
-    assert "building it here" not in caplog.text
+    assert "building it here" not in caplog.text and "stopping" not in caplog.text
+
+    late = Run(RunConfig(preset="smoke", data=str(tmp_path / "late" / "smoke")), tmp_path / "late-run", progress=False)
+    late._start_prebuild()
+    proc = late._prebuild[0]
+    with caplog.at_level(logging.INFO, logger="r2se"):
+        d2, _, _ = late.heldout_dir()  # still running: stopped, and the foreground builds the rest
+    assert proc.poll() is not None and late._prebuild is None and "stopping its background build" in caplog.text
+    assert json.loads((d2 / "manifest.json").read_text())["scenes"] == json.loads((d / "manifest.json").read_text())["scenes"]
     r2 = Run(cfg, tmp_path / "run2", progress=False)
     r2._start_prebuild()
     assert r2._prebuild is None  # built: nothing to start
 
     err = tempfile.TemporaryFile()
-    r2._prebuild = (subprocess.Popen([sys.executable, "-c", "import sys; sys.stderr.write('boom'); sys.exit(3)"],
-                                     stderr=err), err)
+    failed = subprocess.Popen([sys.executable, "-c", "import sys; sys.stderr.write('boom'); sys.exit(3)"], stderr=err)
+    failed.wait(timeout=60)
+    r2._prebuild = (failed, err)
     with caplog.at_level(logging.WARNING, logger="r2se"):
         r2._wait_prebuild()
     assert "exited with 3 (boom); building it here" in caplog.text and r2._prebuild is None

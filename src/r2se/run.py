@@ -709,25 +709,24 @@ class Run:
         log.info("held-out sample: building %s in the background (nice 19, 1 worker) while the planner trains", d)
 
     def _wait_prebuild(self) -> None:
-        """Wait for the background build of :meth:`_start_prebuild`; a failed one is logged (the foreground build
-        that follows completes or redoes what it left)."""
+        """End the background build of :meth:`_start_prebuild` before the foreground build: one still running is
+        stopped (at nice 19 it had only the cores' idle time; the shards it finished are kept, the rest are built
+        here with every worker), and a failed one is logged with its message."""
         pre = self._prebuild
         if pre is None:
             return
         proc, err = pre
         if proc.poll() is None:
-            log.info("held-out sample: waiting for its background build")
-        t0 = time.perf_counter()
-        rc = proc.wait()
+            log.info("held-out sample: stopping its background build; what it finished is kept, the rest is built here")
+            self._stop_prebuild()
+            return
         self._prebuild = None
         err.seek(0)
         tail = err.read().decode(errors="replace").strip().splitlines()[-5:]
         err.close()
-        if rc:
+        if proc.returncode:
             log.warning("held-out sample: the background build exited with %s (%s); building it here",
-                        rc, " | ".join(tail) or "no message")
-        elif time.perf_counter() - t0 > 1:
-            log.info("held-out sample: background build done after %.1f s more", time.perf_counter() - t0)
+                        proc.returncode, " | ".join(tail) or "no message")
 
     def _stop_prebuild(self) -> None:
         pre = self._prebuild
