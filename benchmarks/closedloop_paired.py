@@ -3,6 +3,9 @@
     .venv/bin/python benchmarks/closedloop_paired.py --pair r2se_online generalist --pair r2se generalist \\
         runs/closedloop-s0:runs/closedloop-gen-s0 runs/closedloop-s1:runs/closedloop-gen-s1 ...
 
+``--alias I NAME AS`` lets seed argument I's planner NAME stand for AS too (one planner driven under the
+name of the system it was chosen as, e.g. ``pick``).
+
 Each positional argument is one seed: one or more result folders joined by ':' (planners of the
 same seed driven in separate ``r2se closedloop`` calls). Every folder's ``per_route.csv`` is read;
 for each ``--pair A B`` the per-route difference A - B of DS (and RC, IS, success) is taken on the
@@ -38,8 +41,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("seeds", nargs="+", help="per seed: folder[:folder...]")
     ap.add_argument("--pair", nargs=2, action="append", metavar=("A", "B"), required=True)
+    ap.add_argument("--alias", nargs=3, action="append", default=[], metavar=("I", "NAME", "AS"),
+                    help="seed argument I's planner NAME also counts as AS (e.g. `--alias 0 pick ft_margin` where "
+                         "the run picked FT_M, so that its pick was not driven a second time as ft_margin)")
     args = ap.parse_args()
     seeds = [seed_rows(s) for s in args.seeds]
+    for i, name, alias in args.alias:
+        i = int(i)
+        if not 0 <= i < len(seeds) or name not in seeds[i]:
+            raise SystemExit(f"--alias {i} {name} {alias}: seed argument {i} has no planner {name!r}")
+        seeds[i].setdefault(alias, seeds[i][name])
     print("| difference | " + " | ".join(f"{m} x100" for m in METRICS) + " | DS, routes and seeds | DS per seed | routes |")
     print("|---|" + "---|" * (len(METRICS) + 3))
     for a, b in args.pair:
