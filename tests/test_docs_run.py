@@ -7,7 +7,7 @@ optional ``[...]`` parts left out and the docs' scene tokens replaced by smoke t
 The sandbox is the repository's layout at the smoke preset's size:
 
 * the ``default`` presets are shrunk to ``smoke``: the benchmark preset (``data/default`` holds the smoke
-  benchmark's scenes), ``configs/default.yaml`` (it reads ``configs/smoke.yaml``) and the closed-loop
+  benchmark's scenes, and ``default-heldout`` is ``smoke-heldout``), ``configs/default.yaml`` (it reads ``configs/smoke.yaml``) and the closed-loop
   ``default`` preset (5 routes of 8 s);
 * before the first command, the prerequisites a reader has by then are made with documented commands:
   ``r2se run --seeds 0 1 2`` (runs/default-s0 ... s2), ``r2se pretrain`` (runs/pretrain/generalist-s0,
@@ -103,6 +103,7 @@ def sandbox(smoke_data, tmp_path_factory):
         mp.chdir(box)
         mp.setattr(run_mod, "CONFIG_DIR", presets)
         mp.setitem(build_mod.PRESETS, "default", build_mod.PRESETS["smoke"])
+        mp.setitem(build_mod.PRESETS, "default-heldout", build_mod.PRESETS["smoke-heldout"])  # the pick's sample
         mp.setitem(cl_eval.PRESETS, "default", cl_eval.PRESETS["smoke"])
         for cmd in PREREQUISITES:
             assert main(shlex.split(cmd)) == 0, f"prerequisite `r2se {cmd}` failed"

@@ -505,7 +505,7 @@ def test_run_refines_the_diffusion_planner_end_to_end(smoke_data, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(tmp_path, caplog):
+def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(tmp_path, caplog, monkeypatch):
     """A run that builds its own benchmark starts the held-out sample's build (nice 19, one worker) as pretraining
     starts; calibrate finds nothing left to build, or stops one still running and builds the rest itself. A failed background build is logged with its
     message and the foreground build does the work; a run that stops kills it; one already built is not rebuilt."""
@@ -514,8 +514,13 @@ def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(
     import sys
     import tempfile
 
+    from dataclasses import replace
+
+    from r2se.bench.build import PRESETS
     from r2se.run import Run, RunConfig
 
+    # the background process builds the preset as this process defines it (here: one family)
+    monkeypatch.setitem(PRESETS, "smoke-heldout", replace(PRESETS["smoke-heldout"], families=("highway",)))
     cfg = RunConfig(preset="smoke", data=str(tmp_path / "data" / "smoke"))  # nothing there: the run's own benchmark
     r = Run(cfg, tmp_path / "run", progress=False)
     r._start_prebuild()
@@ -524,7 +529,8 @@ def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(
     with caplog.at_level(logging.INFO, logger="r2se"):
         d, derived, why = r.heldout_dir()
     assert d == tmp_path / "data" / "smoke-heldout" and why == "preset smoke-heldout" and r._prebuild is None
-    assert json.loads((d / "manifest.json").read_text())["built_now"]["workers"] == 1  # the background's build
+    man = json.loads((d / "manifest.json").read_text())
+    assert man["built_now"]["workers"] == 1 and man["preset_config"]["families"] == ["highway"]  # the background's
     assert (derived / "features" / "val-s0.npz").exists()
     assert "building it here" not in caplog.text and "stopping" not in caplog.text
 

@@ -74,23 +74,28 @@ def score_cache(data: str | Path, voc: Vocabulary, split: str, tokens: np.ndarra
     return scores[[pos[str(t)] for t in tokens]]
 
 
-def prebuild_benchmark(preset: str, data: str | Path, seed: int, split: str, sensor_seed: int, workers: int = 1) -> None:
+def prebuild_benchmark(preset: str, data: str | Path, seed: int, split: str, sensor_seed: int, workers: int = 1,
+                       preset_fields: dict | None = None) -> None:
     """Build benchmark ``preset`` at ``data`` and the features of one of its splits, at the lowest CPU priority
     (nice 19), without progress bars: what ``r2se run`` starts in the background while the generalist trains,
     for the held-out sample its calibrate stage reads later (every file is written atomically, so a prebuild
-    that is stopped half-way is completed by the next build)."""
+    that is stopped half-way is completed by the next build). ``preset_fields``: the preset as the caller defines
+    it (:meth:`r2se.bench.build.BenchPreset.as_dict`), so that this process builds exactly what the caller would."""
     import os
 
-    from r2se.bench.build import build
+    from r2se.bench.build import PRESETS, BenchPreset, build
 
     os.nice(19)
+    if preset_fields is not None:
+        PRESETS[preset] = BenchPreset(**{**preset_fields, "families": tuple(preset_fields["families"])})
     build(preset, data, seed=seed, workers=workers, progress=False)
     features(data, split, sensor_seed, workers=workers, progress=False)
 
 
-if __name__ == "__main__":  # python -m r2se.pipeline PRESET DATA SEED SPLIT SENSOR_SEED (r2se.run's background build)
+if __name__ == "__main__":  # python -m r2se.pipeline PRESET DATA SEED SPLIT SENSOR_SEED PRESET_JSON (r2se.run's prebuild)
+    import json
     import sys
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    p, d, s, sp, ss = sys.argv[1:6]
-    prebuild_benchmark(p, d, int(s), sp, int(ss))
+    p, d, s, sp, ss, fields = sys.argv[1:7]
+    prebuild_benchmark(p, d, int(s), sp, int(ss), preset_fields=json.loads(fields))

@@ -704,7 +704,10 @@ class Run:
         if engine_choice(None, None)[0] == "ray":  # the cluster builds it in calibrate, as every other split
             return
         err = tempfile.TemporaryFile()
-        cmd = [sys.executable, "-m", "r2se.pipeline", name, str(d), str(self.cfg.data_seed), "val", str(ss)]
+        from r2se.bench.build import PRESETS
+
+        cmd = [sys.executable, "-m", "r2se.pipeline", name, str(d), str(self.cfg.data_seed), "val", str(ss),
+               json.dumps(PRESETS[name].as_dict())]  # the preset as this process defines it
         self._prebuild = (subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err), err)
         log.info("held-out sample: building %s in the background (nice 19, 1 worker) while the planner trains", d)
 
