@@ -689,6 +689,7 @@ class Run:
         import sys
         import tempfile
 
+        from r2se.bench.build import PRESETS
         from r2se.parallel import engine_choice
 
         fc = self.cfg.finetune
@@ -704,8 +705,6 @@ class Run:
         if engine_choice(None, None)[0] == "ray":  # the cluster builds it in calibrate, as every other split
             return
         err = tempfile.TemporaryFile()
-        from r2se.bench.build import PRESETS
-
         cmd = [sys.executable, "-m", "r2se.pipeline", name, str(d), str(self.cfg.data_seed), "val", str(ss),
                json.dumps(PRESETS[name].as_dict())]  # the preset as this process defines it
         self._prebuild = (subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err), err)
@@ -719,17 +718,15 @@ class Run:
         if pre is None:
             return
         proc, err = pre
-        if proc.poll() is None:
+        rc = proc.poll()
+        if rc is None:
             log.info("held-out sample: stopping its background build; what it finished is kept, the rest is built here")
-            self._stop_prebuild()
-            return
-        self._prebuild = None
-        err.seek(0)
-        tail = err.read().decode(errors="replace").strip().splitlines()[-5:]
-        err.close()
-        if proc.returncode:
+        elif rc:
+            err.seek(0)
+            tail = err.read().decode(errors="replace").strip().splitlines()[-5:]
             log.warning("held-out sample: the background build exited with %s (%s); building it here",
-                        proc.returncode, " | ".join(tail) or "no message")
+                        rc, " | ".join(tail) or "no message")
+        self._stop_prebuild()  # stops a running one, closes its stderr
 
     def _stop_prebuild(self) -> None:
         pre = self._prebuild
@@ -783,7 +780,6 @@ class Run:
 
             fs = pipeline.features(d, "val", self.cfg.pretrain.sensor_seed, workers=self.workers, progress=self.progress,
                                    derived=derived)
-            nh = np.arange(len(fs))
             oh = self.members_outputs(self.ensemble("ID4"), fs)
             fh = specialist_plans(ft, fs, oh["generalist_choice"])
             # only the three plans the pick compares are scored (the rows of an M-wide score cache, exactly)
@@ -797,7 +793,7 @@ class Run:
             b = np.where(fh["margin"] > mmin, sc[:, 2], gh)
             base = gh
             rec.update(picked_on="heldout", why=why, heldout={
-                "data": d.as_posix(), "scenes": int(len(nh)), "PDMS_ID1": float(gh.mean()), "PDMS_ID0": float(a.mean()),
+                "data": d.as_posix(), "scenes": len(fs), "PDMS_ID1": float(gh.mean()), "PDMS_ID0": float(a.mean()),
                 "PDMS_FT_M": float(b.mean()), "forget_ID0": forget_rate(a, gh), "forget_FT_M": forget_rate(b, gh),
                 "share_ID0": float(use_h.mean()), "share_FT_M": float(np.mean(fh["margin"] > mmin))})
         rec["picked"] = "FT_M" if pick_system(a, b, base, gc.forget_budget) else "ID0"

@@ -63,7 +63,6 @@ def score_candidates(benchmark: str | Path, split: str, plans: dict[str, np.ndar
     return out
 
 
-
 def score_choices(benchmark: str | Path, split: str, tokens, vocab: np.ndarray, choice: np.ndarray,
                   workers: int | None = None, progress: bool = False) -> np.ndarray:
     """Scores [N, A, 7] of the vocabulary entries ``choice`` [N, A] (indices into ``vocab`` [M, 8, 3]) on the
@@ -80,6 +79,7 @@ def score_choices(benchmark: str | Path, split: str, tokens, vocab: np.ndarray, 
     uniq = {t: np.unique(c, return_inverse=True) for t, c in zip(tokens, choice)}  # t -> (entries, where each goes)
     sc = score_candidates(benchmark, split, {t: vocab[u] for t, (u, _) in uniq.items()}, workers, progress)
     return np.stack([sc[t][uniq[t][1].reshape(-1)] for t in tokens])  # [N, A, 7]
+
 
 class OnlineScorer:
     """Scores plans of a fixed set of scenes, keeping each scene's MetricCache (built on first use).
