@@ -104,11 +104,11 @@ def _poly(draw: ImageDraw.ImageDraw, cfg: SensorConfig, origin: np.ndarray, poly
     px = _to_px(cfg, rel)
     if np.all(np.abs(px - cfg.size_px / 2) > 4 * cfg.size_px):
         return
-    pts = [tuple(p) for p in px]
+    pts = px.ravel().tolist()  # flat [x0, y0, x1, y1, ...]: PIL reads it as it reads (x, y) pairs, without a tuple per point
     if fill is not None:
         draw.polygon(pts, fill=fill)
     if outline is not None:
-        draw.line(pts + [pts[0]], fill=outline, width=width)
+        draw.line(pts + pts[:2], fill=outline, width=width)
 
 
 def _map_layers(scene: Scene, cfg: SensorConfig, origin: np.ndarray) -> np.ndarray:
@@ -227,7 +227,7 @@ def sense(scene: Scene, cfg: SensorConfig = SensorConfig(), seed: int = 0) -> Se
         draw = ImageDraw.Draw(im)
         cs = box_corners(det[:, 0], det[:, 1], det[:, 2], det[:, 3] / 2, det[:, 4] / 2)
         for corner in _to_px(cfg, cs):
-            draw.polygon([tuple(p) for p in corner], fill=255)
+            draw.polygon(corner.ravel().tolist(), fill=255)
         bev[3 + c] = np.asarray(im, dtype=np.float32) / 255.0
     e = scene.ego
     i = e.index_t0
@@ -261,6 +261,6 @@ def perception_targets(scene: Scene, cfg: SensorConfig = SensorConfig()) -> Perc
         draw = ImageDraw.Draw(im)
         cs = box_corners(rel[:, 0], rel[:, 1], rel[:, 2], arr[:, 3] / 2, arr[:, 4] / 2)
         for corner in _to_px(cfg, cs):
-            draw.polygon([tuple(p) for p in corner], fill=255)
+            draw.polygon(corner.ravel().tolist(), fill=255)
         semantic[2] = np.asarray(im, dtype=np.float32) / 255.0
     return PerceptionTargets(boxes=out, mask=mask, semantic=semantic)
