@@ -557,3 +557,19 @@ def test_the_heldout_sample_is_built_in_the_background_while_the_planner_trains(
     r2._prebuild = (proc, err)
     r2._stop_prebuild()
     assert proc.poll() is not None and r2._prebuild is None
+
+
+def test_device_auto_keeps_the_cpu_stage_keys_where_auto_is_the_cpu():
+    """`--device auto` on a machine without a GPU trains exactly as `cpu`: its stage keys are the CPU's, so a
+    finished run is not redone; where auto is a GPU, the keys differ."""
+    from dataclasses import replace
+
+    import torch
+
+    from r2se.config import PretrainConfig, RefineConfig
+    from r2se.run import _keyed
+
+    for cfg in (PretrainConfig(), RefineConfig()):
+        same = _keyed(replace(cfg, device="auto")) == _keyed(cfg)
+        assert same != torch.cuda.is_available()
+        assert _keyed(replace(cfg, device="cuda")) != _keyed(cfg)

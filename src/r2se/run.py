@@ -108,12 +108,22 @@ def _keyed(cfg) -> dict:
     from r2se.config import DiffusionConfig, refine_key
 
     d = refine_key(cfg) if isinstance(cfg, RefineConfig) else to_dict(cfg)
+    if d.get("device") == "auto" and _auto_is_cpu():  # `--device auto` on a machine without a GPU: the CPU's key
+        d["device"] = "cpu"
     for name, default in (("device", "cpu"), ("amp", False)):
         if d.get(name) == default:
             d.pop(name, None)
     if isinstance(d.get("model"), dict) and d["model"].get("diffusion") == to_dict(DiffusionConfig()):
         d["model"].pop("diffusion")  # nor the diffusion head's settings at their defaults (added later)
     return d
+
+
+def _auto_is_cpu() -> bool:
+    """Whether device ``auto`` is the CPU here (no CUDA device): a run started with ``--device auto`` then
+    trains exactly as on ``cpu`` and keeps the stages it finished there."""
+    from r2se.planner.device import resolve_device
+
+    return resolve_device("auto").type == "cpu"
 
 
 def _gate_keyed(gate) -> dict:
