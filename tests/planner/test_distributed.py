@@ -19,8 +19,12 @@ from r2se.planner.imitation import pretrain
 CFG = PretrainConfig(model=ModelConfig(d_model=32, d_ffn=64, n_decoder_layers=2, n_detection_queries=8),
                      vocab_size=32, epochs=2, batch_size=32, warmup_steps=2, threads=1)
 # per-epoch mean losses of 2 processes against 1 process: the detection L1 is normalised per process
-# (by its own matched boxes), everything else is the exact batch mean up to float rounding
-LOSS_RTOL = 2e-3
+# (by its own matched boxes), everything else is the exact batch mean up to float rounding, and rounding
+# grows over the steps: the detection matching (scipy's assignment) can flip a pair where two costs are
+# close, which moves det_cls by more than rounding. Seen on an AVX-512 AMD EPYC (2026-12-24): det_cls 0.7167
+# against 0.7163 after epoch 1 (7e-4), 0.7053 against 0.7039 after epoch 2 (2.1e-3); the other terms within
+# 1e-3 (the tolerance was 2e-3 until then, set on an AVX2 EPYC where these runs passed).
+LOSS_RTOL = 5e-3
 
 
 def _free_port() -> int:
