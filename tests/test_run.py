@@ -228,6 +228,38 @@ def test_where_the_pick_is_made_redoes_calibrate_not_the_finetuning(smoke_run, s
     assert sp["picked_on"] == "val" and "heldout" not in sp
 
 
+def test_the_gate_opens_onto_the_ensemble_it_is_given(smoke_run, smoke_data, tmp_path):
+    """gate.ensemble=ID3 redoes calibrate, evaluate and report (not the training): ID0 is then ID3 where the gate
+    opens and ID1 elsewhere, the report and the pictures' plans name ID3; ID4, the default, keeps the old keys."""
+    import csv
+
+    import numpy as np
+
+    from r2se.config import GateConfig
+    from r2se.run import _gate_keyed
+
+    assert "ensemble" not in _gate_keyed(GateConfig()) and _gate_keyed(GateConfig(ensemble="ID3"))["ensemble"] == "ID3"
+    out = _copy(smoke_run, tmp_path)
+    before = _stamps(out)
+    assert _rerun(out, smoke_data, "--set", "gate.ensemble=ID3") == 0
+    after = _stamps(out)
+    assert [s for s in STAGES if after[s] != before[s]] == ["calibrate", "evaluate", "report"]
+    per = {}
+    with open(out / "evaluate" / "per_scene.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            per[(r["planner"], r["token"])] = float(r["PDMS"])
+    with open(out / "evaluate" / "gate.csv", newline="") as f:
+        use = {r["token"]: r["use_specialist"] == "1" for r in csv.DictReader(f)}
+    for t, u in use.items():
+        assert per[("ID0", t)] == per[("ID3" if u else "ID1", t)]
+    s = json.loads((out / "report" / "summary.json").read_text())
+    assert s["gate"]["ensemble"] == "ID3" and "fixed_ID3" in s["story"]["test_failures"]
+    assert "ID0 ID3 + expansion" in (out / "report" / "report.md").read_text()
+    with np.load(out / "evaluate" / "plans.npz") as z:
+        assert set(z.files) == {"tokens", "ID1", "ID3"}
+    assert json.loads((smoke_run / "report" / "summary.json").read_text())["gate"]["ensemble"] == "ID4"
+
+
 def test_stale_report_files_are_removed(smoke_run, smoke_data, tmp_path):
     out = _copy(smoke_run, tmp_path)
     (out / "report" / "scene_old_config.png").write_bytes(b"old")
@@ -291,6 +323,7 @@ def test_preset_uses_its_config_file():
     ("refine.nope=1", "unknown field 'refine.nope'"),
     ("finetune.lr=0", "finetune.lr = 0"),
     ("finetune.pick_on=test", "finetune.pick_on = 'test'"),
+    ("gate.ensemble=ID5", "gate.ensemble = 'ID5': one of ID4, ID3, ID2"),
 ])
 def test_bad_values_are_named_before_any_work(override, needle, tmp_path, capsys):
     assert main(["run", "--set", override, "--out", str(tmp_path / "x")]) == 2

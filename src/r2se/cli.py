@@ -898,7 +898,8 @@ def build_parser() -> argparse.ArgumentParser:
     pon = sub.add_parser("refine", help="online hard cases: closed-loop failures on training routes -> refinement",
                          description="Drives the run's generalist in closed loop on training routes, buffers the "
                                      "windows before each failure (imitation target: the PDM-Closed fallback) and "
-                                     "refines the ID4 specialist on the RL set plus these cases.")
+                                     "refines the gated ensemble (gate.ensemble, ID4 by default) on the RL set plus "
+                                     "these cases.")
     pon.add_argument("--online", action="store_true", required=True,
                      help="required: refine from closed-loop failures (the only refinement mode of this command)")
     pon.add_argument("--run", required=True, help="a finished r2se run folder")

@@ -483,6 +483,10 @@ class AgentConfig:
             raise ConfigError(f"field 'sensor_seed' = {self.sensor_seed!r}: an integer")
 
 
+# the refined variants a gate can open onto (r2se.run.VARIANTS)
+GATED_ENSEMBLES = ("ID4", "ID3", "ID2")
+
+
 @dataclass(frozen=True)
 class GateConfig:
     """Self-aware expansion (Eq. 16 / Algorithm 2): specialist iff P_tail(U) > sigma (as the paper writes)."""
@@ -520,8 +524,15 @@ class GateConfig:
     margin_grid: tuple[float, ...] = (0.0025, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.075, 0.1, 0.15, 0.2,
                                       0.3, 0.5, 0.75, 1.0, 1.5, 2.0)
     margin_min: float = 0.0
+    # the refined ensemble the gate opens onto (ID0 is it behind the gate): "ID4" (the paper's: imitation kept,
+    # cost and reward), "ID3" (no imitation kept) or "ID2" (no reward). Without the ablations only this one is
+    # refined. Studied on fresh seeds 22-24 (docs/refinement.md, "The gate on the no-imitation ensemble")
+    ensemble: str = "ID4"
 
     def __post_init__(self) -> None:
+        if self.ensemble not in GATED_ENSEMBLES:
+            raise ConfigError(f"gate.ensemble = {self.ensemble!r}: one of {', '.join(GATED_ENSEMBLES)} (the refined "
+                              "variant the gate opens onto)")
         if not 0 <= self.sigma <= 1:
             raise ConfigError(f"gate.sigma = {self.sigma}: a probability in [0, 1]")
         object.__setattr__(self, "doubt_grid", tuple(float(x) for x in self.doubt_grid))

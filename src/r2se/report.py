@@ -5,8 +5,8 @@ Definitions (test split, against the generalist ID1, per scene PDMS):
 * HIR / HFR (hard improve / forget rate) = share of scenes whose PDMS rises / drops by >= 0.5
   (an "extreme shift": typically a failure turned into a pass, or the reverse);
 * remaining hard cases = share of the generalist's failures (PDMS < 0.5) that still fail.
-Gate variants (tails, sigma sweep) mix the per-scene results of ID1 and ID4 by the gate's decision,
-so they need no new simulation.
+Gate variants (tails, sigma sweep) mix the per-scene results of ID1 and the gated ensemble (``gate.ensemble``,
+ID4 by default) by the gate's decision, so they need no new simulation.
 """
 
 from __future__ import annotations
@@ -168,7 +168,8 @@ def write_report(run) -> dict:
     use = np.array([gate_rows[t]["use_specialist"] == "1" for t in tokens])
     summary["specialist_share"] = float(use.mean())
     summary["fallback_share"] = float(1 - use.mean())
-    s4 = {k: np.array([rows["ID4"][t][k] for t in tokens]) for k in KEYS}
+    gv = run.cfg.gate.ensemble  # the ensemble behind the gate: its always-on row is "the specialist" below
+    s4 = {k: np.array([rows[gv][t][k] for t in tokens]) for k in KEYS}
     s1 = {k: np.array([rows["ID1"][t][k] for t in tokens]) for k in KEYS}
 
     def mixed(mask: np.ndarray) -> dict:
@@ -201,7 +202,7 @@ def write_report(run) -> dict:
     summary["speed_probes"] = {st: d.get("speed_probe") for st, d in done.items()}
     summary["mine"] = done["mine"]
     summary["gate"] = {"sigma": sigma, "doubt_min": doubt_min, "margin_min": margin_min, "tail": gc.tail, "specialist_when": gc.specialist_when, "fit_on": gc.fit_on,
-                       "sigma_chosen_on": "val" if gc.choose_sigma else "config"}
+                       "sigma_chosen_on": "val" if gc.choose_sigma else "config", "ensemble": gv}
     summary["seed"] = run.cfg.seed
     summary["planner"] = run.cfg.planner
     spec = run.specialist()
@@ -215,7 +216,7 @@ def write_report(run) -> dict:
     _plots(run, out, summary, tokens, rows, s1, s4)
     pics = "\n".join(f"![{p.stem}]({p.name})" for p in sorted(out.glob("scene_*.png")))
     atomic_write_bytes(out / "report.md", (markdown(summary) + "\nMost improved / degraded test scenes (ID0 vs ID1, or "
-                       "ID4 vs ID1 where the gate kept the generalist everywhere; plans: generalist, specialist):\n\n"
+                       f"{gv} vs ID1 where the gate kept the generalist everywhere; plans: generalist, specialist):\n\n"
                        + pics + "\n").encode())
     return summary
 
@@ -229,8 +230,9 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
     from r2se.sim.scorer import MetricCache
 
     man = run.manifest()
+    gv = run.cfg.gate.ensemble  # the gated ensemble (ID4 by default), always on
     g = np.array([rows["ID1"][t]["PDMS"] for t in tokens])
-    s4 = np.array([rows["ID4"][t]["PDMS"] for t in tokens])
+    s4 = np.array([rows[gv][t]["PDMS"] for t in tokens])
     s0 = np.array([rows["ID0"][t]["PDMS"] for t in tokens])
     fail = g < 0.5
     # ceilings of the test failures: every vocabulary candidate of those scenes scored (the PDM scorer)
@@ -245,8 +247,8 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
                      "hard_ceiling": man.get("hard_ceiling"), **man.get("failures", {})},
            "test_failures": {"n": int(fail.sum()), "ceiling_mean": float(np.nanmean(c)) if len(c) else float("nan"),
                              "ceiling_ge_0.8": int((c >= 0.8).sum()),
-                             "fixed_ID4": int((fail & (s4 >= 0.5)).sum()), "fixed_ID0": int((fail & (s0 >= 0.5)).sum()),
-                             "broken_ID4": int((~fail & (s4 < 0.5)).sum()), "broken_ID0": int((~fail & (s0 < 0.5)).sum())}}
+                             f"fixed_{gv}": int((fail & (s4 >= 0.5)).sum()), "fixed_ID0": int((fail & (s0 >= 0.5)).sum()),
+                             f"broken_{gv}": int((~fail & (s4 < 0.5)).sum()), "broken_ID0": int((~fail & (s0 < 0.5)).sum())}}
     cal = run.out / "calibrate"
     u = {"test": u_test, "test_failures": u_test[fail]}
     if (cal / "u_hard.npy").exists():
@@ -277,8 +279,8 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
                                       np.array([int(r["specialist_rank"]) for r in gr]),
                                       np.array([float(r["generalist_margin"]) for r in gr]))
     cols = ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS")
-    out["losses_ID4"] = loss_anatomy({k: np.array([rows["ID1"][t][k] for t in tokens]) for k in cols},
-                                     {k: np.array([rows["ID4"][t][k] for t in tokens]) for k in cols})
+    out[f"losses_{gv}"] = loss_anatomy({k: np.array([rows["ID1"][t][k] for t in tokens]) for k in cols},
+                                       {k: np.array([rows[gv][t][k] for t in tokens]) for k in cols})
     out["gate"] = {"auroc_specialist_better": auroc(u_test, s4 > g + 1e-9),
                    "auroc_generalist_fails": auroc(u_test, fail),
                    "specialist_share_on_failures": float(use[fail].mean()) if fail.any() else float("nan"),
@@ -327,17 +329,18 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
         title = (f"{what}: {t}\ngeneralist PDMS {pd[0]:.2f} vs specialist {pd[1]:.2f}; "
                  f"gate {'specialist' if gr['use_specialist'] == '1' else 'generalist'} (U = {float(gr['uncertainty']):.3g})")
         draw_scene(scene, out / f"scene_{what}_{n}.png", candidates=plans, pdms=pd, title=title,
-                   labels=["generalist (ID1)", "specialist (ID4)"])
+                   labels=["generalist (ID1)", f"specialist ({run.cfg.gate.ensemble})"])
 
 
 def _test_plans(run, gate_rows: dict[str, dict]) -> dict[str, np.ndarray]:
-    """{token: [2, 8, 3]} the generalist's (ID1) and the specialist's (ID4) test plans: from
+    """{token: [2, 8, 3]} the generalist's (ID1) and the gated specialist's (``gate.ensemble``) test plans: from
     ``evaluate/plans.npz`` (a planner with its own plans has no vocabulary choice), else, for an
     evaluation written before that file existed, the vocabulary entries of ``gate.csv``."""
     pf = run.out / "evaluate" / "plans.npz"
     if pf.exists():
         with np.load(pf) as z:
-            return {str(t): np.stack([g, s]) for t, g, s in zip(z["tokens"], z["ID1"], z["ID4"])}
+            sp = z[run.cfg.gate.ensemble]
+            return {str(t): np.stack([g, s]) for t, g, s in zip(z["tokens"], z["ID1"], sp)}
     voc = run.vocab().poses
     return {t: np.stack([voc[int(r["generalist_choice"])], voc[int(r["specialist_choice"])]])
             for t, r in gate_rows.items()}
@@ -361,18 +364,19 @@ def findings(s: dict) -> str:
     def pd(k: str, sub: str = "test") -> float:
         return 100 * s[k][sub]["PDMS"]
 
+    gv = s.get("gate", {}).get("ensemble", "ID4")  # the ensemble behind the gate
     d0, d0h = pd("ID0") - pd("ID1"), pd("ID0", "hard") - pd("ID1", "hard")
-    d4 = pd("ID4") - pd("ID1")
+    d4 = pd(gv) - pd("ID1")
     verb = "improves on" if d0 > 0.05 else ("matches" if abs(d0) <= 0.05 else "falls short of")
     out = [f"**Findings (seed {s.get('seed')}, test split).** Gated R2SE (ID0) scores {pd('ID0'):.1f} PDMS and "
            f"{verb} the pretrained planner (ID1, {pd('ID1'):.1f}): {d0:+.1f}; on the hard subset "
-           f"{pd('ID0', 'hard'):.1f} vs {pd('ID1', 'hard'):.1f} ({d0h:+.1f}). The always-on specialist (ID4) "
-           f"scores {pd('ID4'):.1f} ({d4:+.1f})"]
-    if pd("ID4") > pd("ID0") + 0.05:
-        out.append(f", so on this seed the gate cost {pd('ID4') - pd('ID0'):.1f} PDMS against using the specialist "
+           f"{pd('ID0', 'hard'):.1f} vs {pd('ID1', 'hard'):.1f} ({d0h:+.1f}). The always-on specialist ({gv}) "
+           f"scores {pd(gv):.1f} ({d4:+.1f})"]
+    if pd(gv) > pd("ID0") + 0.05:
+        out.append(f", so on this seed the gate cost {pd(gv) - pd('ID0'):.1f} PDMS against using the specialist "
                    "everywhere")
-    elif pd("ID0") > pd("ID4") + 0.05:
-        out.append(f"; the gate adds {pd('ID0') - pd('ID4'):.1f} by falling back to the generalist")
+    elif pd("ID0") > pd(gv) + 0.05:
+        out.append(f"; the gate adds {pd('ID0') - pd(gv):.1f} by falling back to the generalist")
     sh = s.get("shifts", {}).get("ID0", {})
     gate = s.get("gate", {})
     out.append(f". The gate gives {100 * s['specialist_share']:.0f} % of the test scenes to the specialist (sigma "
@@ -406,10 +410,11 @@ DEFINITIONS = ("Definitions (per test scene, against ID1): forget rate = share o
 
 def markdown(s: dict) -> str:
     planner = s.get("planner", "generalist")
+    gv = s.get("gate", {}).get("ensemble", "ID4")  # the ensemble behind the gate
     lines = [f"# R2SE run report (seed {s.get('seed')})", "", findings(s), "",
              f"Refined planner: `{planner}` (ID1: it as pretrained; 'generalist' below means this planner).", "",
              "Roadmap (x100): ID1 IL | ID2 IL + GRPO-cost | ID3 GRPO-cost + RL, no IL | ID4 IL + cost + RL | "
-             "ID0 ID4 + expansion" + (" | FT the whole planner fine-tuned with the RL objective | FT_M FT behind its "
+             f"ID0 {gv} + expansion" + (" | FT the whole planner fine-tuned with the RL objective | FT_M FT behind its "
                                        "margin | pick ID0 or FT_M, picked on the held-out sample" if "pick" in s else ""),
              "", "**test**", ""]
     lines += _table({k: s[k]["test"] for k in IDS if k in s})
@@ -458,8 +463,8 @@ def markdown(s: dict) -> str:
                   f"generalist fails {mi.get('generalist_failures', '?')} training scenes, "
                   f"{mi.get('fixable_failures', '?')} of them fixable (ceiling >= 0.8).",
                   f"- Test failures of the generalist: {tf['n']}, ceiling {100 * tf['ceiling_mean']:.1f} "
-                  f"({tf['ceiling_ge_0.8']} with a plan >= 0.8). Fixed: ID4 {tf['fixed_ID4']}, ID0 {tf['fixed_ID0']}; "
-                  f"broken (pass -> fail): ID4 {tf['broken_ID4']}, ID0 {tf['broken_ID0']}.",
+                  f"({tf['ceiling_ge_0.8']} with a plan >= 0.8). Fixed: {gv} {tf[f'fixed_{gv}']}, ID0 {tf['fixed_ID0']}; "
+                  f"broken (pass -> fail): {gv} {tf[f'broken_{gv}']}, ID0 {tf['broken_ID0']}.",
                   "- Ensemble disagreement U (mean / median x1e3): " + "; ".join(
                       f"{k} {1e3 * v['mean']:.2f} / {1e3 * v['median']:.2f} (n {v['n']})"
                       for k, v in st["uncertainty"].items()) + ".",
@@ -467,10 +472,10 @@ def markdown(s: dict) -> str:
                   f"generalist fails' {gt['auroc_generalist_fails']:.2f}; the specialist plans "
                   f"{100 * gt['specialist_share_on_failures']:.0f}% of the failures and "
                   f"{100 * gt['specialist_share_elsewhere']:.0f}% of the other scenes."]
-        la = st.get("losses_ID4")
+        la = st.get(f"losses_{gv}")
         if la and la["worse"]:
             lines.append(
-                f"- Where ID4 is worse than the generalist ({la['worse']} test scenes, {100 * la['loss_sum'] / la['n']:+.2f} "
+                f"- Where {gv} is worse than the generalist ({la['worse']} test scenes, {100 * la['loss_sum'] / la['n']:+.2f} "
                 f"on the mean test PDMS): {la['loss_small']} lose less than {SMALL_LOSS:g}, {la['loss_mid']} up to "
                 f"{LARGE_LOSS:g} and {la['loss_large']} {LARGE_LOSS:g} or more (new failures; "
                 f"{100 * la['large_with_safety_drop']:.0f}% of these with a collision or TTC drop). Where it is better "
@@ -480,7 +485,7 @@ def markdown(s: dict) -> str:
         ch = st.get("changes")
         if ch and ch["changed"]:
             lines.append(
-                f"- ID4 changes the generalist's plan on {ch['changed']} test scenes: {ch['better']} better, "
+                f"- {gv} changes the generalist's plan on {ch['changed']} test scenes: {ch['better']} better, "
                 f"{ch['worse']} worse, {ch['level']} level. Its plan is the generalist's own second choice on "
                 f"{100 * ch['second_choice_share_better']:.0f}% of the better and {100 * ch['second_choice_share_worse']:.0f}% "
                 f"of the worse; the generalist's top-two margin (median, nats) is {ch['margin_median_better']:.3f} where "
@@ -529,13 +534,19 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
         agg["picked"] = [r["specialist"]["picked"] for r in runs]
         agg["picked_on"] = [r["specialist"]["picked_on"] for r in runs]
     loaded = load_test_pdms(run_dirs)  # every run's per_scene.csv, read once
-    agg["paired"] = paired_differences(run_dirs, loaded=loaded)
+    gated = {r.get("gate", {}).get("ensemble", "ID4") for r in runs}
+    if len(gated) > 1:
+        raise ValueError(f"the runs gate different ensembles ({', '.join(sorted(gated))}): aggregate runs of one "
+                         "gate.ensemble at a time")
+    gv = gated.pop()
+    agg["gate_ensemble"] = gv
+    agg["paired"] = paired_differences(run_dirs, loaded=loaded, gated=gv)
     agg["per_log"] = per_log_differences(run_dirs, loaded=loaded)
     agg["stage_seconds"] = [r["stage_seconds"] for r in runs]
     agg["speed_probes"] = [r.get("speed_probes") for r in runs]
-    anatomy = [(r.get("story") or {}).get("losses_ID4") for r in runs]
+    anatomy = [(r.get("story") or {}).get(f"losses_{gv}") for r in runs]
     if all(anatomy):  # reports written before 2026-12-23 lack it
-        agg["losses_ID4"] = anatomy
+        agg[f"losses_{gv}"] = anatomy
     agg["platforms"] = [r.get("platforms", {}).get("pretrain") for r in runs]
     mixed_platforms = _mixed_platforms(agg["platforms"])
     if mixed_platforms:
@@ -559,7 +570,7 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
             f"seed {s} {p}" for s, p in zip(agg["seeds"], agg["picked"])) + ".", ""]
     lines += ["**Paired per-scene differences** (x100 PDMS; mean over seeds and scenes, bootstrap 95 % interval "
               "over scenes; 'failures': the scenes where that seed's generalist scores < 0.5; 'oracle gate': per "
-              "scene the better of ID1 and ID4, the most any gate between the two can give; 'by log and seed': "
+              f"scene the better of ID1 and {gv}, the most any gate between the two can give; 'by log and seed': "
               "the test interval when whole logs and the seeds are resampled, the wider and more honest one)", ""]
     with_logs = any("test_by_log_and_seed" in v for v in agg["paired"].values())
     lines += ["| difference | test | rule hard subset | generalist failures |" + (" test, by log and seed |" if with_logs else ""),
@@ -579,11 +590,11 @@ def aggregate(run_dirs: list[Path], out: Path) -> dict:
                 lines.append(f"| {pair} | {r['log']} | {r['scenes']} | {100 * r['contribution']:+.2f} | "
                              + " / ".join(f"{100 * v:+.1f}" for v in r["per_seed"]) + " |")
         lines += ["", "![per log](per_log.png)", ""]
-    if "losses_ID4" in agg:
-        lines += ["**Where ID4 is worse than the generalist, per seed** (test; effects on the mean PDMS, x100)", "",
+    if f"losses_{gv}" in agg:
+        lines += [f"**Where {gv} is worse than the generalist, per seed** (test; effects on the mean PDMS, x100)", "",
                   f"| seed | worse | < {SMALL_LOSS:g} / to {LARGE_LOSS:g} / >= {LARGE_LOSS:g} | large, with an NC or TTC drop "
                   "| effect | better | effect | EP change where better |", "|---|---|---|---|---|---|---|---|"]
-        for seed, a in zip(agg["seeds"], agg["losses_ID4"]):
+        for seed, a in zip(agg["seeds"], agg[f"losses_{gv}"]):
             lines.append(f"| {seed} | {a['worse']} | {a['loss_small']} / {a['loss_mid']} / {a['loss_large']} | "
                          f"{100 * a['large_with_safety_drop']:.0f} % | {100 * a['loss_sum'] / a['n']:+.2f} | {a['better']} | "
                          f"{100 * a['gain_sum'] / a['n']:+.2f} | {a['ep_change_better']:+.2f} |")
@@ -601,11 +612,13 @@ PAIRS = (("ID0", "ID1"), ("ID4", "ID1"), ("ID4", "ID2"), ("ID0", "ID4"), ("ID3",
 ORACLE_PAIR = "oracle gate - ID1"
 
 
-def paired_differences(run_dirs: list[Path], n_boot: int = 10000, loaded: tuple | None = None) -> dict:
+def paired_differences(run_dirs: list[Path], n_boot: int = 10000, loaded: tuple | None = None,
+                       gated: str = "ID4") -> dict:
     """{'A - B': {'test' | 'hard' | 'failures' [| 'test_by_log_and_seed']: paired_bootstrap result}}
     over the runs' test scenes. The first three resample scenes with the seeds fixed; the fourth, when
     per_scene.csv names each scene's log, resamples whole logs and the seeds. ``loaded``: the runs'
-    ``load_test_pdms``, when the caller has read them already."""
+    ``load_test_pdms``, when the caller has read them already; ``gated``: the ensemble behind the runs' gate
+    (``gate.ensemble``), whose oracle gate is reported and, when it is not ID4, ID0 - it."""
     from r2se.eval.stats import paired_bootstrap
 
     _, hard, logs, pdms = loaded or load_test_pdms(run_dirs)
@@ -621,9 +634,10 @@ def paired_differences(run_dirs: list[Path], n_boot: int = 10000, loaded: tuple 
                                                            resample_seeds=True)
         return out
 
-    out = {f"{a} - {b}": cells(pdms[a] - pdms[b]) for a, b in PAIRS if a in pdms and b in pdms}
-    if "ID1" in pdms and "ID4" in pdms:  # the most any gate between the two can give: the better plan per scene
-        out[ORACLE_PAIR] = cells(np.maximum(pdms["ID4"], pdms["ID1"]) - pdms["ID1"])
+    pairs = PAIRS + ((("ID0", gated),) if gated != "ID4" else ())
+    out = {f"{a} - {b}": cells(pdms[a] - pdms[b]) for a, b in pairs if a in pdms and b in pdms}
+    if "ID1" in pdms and gated in pdms:  # the most any gate between the two can give: the better plan per scene
+        out[ORACLE_PAIR] = cells(np.maximum(pdms[gated], pdms["ID1"]) - pdms["ID1"])
     return out
 
 

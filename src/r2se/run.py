@@ -137,6 +137,8 @@ def _gate_keyed(gate) -> dict:
     if not d.get("margin_grid") and not d.get("margin_min"):  # no margin condition (added later)
         d.pop("margin_grid", None)
         d.pop("margin_min", None)
+    if d.get("ensemble") == "ID4":  # the gate on ID4, as before the choice existed
+        d.pop("ensemble", None)
     return d
 
 
@@ -239,7 +241,9 @@ class Run:
     def _config_parts(self, stage: str) -> list:
         c = self.cfg
         parts = {"data": [c.preset, c.data_dir.as_posix(), c.data_seed], "pretrain": [_keyed(c.pretrain), c.planner],
-                 "mine": [to_dict(c.mine)], "refine": [_keyed(c.refine), c.ablations],
+                 "mine": [to_dict(c.mine)],
+                 "refine": [_keyed(c.refine), c.ablations] + ([] if c.ablations or c.gate.ensemble == "ID4"
+                                                              else [c.gate.ensemble]),
                  "finetune": [c.finetune.enabled, c.finetune.lr],
                  "calibrate": [_gate_keyed(c.gate), c.finetune.pick_on, c.finetune.heldout],
                  "evaluate": [_gate_keyed(c.gate), c.sigma_sweep], "report": [1]}
@@ -579,7 +583,8 @@ class Run:
 
         man = self.manifest()
         fs, scores = self.features("train"), self.train_scores()
-        variants = VARIANTS if self.cfg.ablations else {"ID4": {}}
+        gv = self.cfg.gate.ensemble
+        variants = VARIANTS if self.cfg.ablations else {gv: VARIANTS[gv]}
         rl, hard = np.asarray(man["rl_index"]), np.asarray(man["hard_index"])
         if self.own_plans:  # the diffusion planner: its sampled plans scored online (r2se.refine.diffusion)
             import os
@@ -790,7 +795,7 @@ class Run:
 
             fs = pipeline.features(d, "val", self.cfg.pretrain.sensor_seed, workers=self.workers, progress=self.progress,
                                    derived=derived)
-            oh = self.members_outputs(self.ensemble("ID4"), fs)
+            oh = self.members_outputs(self.ensemble(gc.ensemble), fs)
             fh = specialist_plans(ft, fs, oh["generalist_choice"])
             # only the three plans the pick compares are scored (the rows of an M-wide score cache, exactly)
             sc = score_choices(d, "val", fs.tokens, self.vocab().poses,
@@ -873,7 +878,7 @@ class Run:
         gc = self.cfg.gate
         out = self.out / "calibrate"
         out.mkdir(parents=True, exist_ok=True)
-        ens = self.ensemble("ID4")
+        ens = self.ensemble(gc.ensemble)
         val = self.features("val")
         ov = self.members_outputs(ens, val)
         if gc.fit_on == "val":
@@ -962,19 +967,20 @@ class Run:
         learned, per_scene = {}, {}
         ego, _ = load_planner(self.out / "pretrain" / "ego_mlp" / "model.safetensors")
         learned["ego_mlp"] = dict(zip(tokens, plan_all(ego, fs)))
-        variants = list(VARIANTS) if self.cfg.ablations else ["ID4"]
+        gv = self.cfg.gate.ensemble  # the ensemble behind the gate
+        variants = list(VARIANTS) if self.cfg.ablations else [gv]
         for v in variants:
             o = self.members_outputs(self.ensemble(v), fs)  # row 0: the refined planner itself (ID1)
             per_scene[v] = o
             learned[v] = dict(zip(tokens, o["specialist_plan"] if self.own_plans else voc[o["specialist_choice"]]))
-        o4 = per_scene["ID4"]
+        o4 = per_scene[gv]
         g_plans = o4["generalist_plan"] if self.own_plans else voc[o4["generalist_choice"]]
         learned["ID1"] = dict(zip(tokens, g_plans))
         tail = TailModel.load(self.out / "calibrate" / f"tail_{self.cfg.gate.tail}.json")
         p = tail.cdf(o4["uncertainty"])
         sigma, doubt_min, margin_min = self.gate_params()
         use = decide(p, sigma, self.cfg.gate.specialist_when, o4.get("doubt"), doubt_min, o4.get("margin"), margin_min)
-        learned["ID0"] = {t: (learned["ID4"][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
+        learned["ID0"] = {t: (learned[gv][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
         spec, ft = self.specialist(), self.finetuned()
         if spec is not None and ft is not None:  # the second specialist (FT, FT_M) and the held-out pick
             from r2se.expansion.gate import specialist_plans
@@ -1008,10 +1014,11 @@ class Run:
                         int(o4["generalist_choice"][i]), int(o4["specialist_choice"][i]), int(rank[i]), f"{margin[i]:.6f}",
                         f"{pref[i]:.6f}"])
         atomic_write_bytes(out / "gate.csv", buf.getvalue().encode())
-        # the two plans of every test scene (ID1, ID4) [N, 8, 3], for the report's pictures
+        # the two plans of every test scene (ID1 and the gated ensemble's, under its name) [N, 8, 3], for the
+        # report's pictures
         pb = io.BytesIO()
         np.savez(pb, tokens=np.array(tokens), ID1=np.stack([learned["ID1"][t] for t in tokens]),
-                 ID4=np.stack([learned["ID4"][t] for t in tokens]))
+                 **{gv: np.stack([learned[gv][t] for t in tokens])})
         atomic_write_bytes(out / "plans.npz", pb.getvalue())
         return {"specialist_share": float(use.mean()), **({"picked": spec["picked"]} if spec else {})}
 

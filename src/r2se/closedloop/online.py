@@ -79,7 +79,7 @@ def calibrate_online(r, fs_all, n_train: int, n_online: int, out) -> dict:
     from r2se.expansion.gpd import fit_tail
     from r2se.refine.trainer import load_ensemble
 
-    ens = load_ensemble(r.generalist_path, out / "ID4" / "adapters.safetensors")[0]
+    ens = load_ensemble(r.generalist_path, out / r.cfg.gate.ensemble / "adapters.safetensors")[0]
     u_on = r.members_outputs(ens, fs_all.subset(n_train + np.arange(n_online)))["uncertainty"]
     if r.cfg.gate.fit_on == "val":
         hard_val = np.asarray(json.loads((r.out / "calibrate" / "gate.json").read_text())["hard_val_index"])
@@ -93,9 +93,10 @@ def calibrate_online(r, fs_all, n_train: int, n_online: int, out) -> dict:
 
 
 def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
-    """Collect online hard cases with the run's generalist and refine ID4 on RL set + online cases.
+    """Collect online hard cases with the run's generalist and refine the gated ensemble (``gate.ensemble``, ID4 by
+    default) on RL set + online cases.
 
-    Writes ``<run>/refine_online/ID4/adapters.safetensors``, the gate's tail model fitted for it
+    Writes ``<run>/refine_online/<ensemble>/adapters.safetensors``, the gate's tail model fitted for it
     (``tail_<kind>.json``) and ``online_cases.json``."""
     import hashlib
     import json
@@ -139,7 +140,12 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
         fs_all = FeatureSet.concat([train, fs_on], key=f"{train.fingerprint}+{fs_on.key}")
         scores_all = np.concatenate([r.train_scores(), sc])
         rl = np.concatenate([np.asarray(r.manifest()["rl_index"]), len(train) + np.arange(len(scenes))])
-        refine(cfg.refine, r.generalist_path, fs_all, rl, scores_all, out / "ID4", progress=progress,
+        from dataclasses import replace
+
+        from r2se.run import VARIANTS
+
+        gv = cfg.gate.ensemble
+        refine(replace(cfg.refine, **VARIANTS[gv]), r.generalist_path, fs_all, rl, scores_all, out / gv, progress=progress,
                hard_index=np.asarray(r.manifest()["hard_index"]))  # online cases keep imitating the fallback
         summary["tail"] = calibrate_online(r, fs_all, len(train), len(scenes), out)
     atomic_write_bytes(out / "online_cases.json", json.dumps(summary, indent=2).encode())

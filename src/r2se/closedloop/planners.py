@@ -10,7 +10,7 @@ from pathlib import Path
 def run_planners(run_dir: str | Path) -> dict:
     """{name: planner module} for a finished run: ``ego_mlp``, ``generalist`` (the refined planner,
     whatever its class), ``r2se`` (ID0: the
-    ID4 ensemble gated by the calibrated tail), once ``r2se refine --online`` has run,
+    gated ensemble (``gate.ensemble``, ID4 by default) behind the calibrated tail), once ``r2se refine --online`` has run,
     ``r2se_online``, and with the finetune stage (or once ``benchmarks/heldout_choice.py`` has kept its choice
     on a run without it), ``ft_margin`` (the generalist fine-tuned with the RL objective, behind its preference
     margin: :class:`r2se.expansion.gate.MarginGatedPlanner`) and, with the finetune stage, ``pick`` (``r2se`` or
@@ -36,7 +36,7 @@ def run_planners(run_dir: str | Path) -> dict:
     gen = run / "pretrain" / folder / "model.safetensors"
     out = {"ego_mlp": load_planner(run / "pretrain" / "ego_mlp" / "model.safetensors")[0],
            "generalist": load_planner(gen)[0]}
-    ens, _ = load_ensemble(gen, run / "refine" / "ID4" / "adapters.safetensors")
+    ens, _ = load_ensemble(gen, run / "refine" / gate.ensemble / "adapters.safetensors")  # the gated ensemble
     out["r2se"] = R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate)
     spec = run / "calibrate" / "specialist.json"  # the finetune stage's specialist, its margin and the pick
     ftm = run / "experiments" / "ft_margin_gate.json"  # benchmarks/heldout_choice.py keeps FT M's val choice here
@@ -70,8 +70,8 @@ def run_planners(run_dir: str | Path) -> dict:
             raise ValueError(f"{ftm}: its fine-tuned model started from another generalist or RL set than this "
                              "run's; rerun benchmarks/heldout_choice.py on this run")
     online = run / "refine_online"
-    if (online / "ID4" / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
-        ens_on, _ = load_ensemble(gen, online / "ID4" / "adapters.safetensors")
+    if (online / gate.ensemble / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
+        ens_on, _ = load_ensemble(gen, online / gate.ensemble / "adapters.safetensors")
         out["r2se_online"] = R2SEPlanner(ens_on, TailModel.load(online / f"tail_{gate.tail}.json"), gate)
     return out
 
