@@ -136,8 +136,11 @@ class OnlineScorer:
         return np.concatenate(parts)
 
     def close(self) -> None:
+        """Stop the worker processes. Every result is in by then (``score_batch`` waits for its rows), so they are
+        terminated, as ``with Pool(...)`` does, not closed and joined: once (2026-12-24, the diffusion run's test
+        beside a training job) a pool whose workers had been replaced hung in ``join`` for good."""
         if self._pool is not None:
-            self._pool.close()
+            self._pool.terminate()
             self._pool.join()
             self._pool = None
 
