@@ -526,7 +526,8 @@ class GateConfig:
     margin_min: float = 0.0
     # the refined ensemble the gate opens onto (ID0 is it behind the gate): "ID4" (the paper's: imitation kept,
     # cost and reward), "ID3" (no imitation kept) or "ID2" (no reward). Without the ablations only this one is
-    # refined. Studied on fresh seeds 22-24 (docs/refinement.md, "The gate on the no-imitation ensemble")
+    # refined. ID3 behind the gate on fresh seeds 22-24: -0.10 [-0.32, +0.11] test PDMS against ID4, so ID4 stays
+    # (docs/refinement.md, "The gate on the no-imitation ensemble?")
     ensemble: str = "ID4"
 
     def __post_init__(self) -> None:
