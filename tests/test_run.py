@@ -238,6 +238,10 @@ def test_the_gate_opens_onto_the_ensemble_it_is_given(smoke_run, smoke_data, tmp
     from r2se.config import GateConfig
     from r2se.run import _gate_keyed
 
+    from r2se.config import GATED_ENSEMBLES
+    from r2se.run import VARIANTS
+
+    assert set(GATED_ENSEMBLES) == set(VARIANTS)  # every refined variant can be gated, and nothing else
     assert "ensemble" not in _gate_keyed(GateConfig()) and _gate_keyed(GateConfig(ensemble="ID3"))["ensemble"] == "ID3"
     out = _copy(smoke_run, tmp_path)
     before = _stamps(out)

@@ -169,12 +169,12 @@ def write_report(run) -> dict:
     summary["specialist_share"] = float(use.mean())
     summary["fallback_share"] = float(1 - use.mean())
     gv = run.cfg.gate.ensemble  # the ensemble behind the gate: its always-on row is "the specialist" below
-    s4 = {k: np.array([rows[gv][t][k] for t in tokens]) for k in KEYS}
+    sg = {k: np.array([rows[gv][t][k] for t in tokens]) for k in KEYS}
     s1 = {k: np.array([rows["ID1"][t][k] for t in tokens]) for k in KEYS}
 
     def mixed(mask: np.ndarray) -> dict:
-        d = {k: float(np.where(mask, s4[k], s1[k]).mean()) for k in KEYS}
-        d["hard_PDMS"] = float(np.where(mask, s4["PDMS"], s1["PDMS"])[hard].mean()) if hard.any() else float("nan")
+        d = {k: float(np.where(mask, sg[k], s1[k]).mean()) for k in KEYS}
+        d["hard_PDMS"] = float(np.where(mask, sg["PDMS"], s1["PDMS"])[hard].mean()) if hard.any() else float("nan")
         d["specialist_share"] = float(mask.mean())
         return d
 
@@ -193,7 +193,7 @@ def write_report(run) -> dict:
     p = gpd.cdf(u)
     summary["sigma_sweep"] = {f"{s:g}": mixed(decide(p, s, gc.specialist_when, doubt, doubt_min, margin, margin_min))
                               for s in run.cfg.sigma_sweep}
-    summary["oracle_gate"] = mixed(s4["PDMS"] > s1["PDMS"])  # upper bound: the better of the two per scene
+    summary["oracle_gate"] = mixed(sg["PDMS"] > s1["PDMS"])  # upper bound: the better of the two per scene
     summary["stage_seconds"] = {k: round(v, 1) for k, v in run.seconds.items()}
     done = {st: json.loads((run.out / st / "done.json").read_text())
             for st in dict.fromkeys([*run.seconds, "mine", "pretrain", "refine"])
@@ -213,7 +213,7 @@ def write_report(run) -> dict:
     summary["git_commit"] = git_commit()
     summary["story"] = story(run, tokens, rows, u, use)
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
-    _plots(run, out, summary, tokens, rows, s1, s4)
+    _plots(run, out, summary, tokens, rows, s1, sg)
     pics = "\n".join(f"![{p.stem}]({p.name})" for p in sorted(out.glob("scene_*.png")))
     atomic_write_bytes(out / "report.md", (markdown(summary) + "\nMost improved / degraded test scenes (ID0 vs ID1, or "
                        f"{gv} vs ID1 where the gate kept the generalist everywhere; plans: generalist, specialist):\n\n"
@@ -232,7 +232,7 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
     man = run.manifest()
     gv = run.cfg.gate.ensemble  # the gated ensemble (ID4 by default), always on
     g = np.array([rows["ID1"][t]["PDMS"] for t in tokens])
-    s4 = np.array([rows[gv][t]["PDMS"] for t in tokens])
+    sg = np.array([rows[gv][t]["PDMS"] for t in tokens])
     s0 = np.array([rows["ID0"][t]["PDMS"] for t in tokens])
     fail = g < 0.5
     # ceilings of the test failures: every vocabulary candidate of those scenes scored (the PDM scorer)
@@ -247,8 +247,8 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
                      "hard_ceiling": man.get("hard_ceiling"), **man.get("failures", {})},
            "test_failures": {"n": int(fail.sum()), "ceiling_mean": float(np.nanmean(c)) if len(c) else float("nan"),
                              "ceiling_ge_0.8": int((c >= 0.8).sum()),
-                             f"fixed_{gv}": int((fail & (s4 >= 0.5)).sum()), "fixed_ID0": int((fail & (s0 >= 0.5)).sum()),
-                             f"broken_{gv}": int((~fail & (s4 < 0.5)).sum()), "broken_ID0": int((~fail & (s0 < 0.5)).sum())}}
+                             f"fixed_{gv}": int((fail & (sg >= 0.5)).sum()), "fixed_ID0": int((fail & (s0 >= 0.5)).sum()),
+                             f"broken_{gv}": int((~fail & (sg < 0.5)).sum()), "broken_ID0": int((~fail & (s0 < 0.5)).sum())}}
     cal = run.out / "calibrate"
     u = {"test": u_test, "test_failures": u_test[fail]}
     if (cal / "u_hard.npy").exists():
@@ -275,20 +275,20 @@ def story(run, tokens: list[str], rows: dict, u_test: np.ndarray, use: np.ndarra
     gate_rows = {r["token"]: r for r in csv.DictReader(open(run.out / "evaluate" / "gate.csv", newline=""))}
     if "specialist_rank" in next(iter(gate_rows.values())):  # evaluations written before 2026-12-22 lack it
         gr = [gate_rows[t] for t in tokens]
-        out["changes"] = change_stats(g, s4, np.array([r["generalist_choice"] != r["specialist_choice"] for r in gr]),
+        out["changes"] = change_stats(g, sg, np.array([r["generalist_choice"] != r["specialist_choice"] for r in gr]),
                                       np.array([int(r["specialist_rank"]) for r in gr]),
                                       np.array([float(r["generalist_margin"]) for r in gr]))
     cols = ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS")
     out[f"losses_{gv}"] = loss_anatomy({k: np.array([rows["ID1"][t][k] for t in tokens]) for k in cols},
                                        {k: np.array([rows[gv][t][k] for t in tokens]) for k in cols})
-    out["gate"] = {"auroc_specialist_better": auroc(u_test, s4 > g + 1e-9),
+    out["gate"] = {"auroc_specialist_better": auroc(u_test, sg > g + 1e-9),
                    "auroc_generalist_fails": auroc(u_test, fail),
                    "specialist_share_on_failures": float(use[fail].mean()) if fail.any() else float("nan"),
                    "specialist_share_elsewhere": float(use[~fail].mean()) if (~fail).any() else float("nan")}
     return out
 
 
-def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
+def _plots(run, out: Path, summary: dict, tokens, rows, s1, sg) -> None:
     import shutil
 
     from r2se.bench.stats import find_scene
@@ -314,7 +314,7 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
     plt.close(fig)
     d0 = np.array([rows["ID0"][t]["PDMS"] for t in tokens]) - s1["PDMS"]
     if not np.any(np.abs(d0) > 1e-9):  # the gate kept the generalist everywhere: show what the specialist would change
-        d0 = s4["PDMS"] - s1["PDMS"]
+        d0 = sg["PDMS"] - s1["PDMS"]
     order = np.argsort(d0, kind="stable")
     picks = [("improved", i) for i in order[::-1][:3] if d0[i] > 1e-9] + \
         [("degraded", i) for i in order[:3] if d0[i] < -1e-9]
@@ -325,7 +325,7 @@ def _plots(run, out: Path, summary: dict, tokens, rows, s1, s4) -> None:
         scene = find_scene(run.cfg.data_dir, t)
         gr = gen_plans[t]
         plans = plans_of[t]
-        pd = np.array([s1["PDMS"][i], s4["PDMS"][i]])
+        pd = np.array([s1["PDMS"][i], sg["PDMS"][i]])
         title = (f"{what}: {t}\ngeneralist PDMS {pd[0]:.2f} vs specialist {pd[1]:.2f}; "
                  f"gate {'specialist' if gr['use_specialist'] == '1' else 'generalist'} (U = {float(gr['uncertainty']):.3g})")
         draw_scene(scene, out / f"scene_{what}_{n}.png", candidates=plans, pdms=pd, title=title,

@@ -973,19 +973,19 @@ class Run:
             o = self.members_outputs(self.ensemble(v), fs)  # row 0: the refined planner itself (ID1)
             per_scene[v] = o
             learned[v] = dict(zip(tokens, o["specialist_plan"] if self.own_plans else voc[o["specialist_choice"]]))
-        o4 = per_scene[gv]
-        g_plans = o4["generalist_plan"] if self.own_plans else voc[o4["generalist_choice"]]
+        og = per_scene[gv]  # the gated ensemble's outputs (row 0 of its members: the generalist, ID1)
+        g_plans = og["generalist_plan"] if self.own_plans else voc[og["generalist_choice"]]
         learned["ID1"] = dict(zip(tokens, g_plans))
         tail = TailModel.load(self.out / "calibrate" / f"tail_{self.cfg.gate.tail}.json")
-        p = tail.cdf(o4["uncertainty"])
+        p = tail.cdf(og["uncertainty"])
         sigma, doubt_min, margin_min = self.gate_params()
-        use = decide(p, sigma, self.cfg.gate.specialist_when, o4.get("doubt"), doubt_min, o4.get("margin"), margin_min)
+        use = decide(p, sigma, self.cfg.gate.specialist_when, og.get("doubt"), doubt_min, og.get("margin"), margin_min)
         learned["ID0"] = {t: (learned[gv][t] if use[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
         spec, ft = self.specialist(), self.finetuned()
         if spec is not None and ft is not None:  # the second specialist (FT, FT_M) and the held-out pick
             from r2se.expansion.gate import specialist_plans
 
-            fp = specialist_plans(ft, fs, o4["generalist_choice"])
+            fp = specialist_plans(ft, fs, og["generalist_choice"])
             use_ft = np.zeros(len(tokens), dtype=bool) if spec["closed"] else fp["margin"] > float(spec["margin_min"])
             learned["FT"] = dict(zip(tokens, voc[fp["choice"]]))
             learned["FT_M"] = {t: (learned["FT"][t] if use_ft[i] else learned["ID1"][t]) for i, t in enumerate(tokens)}
@@ -1003,15 +1003,15 @@ class Run:
         write_results(rows, summary, out)
         buf = io.StringIO()
         w = csv.writer(buf)
-        doubt = o4.get("doubt", np.full(len(tokens), np.nan))
+        doubt = og.get("doubt", np.full(len(tokens), np.nan))
         w.writerow(["token", "uncertainty", "p_tail", "doubt", "use_specialist", "generalist_choice", "specialist_choice",
                     "specialist_rank", "generalist_margin", "margin"])
-        rank = o4.get("specialist_rank", np.zeros(len(tokens), dtype=np.int64))  # 0: not known (a planner's own plans)
-        margin = o4.get("generalist_margin", np.full(len(tokens), np.nan))
-        pref = o4.get("margin", np.full(len(tokens), np.nan))  # the specialist's preference margin M
+        rank = og.get("specialist_rank", np.zeros(len(tokens), dtype=np.int64))  # 0: not known (a planner's own plans)
+        margin = og.get("generalist_margin", np.full(len(tokens), np.nan))
+        pref = og.get("margin", np.full(len(tokens), np.nan))  # the specialist's preference margin M
         for i, t in enumerate(tokens):
-            w.writerow([t, f"{o4['uncertainty'][i]:.8g}", f"{p[i]:.6f}", f"{doubt[i]:.6f}", int(use[i]),
-                        int(o4["generalist_choice"][i]), int(o4["specialist_choice"][i]), int(rank[i]), f"{margin[i]:.6f}",
+            w.writerow([t, f"{og['uncertainty'][i]:.8g}", f"{p[i]:.6f}", f"{doubt[i]:.6f}", int(use[i]),
+                        int(og["generalist_choice"][i]), int(og["specialist_choice"][i]), int(rank[i]), f"{margin[i]:.6f}",
                         f"{pref[i]:.6f}"])
         atomic_write_bytes(out / "gate.csv", buf.getvalue().encode())
         # the two plans of every test scene (ID1 and the gated ensemble's, under its name) [N, 8, 3], for the

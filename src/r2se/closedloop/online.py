@@ -100,6 +100,7 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
     (``tail_<kind>.json``) and ``online_cases.json``."""
     import hashlib
     import json
+    from dataclasses import replace
     from pathlib import Path
 
     from r2se.closedloop.runner import contract_planner
@@ -108,7 +109,7 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
     from r2se.planner.features import FeatureSet, features_of_scenes
     from r2se.planner.imitation import load_planner
     from r2se.refine.trainer import refine
-    from r2se.run import Run, RunConfig
+    from r2se.run import VARIANTS, Run, RunConfig
     from r2se.sim.pdms import SUBSCORES
     from r2se.sim.scorer import MetricCache
 
@@ -140,13 +141,9 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
         fs_all = FeatureSet.concat([train, fs_on], key=f"{train.fingerprint}+{fs_on.key}")
         scores_all = np.concatenate([r.train_scores(), sc])
         rl = np.concatenate([np.asarray(r.manifest()["rl_index"]), len(train) + np.arange(len(scenes))])
-        from dataclasses import replace
-
-        from r2se.run import VARIANTS
-
-        gv = cfg.gate.ensemble
-        refine(replace(cfg.refine, **VARIANTS[gv]), r.generalist_path, fs_all, rl, scores_all, out / gv, progress=progress,
-               hard_index=np.asarray(r.manifest()["hard_index"]))  # online cases keep imitating the fallback
+        gv = cfg.gate.ensemble  # the gated ensemble's variant, refined on the RL set and the online cases
+        refine(replace(cfg.refine, **VARIANTS[gv]), r.generalist_path, fs_all, rl, scores_all, out / gv,
+               progress=progress, hard_index=np.asarray(r.manifest()["hard_index"]))  # online cases keep imitating the fallback
         summary["tail"] = calibrate_online(r, fs_all, len(train), len(scenes), out)
     atomic_write_bytes(out / "online_cases.json", json.dumps(summary, indent=2).encode())
     return summary
