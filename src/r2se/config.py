@@ -135,8 +135,8 @@ class PretrainConfig:
 
 
 def refine_key(cfg: "RefineConfig") -> dict:
-    """``to_dict(cfg)`` as it enters a refinement's resume key: the diffusion settings and the trust
-    region are left out at their defaults, so checkpoints made before they existed keep their keys."""
+    """``to_dict(cfg)`` as it enters a refinement's resume key: the diffusion settings, the trust
+    region and the sub-score BCE's weight are left out at their defaults, so checkpoints made before they existed keep their keys."""
     d = to_dict(cfg)
     if d.get("diffusion") == to_dict(DiffusionRefineConfig()):
         d.pop("diffusion")
@@ -145,6 +145,8 @@ def refine_key(cfg: "RefineConfig") -> dict:
         d.pop("beta_on_hard")
     if d.get("rl_temperature") == 1.0:  # the reward term under the policy itself (the key of before T existed)
         d.pop("rl_temperature")
+    if d.get("w_subscore") == 1.0:  # the sub-score BCE at its full weight (the key of before the weight existed)
+        d.pop("w_subscore")
     return d
 
 
@@ -400,6 +402,9 @@ class RefineConfig:
     w_reward: float = 1.0  # GRPO-RL: reward (PDMS) advantage
     lam: float = 0.5  # GRPO-Cost: lambda of the cost C = sum over NC, DAC, EP, TTC, C of (1 - sub-score)
     alpha_pretrain: float = 2.0  # imitation (KL + sub-score BCE) kept on the RL set (val: 0.5, 1, 2 tried)
+    # the sub-score BCE's weight inside that kept objective (LoRA refinement only; 0 leaves the sub-score
+    # heads without the cached scores: the control of benchmarks/rl_factorial.py, docs/refinement.md)
+    w_subscore: float = 1.0
     is_clip: float = 5.0  # importance weights are clipped to [0, is_clip] (a safety bound; logged)
     # imitation masks (AlgEngine): no imitation KL on the hard cases themselves, nor on scenes whose
     # imitation target (the vocabulary entry nearest the expert) scores <= imitation_min_pdms
@@ -437,8 +442,8 @@ class RefineConfig:
                               "(1 is the policy itself; 0.25 is sharper)")
         if not 0 <= self.imitation_min_pdms <= 1:
             raise ConfigError(f"refine.imitation_min_pdms = {self.imitation_min_pdms}: a PDMS in [0, 1]")
-        if min(self.w_reward, self.lam, self.alpha_pretrain, self.beta) < 0:
-            raise ConfigError("refine: w_reward, lam, alpha_pretrain and beta must be >= 0")
+        if min(self.w_reward, self.lam, self.alpha_pretrain, self.beta, self.w_subscore) < 0:
+            raise ConfigError("refine: w_reward, lam, alpha_pretrain, beta and w_subscore must be >= 0")
 
 
 @dataclass(frozen=True)

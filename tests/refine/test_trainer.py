@@ -113,3 +113,27 @@ def test_trust_region_config():
 
     assert "beta" not in refine_key(RefineConfig(beta=0.0, beta_on_hard=True))  # off: the keys of before it existed
     assert refine_key(RefineConfig(beta=0.5))["beta"] == 0.5
+
+
+def test_subscore_weight_zero_leaves_the_heads_without_the_cached_scores(setup):
+    out, fs, scores, rl = setup
+    path = out / "gen" / "model.safetensors"
+    base = dict(adapters=AdapterConfig(k=2, rank=4), epochs=1, batch_size=8, objective="dense", w_reward=0.0,
+                lam=0.0, threads=1)
+    refine(RefineConfig(**base), path, fs, rl, scores, out / "bce1", progress=False, tensorboard=False)
+    refine(RefineConfig(**base, w_subscore=0.0), path, fs, rl, scores, out / "bce0", progress=False,
+           tensorboard=False)
+    h1 = load_ensemble(path, out / "bce1" / "adapters.safetensors")[1]["history"][-1]
+    h0 = load_ensemble(path, out / "bce0" / "adapters.safetensors")[1]["history"][-1]
+    assert h1["gradnorm_subscore_bce"] > 0 and h0["gradnorm_subscore_bce"] == 0.0
+    assert h0["subscore_bce"] > 0  # still logged, as a diagnostic: the heads' BCE they were not trained on
+    assert h0["gradnorm_imitation_kl"] > 0  # imitation alone still moves the adapters
+
+
+def test_subscore_weight_config():
+    from r2se.config import refine_key
+
+    with pytest.raises(ConfigError, match="w_subscore"):
+        RefineConfig(w_subscore=-0.5)
+    assert "w_subscore" not in refine_key(RefineConfig())  # at 1: the keys of before the weight existed
+    assert refine_key(RefineConfig(w_subscore=0.0))["w_subscore"] == 0.0

@@ -6,7 +6,7 @@ order) and reads the rewards and costs of its candidates from the score cache: w
 policy (one gradient step per batch); with "sampled", G candidates drawn from its current policy
 (``torch.Generator`` seeded by (seed, epoch, step)) and ``inner_steps`` gradient steps of
 
-    L = L_RL (GRPO, :mod:`r2se.refine.grpo`) + alpha_pretrain * (m_imi KL(pi_exp || pi_k) + sub-score BCE)
+    L = L_RL (GRPO, :mod:`r2se.refine.grpo`) + alpha_pretrain * (m_imi KL(pi_exp || pi_k) + w_subscore sub-score BCE)
         + beta * m_ref KL(pi_k || pi_gen)
 
 on its adapters only. m_imi is AlgEngine's imitation mask (``imitation_weights``): off on the hard
@@ -267,16 +267,18 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                 l_kl = (kl_w * kl_divergence(target, imi)).mean()
                 l_sc = subscore_loss(heads["subscore_logits"][s:], sc_t, w_sc) if "subscore_logits" in heads \
                     else torch.zeros(())
+                # the BCE as trained (at weight 1 the product is left out: the same floats as before the weight)
+                l_sc_w = l_sc if cfg.w_subscore == 1.0 else cfg.w_subscore * l_sc
                 l_ref = torch.zeros(())
                 if cfg.beta > 0:  # GRPO's KL to the reference policy (the frozen generalist), exact over M
                     ref_w = torch.from_numpy(w_ref[flat]).to(dev)  # [K S]
                     l_ref = (ref_w * reference_kl(lp_m, pre_lp_gen[rows])).mean()
-                loss = l_rl + cfg.alpha_pretrain * k * (l_kl + l_sc) + cfg.beta * k * l_ref
+                loss = l_rl + cfg.alpha_pretrain * k * (l_kl + l_sc_w) + cfg.beta * k * l_ref
                 if step == 0 and inner == 0:  # each term's share of the adapters' gradient, once per epoch
                     shares = gradient_shares({"reward": rl_terms(cfg.w_reward, 0.0)[0] * k,
                                               "cost": rl_terms(0.0, cfg.lam)[0] * k,
                                               "imitation_kl": cfg.alpha_pretrain * k * l_kl,
-                                              "subscore_bce": cfg.alpha_pretrain * k * l_sc,
+                                              "subscore_bce": cfg.alpha_pretrain * k * l_sc_w,
                                               "reference_kl": cfg.beta * k * l_ref}, params)
                 opt.zero_grad(set_to_none=True)
                 (loss * share if world.distributed else loss).backward()
