@@ -9,7 +9,8 @@ Each ``--new`` / ``--old`` folder holds an evaluate stage's ``per_scene.csv`` (c
 is paired with the i-th old one (the same seed, the same test scenes). For each planner, the per-scene
 PDMS difference new - old [S seeds, N scenes] is resampled over scenes with
 ``r2se.eval.stats.paired_bootstrap``: on all scenes, and on the cells where that seed's generalist
-(ID1, which both versions share) fails (< 0.5). Prints one JSON line per planner.
+(ID1, which both versions share) fails (< 0.5); on the rule hard subset; and over logs and seeds (the test
+logs resampled, each with all its scenes, and the seeds with them). Prints one JSON line per planner.
 """
 
 import argparse
@@ -22,12 +23,17 @@ from r2se.eval.stats import paired_bootstrap
 from r2se.report import read_rows
 
 
-def pdms(folder: str) -> dict[str, dict[str, float]]:
-    """{planner: {scene token: PDMS}} of one evaluate folder."""
+def rows_of(folder: str) -> dict[str, dict[str, dict]]:
+    """{planner: {scene token: row}} of one evaluate folder's per_scene.csv."""
     f = Path(folder) / "per_scene.csv"
     if not f.exists():
         raise SystemExit(f"{f}: no per_scene.csv (the evaluate stage writes it)")
-    return {planner: {t: r["PDMS"] for t, r in rows.items()} for planner, rows in read_rows(f).items()}
+    return read_rows(f)
+
+
+def pdms(folder: str) -> dict[str, dict[str, float]]:
+    """{planner: {scene token: PDMS}} of one evaluate folder."""
+    return {planner: {t: r["PDMS"] for t, r in rows.items()} for planner, rows in rows_of(folder).items()}
 
 
 def main():
@@ -39,6 +45,10 @@ def main():
     if len(args.new) != len(args.old):
         raise SystemExit(f"--new has {len(args.new)} folders and --old {len(args.old)}: pair them seed by seed")
     new, old = [pdms(f) for f in args.new], [pdms(f) for f in args.old]
+    gen_rows = rows_of(args.old[0])["ID1"]
+    tokens0 = sorted(gen_rows)
+    logs = np.array([gen_rows[t].get("log") or "" for t in tokens0])
+    hard = np.array([bool(gen_rows[t]["hard"]) for t in tokens0])
     for name in args.planners:
         diffs, fails, per_seed = [], [], []
         for f_new, f_old, a, b in zip(args.new, args.old, new, old):
@@ -56,6 +66,10 @@ def main():
         d, m = np.stack(diffs), np.stack(fails)
         res = {"planner": name, "all": paired_bootstrap(100 * d), "generalist_failures": paired_bootstrap(100 * d, m),
                "per_seed": per_seed}
+        if tokens == tokens0:  # the same test scenes as the first old folder's: its logs and hard flags apply
+            res["hard_subset"] = paired_bootstrap(100 * d, np.broadcast_to(hard, d.shape))
+            if all(logs):
+                res["over_logs_and_seeds"] = paired_bootstrap(100 * d, groups=logs, resample_seeds=True)
         print(json.dumps(res))
 
 
