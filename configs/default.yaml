@@ -19,6 +19,7 @@ refine:
   imitation_min_pdms: 0.8
   beta: 1.0
   beta_on_hard: false
+  w_subscore: 0.0
   adapters: {k: 6, rank: 16}
 gate: {tail: gpd, specialist_when: cdf_above, fit_on: val, choose_sigma: true, forget_budget: 0.02,
        doubt_grid: [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5],

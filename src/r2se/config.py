@@ -402,9 +402,10 @@ class RefineConfig:
     w_reward: float = 1.0  # GRPO-RL: reward (PDMS) advantage
     lam: float = 0.5  # GRPO-Cost: lambda of the cost C = sum over NC, DAC, EP, TTC, C of (1 - sub-score)
     alpha_pretrain: float = 2.0  # imitation (KL + sub-score BCE) kept on the RL set (val: 0.5, 1, 2 tried)
-    # the sub-score BCE's weight inside that kept objective (LoRA refinement only; 0 leaves the sub-score
-    # heads without the cached scores: the control of benchmarks/rl_factorial.py, docs/refinement.md)
-    w_subscore: float = 1.0
+    # the sub-score BCE's weight inside that kept objective (LoRA refinement only). 0 since 2026-12-24: without
+    # it the specialist was stronger and the reward drove it, on fresh seeds 27-36 (pre-registered; 1 is the
+    # setting of before, benchmarks/rl_factorial.py, docs/refinement.md)
+    w_subscore: float = 0.0
     is_clip: float = 5.0  # importance weights are clipped to [0, is_clip] (a safety bound; logged)
     # imitation masks (AlgEngine): no imitation KL on the hard cases themselves, nor on scenes whose
     # imitation target (the vocabulary entry nearest the expert) scores <= imitation_min_pdms

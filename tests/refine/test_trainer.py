@@ -66,7 +66,7 @@ def test_dense_objective_refines_and_logs_gradient_shares(setup):
     out, fs, scores, rl = setup
     path = out / "gen" / "model.safetensors"
     cfg = RefineConfig(adapters=AdapterConfig(k=2, rank=4), epochs=2, batch_size=8, objective="dense",
-                       imitation_on_hard=False, imitation_min_pdms=0.8, threads=1)
+                       imitation_on_hard=False, imitation_min_pdms=0.8, threads=1, w_subscore=1.0)
     refine(cfg, path, fs, rl, scores, out / "dense", progress=False, tensorboard=False, hard_index=rl[:2])
     _, meta = load_ensemble(path, out / "dense" / "adapters.safetensors")
     h = meta["history"][-1]
@@ -120,7 +120,8 @@ def test_subscore_weight_zero_leaves_the_heads_without_the_cached_scores(setup):
     path = out / "gen" / "model.safetensors"
     base = dict(adapters=AdapterConfig(k=2, rank=4), epochs=1, batch_size=8, objective="dense", w_reward=0.0,
                 lam=0.0, threads=1)
-    refine(RefineConfig(**base), path, fs, rl, scores, out / "bce1", progress=False, tensorboard=False)
+    refine(RefineConfig(**base, w_subscore=1.0), path, fs, rl, scores, out / "bce1", progress=False,
+           tensorboard=False)
     refine(RefineConfig(**base, w_subscore=0.0), path, fs, rl, scores, out / "bce0", progress=False,
            tensorboard=False)
     h1 = load_ensemble(path, out / "bce1" / "adapters.safetensors")[1]["history"][-1]
@@ -135,5 +136,6 @@ def test_subscore_weight_config():
 
     with pytest.raises(ConfigError, match="w_subscore"):
         RefineConfig(w_subscore=-0.5)
-    assert "w_subscore" not in refine_key(RefineConfig())  # at 1: the keys of before the weight existed
+    assert "w_subscore" not in refine_key(RefineConfig(w_subscore=1.0))  # at 1: the keys of before the weight existed
+    assert RefineConfig().w_subscore == 0.0  # the default since 2026-12-24 (docs/preregistered.md)
     assert refine_key(RefineConfig(w_subscore=0.0))["w_subscore"] == 0.0
