@@ -57,7 +57,7 @@ def _spawn(job: str, args: tuple, out) -> list[str]:
     try:
         tmp_mp.spawn(_rank, args=(2, _free_port(), job, args), nprocs=2, join=True)
     except tmp_mp.ProcessExitedException as e:
-        # about 1 run in 10 on the AVX-512 EPYC (2026-12-24; 1 of 11 at the commit before that day's, 3 of 22 after),
+        # about 1 run in 10 on the AVX-512 EPYC (2026-12-24; 1 of 11 at the commit before that day's, 3 of 33 after),
         # one process aborts with SIGABRT ("terminate called without an active exception", gloo's threads). Where both
         # processes had written their rank files (after their work and its last barrier), the results are complete
         # and checked below; where one had not, the abort hit the work itself and the test fails as it did.
