@@ -31,9 +31,9 @@ def rows_of(folder: str) -> dict[str, dict[str, dict]]:
     return read_rows(f)
 
 
-def pdms(folder: str) -> dict[str, dict[str, float]]:
-    """{planner: {scene token: PDMS}} of one evaluate folder."""
-    return {planner: {t: r["PDMS"] for t, r in rows.items()} for planner, rows in rows_of(folder).items()}
+def pdms(per_scene: dict[str, dict[str, dict]]) -> dict[str, dict[str, float]]:
+    """{planner: {scene token: PDMS}} of one evaluate folder's rows (``rows_of``)."""
+    return {planner: {t: r["PDMS"] for t, r in rows.items()} for planner, rows in per_scene.items()}
 
 
 def main():
@@ -44,13 +44,14 @@ def main():
     args = ap.parse_args()
     if len(args.new) != len(args.old):
         raise SystemExit(f"--new has {len(args.new)} folders and --old {len(args.old)}: pair them seed by seed")
-    new, old = [pdms(f) for f in args.new], [pdms(f) for f in args.old]
-    gen_rows = rows_of(args.old[0])["ID1"]
+    old_rows = [rows_of(f) for f in args.old]
+    new, old = [pdms(rows_of(f)) for f in args.new], [pdms(o) for o in old_rows]
+    gen_rows = old_rows[0]["ID1"]
     tokens0 = sorted(gen_rows)
     logs = np.array([gen_rows[t].get("log") or "" for t in tokens0])
     hard = np.array([bool(gen_rows[t]["hard"]) for t in tokens0])
     for name in args.planners:
-        diffs, fails, per_seed = [], [], []
+        diffs, fails, per_seed, same_scenes = [], [], [], True
         for f_new, f_old, a, b in zip(args.new, args.old, new, old):
             if name not in a or name not in b:
                 raise SystemExit(f"planner {name!r} is missing in {f_new if name not in a else f_old}")
@@ -61,12 +62,13 @@ def main():
             diffs.append(d)
             fails.append(np.array([b["ID1"][t] < 0.5 for t in tokens]))
             per_seed.append(round(100 * float(d.mean()), 2))
+            same_scenes &= tokens == tokens0
         if len({len(d) for d in diffs}) > 1:
             raise SystemExit("the seeds have different numbers of test scenes")
         d, m = np.stack(diffs), np.stack(fails)
         res = {"planner": name, "all": paired_bootstrap(100 * d), "generalist_failures": paired_bootstrap(100 * d, m),
                "per_seed": per_seed}
-        if tokens == tokens0:  # the same test scenes as the first old folder's: its logs and hard flags apply
+        if same_scenes:  # every seed has the first old folder's test scenes: its logs and hard flags apply
             res["hard_subset"] = paired_bootstrap(100 * d, np.broadcast_to(hard, d.shape))
             if all(logs):
                 res["over_logs_and_seeds"] = paired_bootstrap(100 * d, groups=logs, resample_seeds=True)
