@@ -13,6 +13,11 @@ cases' U as the calibrate stage does, and sigma is chosen on one half of val (ra
 scored on the other, both ways ("2-fold cross-fit"), for each forgetting budget (none, 5 %, 2 %).
 This gate is U alone (the paper's; its tables in docs/refinement.md were made so); the doubt
 condition is judged by benchmarks/gate_signals.py.
+
+``--heldout`` also judges the calibrate stage's own gate (U, D and M, chosen on the whole of val under
+``gate.forget_budget``) on the held-out sample (``data/<preset>-heldout``, disjoint from train, val and test):
+the generalist's and the specialist's plans there are scored, and the result gets ``heldout_ID1``,
+``heldout_ID4``, ``heldout_ID0``, ``heldout_forget`` and the per-scene ``heldout_ID0_per_scene``.
 """
 
 import argparse
@@ -31,11 +36,37 @@ from r2se.refine.trainer import load_ensemble, refine
 from r2se.run import Run, RunConfig
 
 
+def heldout(r: Run, ens, tail, p_val: np.ndarray, s: np.ndarray, g: np.ndarray, o: dict) -> dict:
+    """The calibrate stage's gate (U, D, M under the budget), chosen on all of val (``p_val``, ``s``, ``g``: the
+    tail's CDF of U, the specialist's and the generalist's val PDMS [N]; ``o``: the members' val outputs) and
+    applied to the held-out sample."""
+    from r2se import pipeline
+    from r2se.eval.online import score_choices
+    from r2se.expansion.gate import forget_rate
+
+    d, derived, why = r.heldout_dir()
+    if d is None:
+        raise SystemExit(f"--heldout: no held-out sample ({why})")
+    gc = r.cfg.gate
+    sigma, dmin, mmin = choose_on_val(p_val, s, g, gc, o.get("doubt"), o.get("margin"))
+    fh = pipeline.features(d, "val", r.cfg.pretrain.sensor_seed, workers=r.workers, progress=False, derived=derived)
+    oh = r.members_outputs(ens, fh)
+    sc = score_choices(d, "val", fh.tokens, r.vocab().poses, np.stack([oh["generalist_choice"],
+                       oh["specialist_choice"]], 1), workers=r.workers, progress=False)[..., 6].astype(np.float64)
+    use = decide(tail.cdf(oh["uncertainty"]), sigma, gc.specialist_when, oh.get("doubt"), dmin, oh.get("margin"), mmin)
+    id0 = np.where(use, sc[:, 1], sc[:, 0])
+    return {"heldout_gate": [sigma, dmin, mmin], "heldout_ID1": float(sc[:, 0].mean()),
+            "heldout_ID4": float(sc[:, 1].mean()), "heldout_ID0": float(id0.mean()),
+            "heldout_forget": forget_rate(id0, sc[:, 0]), "heldout_share": float(use.mean()),
+            "heldout_ID0_per_scene": [round(float(x), 6) for x in id0]}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run")
     ap.add_argument("--set", action="append", default=[], help="mine.FIELD=VALUE or refine.FIELD=VALUE")
     ap.add_argument("--name")
+    ap.add_argument("--heldout", action="store_true", help="also judge the default gate on the held-out sample")
     args = ap.parse_args()
     run_dir = Path(args.run)
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
@@ -76,6 +107,7 @@ def main():
         gate_cv["none" if budget is None else f"{budget:g}"] = {
             "val_ID0": float(gated.mean()), "forget_rate": float(np.mean(gated < g - 1e-9)),
             "fixed": int((fail & (gated >= 0.5)).sum())}
+    held = heldout(r, ens, tail, p, s, g, o) if args.heldout else {}
     # in sample: the mined training hard cases the adapters were fitted on (is the specialist fitting them?)
     oh = r.members_outputs(ens, fs.subset(np.asarray(hard)))
     st, nh = r.train_scores(), np.arange(len(hard))
@@ -92,7 +124,7 @@ def main():
            "changed_share": float(np.mean(o["generalist_choice"] != o["specialist_choice"])),
            "u_val_mean": float(o["uncertainty"].mean()), "u_val_failures": float(o["uncertainty"][fail].mean()),
            "gradnorms_last_epoch": {k: v for k, v in last.items() if k.startswith("gradnorm_")},
-           "gate_cv": gate_cv, "refine_seconds": round(seconds, 1)}
+           "gate_cv": gate_cv, "refine_seconds": round(seconds, 1), **held}
     print(json.dumps(res))
     with open(run_dir / "sweep" / "results.jsonl", "a") as f:
         f.write(json.dumps(res) + "\n")
