@@ -1,6 +1,7 @@
 """Refinement settings compared on the *validation* split (never the test split), from a finished run.
 
     .venv/bin/python benchmarks/refine_sweep.py runs/default-s0 --set refine.objective=dense --set mine.eps_percent=5 [--name NAME]
+    .venv/bin/python benchmarks/refine_sweep.py --table BASE runs/default-s0 runs/default-s1 ...   # a table over runs
 
 Re-mines the run's training split with the given ``mine.*`` overrides, re-refines the ID4
 specialist of the run's generalist with the ``refine.*`` overrides (into <run>/sweep/<name>/), and
@@ -61,13 +62,64 @@ def heldout(r: Run, ens, tail, p_val: np.ndarray, s: np.ndarray, g: np.ndarray, 
             "heldout_ID0_per_scene": [round(float(x), 6) for x in id0]}
 
 
+def table(base: str, runs: list[str]) -> None:
+    """Each setting's means over ``runs`` (the last line of each name in ``<run>/sweep/results.jsonl``), and with
+    ``--heldout`` results its paired per-scene difference to the setting ``base`` on the held-out sample, with
+    bootstrap 95 % intervals over scenes and over scenes and runs (``r2se.eval.stats.paired_bootstrap``)."""
+    from r2se.eval.stats import paired_bootstrap
+
+    per_run = []
+    for run in runs:
+        rows = {}
+        for line in (Path(run) / "sweep" / "results.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            rows[rec["name"]] = rec  # the last line of a name wins
+        per_run.append(rows)
+    names = [n for n in per_run[0] if all(n in r for r in per_run)]
+    if base not in names:
+        raise SystemExit(f"--table: no setting {base!r} in every run (have {', '.join(names)})")
+    held = all("heldout_ID0_per_scene" in r[n] for r in per_run for n in names)
+    print(f"{len(runs)} runs; PDMS x100, means over runs" + ("; the last column per held-out scene" if held else ""))
+    print("| setting | val ID1 / ID4 / oracle | val forget ID4 | held-out ID1 / ID4 / ID0 (forget) | refine s |"
+          + (f" ID0 - {base}, held-out scenes | over scenes and runs |" if held else ""))
+    print("|---|---|---|---|---|" + ("---|---|" if held else ""))
+    for n in names:
+        rs = [r[n] for r in per_run]
+        m = {k: 100 * np.mean([x[k] for x in rs]) for k in ("val_ID1", "val_ID4", "val_oracle", "forget_rate")}
+        line = (f"| {n} | {m['val_ID1']:.2f} / {m['val_ID4']:.2f} / {m['val_oracle']:.2f} | {m['forget_rate']:.2f} % | ")
+        if held:
+            h = {k: 100 * np.mean([x[k] for x in rs]) for k in ("heldout_ID1", "heldout_ID4", "heldout_ID0",
+                                                                  "heldout_forget")}
+            line += f"{h['heldout_ID1']:.2f} / {h['heldout_ID4']:.2f} / {h['heldout_ID0']:.2f} ({h['heldout_forget']:.2f} %) | "
+        else:
+            line += "| "
+        line += f"{np.mean([x['refine_seconds'] for x in rs]):.0f} |"
+        if held:
+            dd = np.array([r[n]["heldout_ID0_per_scene"] for r in per_run]) - np.array(
+                [r[base]["heldout_ID0_per_scene"] for r in per_run])
+            cells = []
+            for kw in ({}, {"resample_seeds": True}):
+                b = paired_bootstrap(dd, **kw)
+                cells.append(f"{100 * b['mean']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]")
+            line += f" {cells[0]} | {cells[1]} |"
+        print(line)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run")
+    ap.add_argument("run", nargs="?")
+    ap.add_argument("--table", nargs="+", metavar=("BASE", "RUN"),
+                    help="print a table of the settings already swept on the given runs, against setting BASE")
     ap.add_argument("--set", action="append", default=[], help="mine.FIELD=VALUE or refine.FIELD=VALUE")
     ap.add_argument("--name")
     ap.add_argument("--heldout", action="store_true", help="also judge the default gate on the held-out sample")
     args = ap.parse_args()
+    if args.table:
+        if len(args.table) < 2:
+            ap.error("--table BASE RUN [RUN ...]")
+        return table(args.table[0], args.table[1:])
+    if not args.run:
+        ap.error("a run folder is needed (or --table)")
     run_dir = Path(args.run)
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     base = {"mine": to_dict(cfg.mine), "refine": to_dict(cfg.refine)}
