@@ -7,7 +7,9 @@
 name of the system it was chosen as, e.g. ``pick``).
 
 Each positional argument is one seed: one or more result folders joined by ':' (planners of the
-same seed driven in separate ``r2se closedloop`` calls). Every folder's ``per_route.csv`` is read;
+same seed driven in separate ``r2se closedloop`` calls). A folder written ``FOLDER@TAG`` names its planners
+``NAME@TAG``, so that the same planner of two runs (say ``r2se`` refined two ways) can be paired:
+``--pair r2se r2se@bce runs/closedloop-s27:runs/closedloop-bce-s27@bce``. Every folder's ``per_route.csv`` is read;
 for each ``--pair A B`` the per-route difference A - B of DS (and RC, IS, success) is taken on the
 routes both drove, [S seeds, N routes], and resampled over routes (``r2se.eval.stats.paired_bootstrap``).
 The column "DS, routes and seeds" resamples the seeds too (a seed is a draw of a trained planner).
@@ -27,12 +29,13 @@ METRICS = ("DS", "RC", "IS", "success")
 def seed_rows(spec: str) -> dict[str, dict[str, dict[str, float]]]:
     """{planner: {route: {metric: value}}} over the folders of one seed."""
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for folder in spec.split(":"):
+    for part in spec.split(":"):
+        folder, _, tag = part.partition("@")
         f = Path(folder) / "per_route.csv"
         if not f.exists():
             raise SystemExit(f"{f}: no per_route.csv (run `r2se closedloop --out {folder}` first)")
         for r in csv.DictReader(f.open()):
-            out.setdefault(r["planner"], {})[r["route"]] = {
+            out.setdefault(r["planner"] + (f"@{tag}" if tag else ""), {})[r["route"]] = {
                 m: float(r[m] == "True") if m == "success" else float(r[m]) for m in METRICS}
     return out
 
