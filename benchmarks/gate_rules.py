@@ -30,11 +30,12 @@ import numpy as np
 from r2se import pipeline
 from r2se.config import from_dict
 from r2se.eval.online import score_choices
-from r2se.eval.stats import paired_bootstrap
 from r2se.expansion.gate import choose_on_val, decide, forget_rate
 from r2se.expansion.gpd import fit_tail
 from r2se.report import load_test_pdms
 from r2se.run import Run, RunConfig
+
+from margin_gate import cell, pairs_table  # this folder is on sys.path
 
 DEFAULT = "U, D, M"
 # rule -> (GateConfig overrides, which doubt: "members" (the calibrate stage's) or "generalist")
@@ -115,11 +116,6 @@ def study(run_dir: Path, test: str | None) -> dict:
     return res
 
 
-def cell(dd: np.ndarray, **kw) -> str:
-    b = paired_bootstrap(dd, **kw)
-    return f"{100 * b['mean']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", type=Path)
@@ -168,13 +164,10 @@ def main() -> None:
               f"{100 * gt.mean():.2f}, ID4 {100 * st.mean():.2f}, ID0 {100 * i0.mean():.2f} (forget "
               f"{100 * np.mean([forget_rate(a, g) for a, g in zip(i0, gt)]):.2f} %), ID0({args.test}) "
               f"{100 * new.mean():.2f} (forget {100 * np.mean([forget_rate(a, g) for a, g in zip(new, gt)]):.2f} %)")
-        print("\n| pair | all scenes | over logs and seeds | on the generalist's failures | per run |")
-        print("|---|---|---|---|---|")
-        for label, dd in ((f"ID0({args.test}) - ID0", new - i0), (f"ID0({args.test}) - ID1", new - gt),
-                          ("ID0 - ID1", i0 - gt), (f"ID0({args.test}) - ID4", new - st), ("ID0 - ID4", i0 - st)):
-            per_run = " / ".join(f"{100 * x:+.2f}" for x in dd.mean(1))
-            print(f"| {label} | {cell(dd)} | {cell(dd, groups=logs, resample_seeds=True)} | {cell(dd, mask=fails)} | "
-                  f"{per_run} |")
+        print()
+        pairs_table([(f"ID0({args.test}) - ID0", new - i0), (f"ID0({args.test}) - ID1", new - gt),
+                     ("ID0 - ID1", i0 - gt), (f"ID0({args.test}) - ID4", new - st), ("ID0 - ID4", i0 - st)],
+                    logs, fails)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=float))
 

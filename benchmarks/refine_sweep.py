@@ -66,7 +66,7 @@ def table(base: str, runs: list[str]) -> None:
     """Each setting's means over ``runs`` (the last line of each name in ``<run>/sweep/results.jsonl``), and with
     ``--heldout`` results its paired per-scene difference to the setting ``base`` on the held-out sample, with
     bootstrap 95 % intervals over scenes and over scenes and runs (``r2se.eval.stats.paired_bootstrap``)."""
-    from r2se.eval.stats import paired_bootstrap
+    from margin_gate import cell  # this folder is on sys.path
 
     per_run = []
     for run in runs:
@@ -86,22 +86,20 @@ def table(base: str, runs: list[str]) -> None:
     for n in names:
         rs = [r[n] for r in per_run]
         m = {k: 100 * np.mean([x[k] for x in rs]) for k in ("val_ID1", "val_ID4", "val_oracle", "forget_rate")}
-        line = (f"| {n} | {m['val_ID1']:.2f} / {m['val_ID4']:.2f} / {m['val_oracle']:.2f} | {m['forget_rate']:.2f} % | ")
+        line = (f"| {n} | {m['val_ID1']:.2f} / {m['val_ID4']:.2f} / {m['val_oracle']:.2f} | "
+                f"{m['forget_rate']:.2f} % | ")
         if held:
             h = {k: 100 * np.mean([x[k] for x in rs]) for k in ("heldout_ID1", "heldout_ID4", "heldout_ID0",
                                                                   "heldout_forget")}
-            line += f"{h['heldout_ID1']:.2f} / {h['heldout_ID4']:.2f} / {h['heldout_ID0']:.2f} ({h['heldout_forget']:.2f} %) | "
+            line += (f"{h['heldout_ID1']:.2f} / {h['heldout_ID4']:.2f} / {h['heldout_ID0']:.2f} "
+                     f"({h['heldout_forget']:.2f} %) | ")
         else:
             line += "| "
         line += f"{np.mean([x['refine_seconds'] for x in rs]):.0f} |"
         if held:
             dd = np.array([r[n]["heldout_ID0_per_scene"] for r in per_run]) - np.array(
                 [r[base]["heldout_ID0_per_scene"] for r in per_run])
-            cells = []
-            for kw in ({}, {"resample_seeds": True}):
-                b = paired_bootstrap(dd, **kw)
-                cells.append(f"{100 * b['mean']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]")
-            line += f" {cells[0]} | {cells[1]} |"
+            line += f" {cell(dd)} | {cell(dd, resample_seeds=True)} |"
         print(line)
 
 

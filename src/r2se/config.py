@@ -401,7 +401,7 @@ class RefineConfig:
     lr: float = 2e-2  # chosen on the val split of seed 0 (docs/refinement.md, benchmarks/refine_sweep.py)
     w_reward: float = 1.0  # GRPO-RL: reward (PDMS) advantage
     lam: float = 0.5  # GRPO-Cost: lambda of the cost C = sum over NC, DAC, EP, TTC, C of (1 - sub-score)
-    alpha_pretrain: float = 2.0  # imitation (KL + sub-score BCE) kept on the RL set (val: 0.5, 1, 2 tried)
+    alpha_pretrain: float = 2.0  # imitation (KL + w_subscore x sub-score BCE) kept on the RL set (val: 0.5, 1, 2 tried)
     # the sub-score BCE's weight inside that kept objective (LoRA refinement only). 0 since 2026-12-24: without
     # it the specialist was stronger and the reward drove it, on fresh seeds 27-36 (pre-registered; 1 is the
     # setting of before, benchmarks/rl_factorial.py, docs/refinement.md)
