@@ -75,10 +75,7 @@ def study(run_dir: Path, test: str | None) -> dict:
     if "doubt" not in ov:
         raise SystemExit(f"{run_dir}: the planner has no sub-score head, so no doubt D; this study needs one")
     tail = fit_tail(ov["uncertainty"][hard_val], gc.tail, gc.u0)
-    n = np.arange(len(val))
-    scv = r.split_scores("val")
-    gv = scv[n, ov["generalist_choice"], 6].astype(np.float64)
-    sv = scv[n, ov["specialist_choice"], 6].astype(np.float64)
+    gv, sv = (np.asarray(x, dtype=np.float64) for x in r.pair_pdms("val", ov))  # as the calibrate stage reads them
     fh = pipeline.features(d, "val", cfg.pretrain.sensor_seed, workers=r.workers, progress=False, derived=derived)
     oh = r.members_outputs(ens, fh)
     sc = score_choices(d, "val", fh.tokens, r.vocab().poses, np.stack([oh["generalist_choice"],
@@ -88,10 +85,7 @@ def study(run_dir: Path, test: str | None) -> dict:
     if test:
         ft = r.features("test")
         ot = r.members_outputs(ens, ft)
-        nt = np.arange(len(ft))
-        sct = r.split_scores("test")
-        gt = sct[nt, ot["generalist_choice"], 6].astype(np.float64)
-        st = sct[nt, ot["specialist_choice"], 6].astype(np.float64)
+        gt, st = (np.asarray(x, dtype=np.float64) for x in r.pair_pdms("test", ot))
     res = {"run": str(run_dir), "heldout_tokens": [str(t) for t in fh.tokens], "heldout_ID1": gh.tolist(),
            "heldout_ID4": sh.tolist(), "rules": {}}
     for name, (over, doubt_from) in RULES.items():
