@@ -4,7 +4,8 @@
     .venv/bin/python benchmarks/gate_rules.py runs/nobce27/default-s27 ... --json runs/b.json
     .venv/bin/python benchmarks/heldout_pair.py runs/a.json runs/b.json [--names M1024 M256]
 
-Reads two ``gate_rules.py --json`` files (runs matched in the order given, which should be the same seeds), takes
+Reads two ``gate_rules.py --json`` files (runs matched in the order given; their folders' names, e.g.
+``default-s27``, must agree, so the same seeds are paired), takes
 each run's generalist (ID1), specialist always on (ID4), oracle gate and calibrate-stage gate (ID0, the rule
 "U, D, M") on the held-out sample, and prints
 
@@ -60,6 +61,10 @@ def main() -> None:
         raise SystemExit(f"{args.a} and {args.b}: different held-out scenes; pairing needs the same sample")
     if fa["ID1"].shape != fb["ID1"].shape:
         raise SystemExit(f"{args.a} has {len(fa['runs'])} runs, {args.b} {len(fb['runs'])}: pair the same seeds")
+    seeds_a, seeds_b = [Path(r).name for r in fa["runs"]], [Path(r).name for r in fb["runs"]]
+    if seeds_a != seeds_b:  # runs are paired in order, so the folders' names (<preset>-s<seed>) must match
+        raise SystemExit(f"{args.a} runs {', '.join(seeds_a)} against {args.b} runs {', '.join(seeds_b)}: write both "
+                         f"files with gate_rules.py over the same seeds in the same order")
     na, nb = args.names
     print(f"held-out sample: {fa['ID1'].shape[0]} runs x {fa['ID1'].shape[1]} scenes; PDMS x100, means over runs\n")
     print("| family | runs | val ID1 / ID4 | held-out ID1 | ID4 | ID0 | oracle gate | ID0 forget |")
