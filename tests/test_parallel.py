@@ -36,3 +36,51 @@ def test_evaluation_is_the_same_under_spawn(smoke_data, monkeypatch):
     monkeypatch.setenv("R2SE_START_METHOD", "spawn")
     spawn = evaluate_baselines(smoke_data, ["expert"], "val", workers=2, learned={"slow_cv": plans})
     assert fork == spawn and {r["planner"] for r in fork} == {"expert", "slow_cv"}
+
+
+def _die(x: int) -> int:
+    import os
+    import signal
+
+    if x == 3:
+        os.kill(os.getpid(), signal.SIGKILL)  # what the OS's out-of-memory killer does
+    return x
+
+
+def _bad_init(state) -> None:
+    raise OSError("no space left on device")  # e.g. a worker that cannot start on a full disk
+
+
+@pytest.mark.parametrize("method", ["fork", "spawn"])
+def test_a_killed_worker_stops_the_call_instead_of_hanging(method):
+    """multiprocessing.Pool would replace the killed worker and wait for task 3 for good."""
+    import multiprocessing as mp
+
+    from r2se.parallel import WorkerDied
+
+    before = {p.pid for p in mp.active_children()}
+    with pytest.raises(WorkerDied, match="fewer workers"):
+        run_tasks(_die, list(range(6)), workers=2, progress=False, start_method=method)
+    assert {p.pid for p in mp.active_children()} <= before  # no worker left running
+
+
+def test_a_worker_that_cannot_start_stops_the_call():
+    from r2se.parallel import WorkerDied, WorkerPool
+
+    with WorkerPool(2, "fork", _bad_init, ({},)) as pool, pytest.raises(WorkerDied, match="ended without"):
+        list(pool.results([pool.submit(_task, 1), pool.submit(_task, 2)]))
+
+
+def test_the_cli_reports_a_dead_worker_in_one_line(monkeypatch, capsys):
+    from r2se import cli, parallel
+
+    def boom(args):
+        raise parallel.WorkerDied("a worker process ended without returning its result (killed)")
+
+    parser = cli.build_parser()
+    args = parser.parse_args(["scene", "validate", "x.json"])
+    monkeypatch.setattr(cli, "build_parser", lambda: type("P", (), {"parse_args": lambda self, argv: args})())
+    monkeypatch.setattr(args, "func", boom)
+    assert cli.main(["scene", "validate", "x.json"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("r2se: error: a worker process ended") and "internal error" not in err

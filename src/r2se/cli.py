@@ -1014,6 +1014,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import errno
     import signal
 
+    from r2se import parallel
     from r2se.config import ConfigError
     from r2se.data.scene import SceneFormatError
     from r2se.planner.checkpoint import CheckpointError
@@ -1030,8 +1031,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     try:
-        from r2se import parallel
-
         if args.ray_address and (args.engine or parallel.engine_choice()[0]) != "ray":
             raise ConfigError("--ray-address is only used with --engine ray")
         parallel.configure(args.engine, args.ray_address)
@@ -1062,6 +1061,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                errno.ENOTDIR) else EXIT_ERROR
     except MemoryError:
         print("r2se: error: out of memory; use fewer --workers or a smaller batch", file=sys.stderr)
+        return EXIT_ERROR
+    except parallel.WorkerDied as exc:
+        print(f"r2se: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_ERROR
     except Exception as exc:  # a bug of r2se: one line, the traceback on request
         print(f"r2se: internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:500]} (rerun with --verbose for the "

@@ -8,7 +8,10 @@ per worker; results are the same under either method (tested).
 
 Two engines run the same tasks:
 
-* ``local`` (default): a ``multiprocessing`` pool on this machine;
+* ``local`` (default): a pool of processes on this machine (:class:`WorkerPool`). A worker that dies
+  (killed by the OS for memory, say) or whose start-up fails stops the call with :class:`WorkerDied`
+  naming the cause, never a wait that does not end: a ``multiprocessing.Pool`` replaces such a worker
+  and waits for its task for good;
 * ``ray`` (``pip install 'r2se[ray]'``): one Ray task per shard task, on a local Ray instance
   started with one CPU per worker, or on the cluster at ``ray_address`` (``auto``, or
   ``ray://HEAD:10001``). ``shared`` is put in Ray's object store once and read by every task.
@@ -62,9 +65,80 @@ def _init_worker(state: dict | None = None) -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     # the parent handles Ctrl-C and SIGTERM (the CLI turns SIGTERM into a clean stop); a worker ignores
-    # Ctrl-C and dies at once on SIGTERM, which is how Pool.terminate() stops it
+    # Ctrl-C and dies at once on SIGTERM, which is how WorkerPool.close() stops it
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended without returning its task (killed by the OS, e.g. for memory, or its start-up
+    failed). The CLI prints the message and exits 1; a rerun resumes from the files already written."""
+
+
+_DIED = ("a worker process ended without returning its result ({why}); if the machine ran out of memory, rerun "
+         "with fewer workers (--workers / workers=); every file already written is complete and a rerun resumes")
+
+
+class WorkerPool:
+    """``workers`` processes started by ``start_method`` with ``initializer(*initargs)``, each of which then runs
+    :meth:`submit`'s calls. A worker that dies makes every unfinished call raise :class:`WorkerDied` (the
+    standard library's ``ProcessPoolExecutor`` notices the death; ``multiprocessing.Pool`` would wait for good).
+    :meth:`close` ends the workers at once: after the last result, or on an error or Ctrl-C, when nothing they
+    still do is wanted."""
+
+    def __init__(self, workers: int, start_method: str, initializer: Callable, initargs: tuple = ()):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._before = {p.pid for p in mp.active_children()}
+        self._ex = ProcessPoolExecutor(workers, mp_context=mp.get_context(start_method), initializer=initializer,
+                                       initargs=initargs)
+
+    def submit(self, fn: Callable, *args):
+        return self._ex.submit(fn, *args)
+
+    def results(self, futures: Iterable, ordered: bool = False) -> Iterable:
+        """Each future's result, in completion order (``ordered``: in the given order); WorkerDied if a worker died."""
+        from concurrent.futures import as_completed
+        from concurrent.futures.process import BrokenProcessPool
+
+        futures = list(futures)
+        try:
+            for fut in (futures if ordered else as_completed(futures)):
+                yield fut.result()
+        except BrokenProcessPool as exc:
+            raise WorkerDied(_DIED.format(why=exc)) from None
+
+    def close(self) -> None:
+        """Stop every worker now (SIGTERM; they hold nothing that must be saved) and wait for them to end."""
+        import multiprocessing as mp
+
+        def new_children() -> list:
+            return [p for p in mp.active_children() if p.pid not in self._before]
+
+        # the executor's own workers (its table; Python 3.14 has terminate_workers() for this) and its thread,
+        # which may still be ending a broken pool's workers: wait for it, then sweep once more
+        manager = getattr(self._ex, "_executor_manager_thread", None)
+        procs = list((getattr(self._ex, "_processes", None) or {}).values())
+        procs += [p for p in new_children() if p not in procs]
+        self._ex.shutdown(wait=False, cancel_futures=True)
+        _stop(procs)
+        if manager is not None:
+            manager.join(timeout=30)
+        _stop(new_children())
+
+    def __enter__(self) -> "WorkerPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _stop(procs: list) -> None:
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.join(timeout=30)
 
 
 def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: str = "", progress: bool = True,
@@ -108,10 +182,8 @@ def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: s
             _SHARED.clear()
             _SHARED.update(saved)
     else:
-        import multiprocessing as mp
-
-        with mp.get_context(method).Pool(workers, initializer=_init_worker, initargs=(shared or {},)) as pool:
-            take(pool.imap_unordered(fn, tasks))
+        with WorkerPool(workers, method, _init_worker, (shared or {},)) as pool:
+            take(pool.results(pool.submit(fn, t) for t in tasks))
     bar.close()
     return results
 

@@ -99,10 +99,10 @@ class OnlineScorer:
     def for_tokens(cls, benchmark: str | Path, split: str, tokens: Iterable[str], workers: int = 1) -> "OnlineScorer":
         """The scenes of ``tokens`` read from a built benchmark's ``split`` (ValueError naming a missing one);
         ``workers`` processes score :meth:`score_batch`'s rows (the start method of r2se.parallel)."""
-        import multiprocessing as mp
         import os
 
         from r2se.bench.build import iter_scenes
+        from r2se.parallel import WorkerPool
 
         want = {str(t) for t in tokens}
         sc = cls(s for s in iter_scenes(benchmark, split) if s.token in want)
@@ -111,8 +111,7 @@ class OnlineScorer:
             raise ValueError(f"{benchmark}: split {split!r} has no scene {missing[0]!r} ({len(missing)} missing)")
         if workers > 1:
             method = os.environ.get("R2SE_START_METHOD") or "fork"
-            sc._pool = mp.get_context(method).Pool(workers, initializer=_init_worker,
-                                                   initargs=(str(benchmark), split, sorted(want)))
+            sc._pool = WorkerPool(workers, method, _init_worker, (str(benchmark), split, sorted(want)))
             sc._workers = workers
         return sc
 
@@ -131,17 +130,17 @@ class OnlineScorer:
             return np.stack([self.score(t, p) for t, p in zip(tokens, plans)])
         cuts = np.linspace(0, len(tokens), self._workers + 1).astype(int)
         chunks = [(tokens[a:b], plans[a:b]) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
-        parts = self._pool.starmap(_score_rows, chunks)
+        parts = list(self._pool.results([self._pool.submit(_score_rows, *c) for c in chunks], ordered=True))
         self.plans_scored += int(np.prod(plans.shape[:2]))
         return np.concatenate(parts)
 
     def close(self) -> None:
         """Stop the worker processes. Every result is in by then (``score_batch`` waits for its rows), so they are
-        terminated, as ``with Pool(...)`` does, not closed and joined: once (2026-12-24, the diffusion run's test
-        beside a training job) a pool whose workers had been replaced hung in ``join`` for good."""
+        terminated, not asked to finish: once (2026-12-24, the diffusion run's test beside a training job) a
+        ``multiprocessing.Pool`` whose workers had been replaced hung in ``join`` for good. A worker that dies
+        makes ``score_batch`` raise r2se.parallel.WorkerDied."""
         if self._pool is not None:
-            self._pool.terminate()
-            self._pool.join()
+            self._pool.close()
             self._pool = None
 
     def __enter__(self) -> "OnlineScorer":
