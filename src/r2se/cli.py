@@ -764,9 +764,11 @@ def build_parser() -> argparse.ArgumentParser:
     dsub = pd.add_subparsers(dest="data_command", metavar="ACTION")
     dsub.required = True
     pb = dsub.add_parser("build", help="generate a preset's splits as resumable, parallel shards")
-    pb.add_argument("--preset", default="default", choices=["smoke", "default", "large", "default-heldout"],
+    pb.add_argument("--preset", default="default",
+                    choices=["smoke", "default", "large", "default-heldout", "default-train2x"],
                     help="default-heldout: 9 further val episodes per family (no train or test), for choosing "
-                    "between systems tuned on val")
+                    "between systems tuned on val; default-train2x: default with twice its train episodes (the "
+                    "same val and test), for the data study")
     pb.add_argument("--out", help="output folder (default data/<preset>)")
     pb.add_argument("--seed", type=int, default=0)
     pb.add_argument("--workers", type=int, help="processes (default: one per core)")

@@ -89,6 +89,21 @@ def test_heldout_preset_draws_further_val_episodes(tmp_path):
         BenchPreset("neg", first_episode=-1)
 
 
+def test_train2x_preset_adds_train_episodes_only(tmp_path):
+    """default-train2x: default's val and test episodes (the same seeds, so the same scenes) and twice its train
+    episodes, the first half default's own."""
+    big, default = PRESETS["default-train2x"], PRESETS["default"]
+
+    def seeds(preset, split):
+        return {x for t in plan_shards(preset, tmp_path, 0) if t.split == split for x in t.seeds}
+
+    for split in ("val", "test"):
+        assert seeds(big, split) == seeds(default, split)
+    assert seeds(default, "train") < seeds(big, "train")
+    assert len(seeds(big, "train")) == 2 * len(seeds(default, "train")) == 32 * len(default.families)
+    assert (big.episode_s, big.stride_frames) == (default.episode_s, default.stride_frames)
+
+
 def test_rerun_skips_finished_and_rebuilds_broken(smoke):
     out, man = smoke
     victim = out / man["shards"][3]["path"]
