@@ -77,10 +77,7 @@ def test_the_cli_reports_a_dead_worker_in_one_line(monkeypatch, capsys):
     def boom(args):
         raise parallel.WorkerDied("a worker process ended without returning its result (killed)")
 
-    parser = cli.build_parser()
-    args = parser.parse_args(["scene", "validate", "x.json"])
-    monkeypatch.setattr(cli, "build_parser", lambda: type("P", (), {"parse_args": lambda self, argv: args})())
-    monkeypatch.setattr(args, "func", boom)
+    monkeypatch.setattr(cli, "cmd_scene_validate", boom)  # the parser binds the command when main builds it
     assert cli.main(["scene", "validate", "x.json"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("r2se: error: a worker process ended") and "internal error" not in err

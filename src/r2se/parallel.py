@@ -90,12 +90,16 @@ class WorkerPool:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        self._before = {p.pid for p in mp.active_children()}
         self._ex = ProcessPoolExecutor(workers, mp_context=mp.get_context(start_method), initializer=initializer,
                                        initargs=initargs)
+        self._procs: dict = {}  # pid -> Process: every worker the executor started (it starts them on submit)
 
     def submit(self, fn: Callable, *args):
-        return self._ex.submit(fn, *args)
+        fut = self._ex.submit(fn, *args)
+        # the executor's own table (Python 3.14 has terminate_workers() for what close does), kept here because
+        # the executor's thread empties it while it ends a broken pool's workers
+        self._procs.update(getattr(self._ex, "_processes", None) or {})
+        return fut
 
     def results(self, futures: Iterable, ordered: bool = False) -> Iterable:
         """Each future's result, in completion order (``ordered``: in the given order); WorkerDied if a worker died."""
@@ -110,35 +114,23 @@ class WorkerPool:
             raise WorkerDied(_DIED.format(why=exc)) from None
 
     def close(self) -> None:
-        """Stop every worker now (SIGTERM; they hold nothing that must be saved) and wait for them to end."""
-        import multiprocessing as mp
-
-        def new_children() -> list:
-            return [p for p in mp.active_children() if p.pid not in self._before]
-
-        # the executor's own workers (its table; Python 3.14 has terminate_workers() for this) and its thread,
-        # which may still be ending a broken pool's workers: wait for it, then sweep once more
+        """Stop every worker now (SIGTERM; they hold nothing that must be saved) and wait for them and the executor's
+        thread to end."""
         manager = getattr(self._ex, "_executor_manager_thread", None)
-        procs = list((getattr(self._ex, "_processes", None) or {}).values())
-        procs += [p for p in new_children() if p not in procs]
         self._ex.shutdown(wait=False, cancel_futures=True)
-        _stop(procs)
+        procs = list(self._procs.values())
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.join(timeout=30)
         if manager is not None:
             manager.join(timeout=30)
-        _stop(new_children())
 
     def __enter__(self) -> "WorkerPool":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _stop(procs: list) -> None:
-    for p in procs:
-        p.terminate()
-    for p in procs:
-        p.join(timeout=30)
 
 
 def run_tasks(fn: Callable, tasks: Sequence, workers: int | None = None, desc: str = "", progress: bool = True,

@@ -82,9 +82,9 @@ PRESETS: dict[str, BenchPreset] = {
     "default": BenchPreset("default", {"train": 16, "val": 3, "test": 6}, episode_s=30.0, episodes_per_shard=2),
     # navtrain-sized (about 10^5 scenes): for a cluster (--engine ray) and GPUs; configs/large.yaml sets M = 8192
     "large": BenchPreset("large", {"train": 420, "val": 42, "test": 84}, episode_s=30.0, episodes_per_shard=8),
-    # default with twice its training episodes (32 per family); its val and test are default's own scenes, the
-    # same bytes. For the data study (docs/refinement.md): `r2se run --set data=data/default-train2x --set
-    # finetune.heldout=data/default-heldout`. Not a run preset
+    # default with twice its training episodes (32 per family); its val and test are default's own scenes (the shard
+    # files differ only in the preset's hash; benchmarks/same_scenes.py). For the data study (docs/refinement.md):
+    # `r2se run --set data=data/default-train2x --set finetune.heldout=data/default-heldout`. Not a run preset
     "default-train2x": BenchPreset("default-train2x", {"train": 32, "val": 3, "test": 6}, episode_s=30.0,
                                    episodes_per_shard=2),
     # a second, larger held-out sample of default's val distribution (val episodes 3..11 per family, about
