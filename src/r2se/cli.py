@@ -593,7 +593,7 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         from r2se.closedloop.evaluate import pick_routes
 
         try:
-            pick_routes(args.picture_routes, None, [], per_ability, args.seed, duration)
+            pick_routes(args.picture_routes, None, [], per_ability, args.seed, duration, args.split)
         except ValueError as exc:
             raise BadInput(str(exc)) from None
     out = Path(args.out or Path("runs") / "closedloop")
@@ -603,10 +603,11 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
     code = git_commit()
     keys = {k: planner_key(v, code) for k, v in raw.items()}
     rows = evaluate_closed_loop(planners, per_ability, args.seed, args.workers, not args.no_progress, duration,
-                                journal=journal, planner_keys=keys)
+                                journal=journal, planner_keys=keys, split=args.split)
     summary = summarize(rows)
     write(rows, summary, out)
-    provenance = {"preset": args.preset, "routes_per_ability": per_ability, "duration_s": duration, "seed": args.seed,
+    provenance = {"preset": args.preset, "split": args.split, "routes_per_ability": per_ability, "duration_s": duration,
+                  "seed": args.seed,
                   "planner_keys": keys, "run": str(args.run) if args.run else None,
                   "checkpoints": list(args.checkpoint or []), "git_commit": code, "platform": compute_platform()}
     atomic_write_bytes(out / "config.json", json.dumps(provenance, indent=2).encode())
@@ -619,7 +620,8 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         drawn = planners
         if args.picture_routes or args.picture_failures:
             try:
-                chosen = pick_routes(args.picture_routes, args.picture_failures, rows, per_ability, args.seed, duration)
+                chosen = pick_routes(args.picture_routes, args.picture_failures, rows, per_ability, args.seed, duration,
+                                     args.split)
             except ValueError as exc:
                 raise BadInput(str(exc)) from None
             if args.picture_failures and not args.picture_routes:  # the failing planner beside the expert
@@ -627,7 +629,7 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         log.info("closed loop: drawing %d routes x %d planners (each route is driven again to draw it)",
                  len(chosen) if chosen is not None else len(ABILITIES), len(drawn))
         pics = draw_examples(drawn, out / "pictures", args.seed, gifs=args.gif, duration_s=duration, route_list=chosen,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, split=args.split)
         print(f"wrote {len(pics)} pictures to {out / 'pictures'}")
     print(f"wrote {out / 'per_route.csv'} and {out / 'summary.json'}")
     return EXIT_OK
@@ -859,9 +861,10 @@ def build_parser() -> argparse.ArgumentParser:
     prep.set_defaults(func=cmd_report)
 
     pcl = sub.add_parser("closedloop", help="closed-loop routes by ability: DS, SR, RC, IS, per-ability success",
-                         description="Drives 5 abilities x N routes (test-split episodes of the benchmark seed) with "
-                                     "each planner replanning at 2 Hz in reactive traffic; writes per_route.csv and "
-                                     "summary.json. See r2se.closedloop.routes for the metrics and constants.")
+                         description="Drives 5 abilities x N routes (test-split episodes of the benchmark seed, or "
+                                     "val-split ones with --split val) with each planner replanning at 2 Hz in "
+                                     "reactive traffic; writes per_route.csv and summary.json. See "
+                                     "r2se.closedloop.routes for the metrics and constants.")
     pcl.add_argument("--checkpoint", action="append", metavar="[NAME=]PATH", help="a learned planner (repeatable)")
     pcl.add_argument("--planners", nargs="*", default=["constant_velocity", "expert", "oracle"],
                      help="rule-based planners: constant_velocity, expert (IDM/MOBIL, drives itself), oracle (the "
@@ -879,7 +882,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="routes per ability and route length: smoke 1 x 8 s, default 20 x 20 s, long 20 x 60 s")
     pcl.add_argument("--routes-per-ability", type=int, help="override the preset's routes per ability")
     pcl.add_argument("--duration", type=float, help="override the preset's route length [s]")
-    pcl.add_argument("--seed", type=int, default=0, help="benchmark seed whose test episodes give the routes")
+    pcl.add_argument("--seed", type=int, default=0, help="benchmark seed whose episodes give the routes")
+    pcl.add_argument("--split", choices=("test", "val"), default="test",
+                     help="whose episodes give the routes: test (default; what results are reported on) or val "
+                          "(other episodes of the same abilities, to choose a setting on before test is driven)")
     pcl.add_argument("--out", help="results folder (default runs/closedloop)")
     pcl.add_argument("--workers", type=int, help="processes (default: one per core)")
     pcl.add_argument("--device", help="where the learned planners plan: cpu (default), cuda, cuda:N or auto (each "

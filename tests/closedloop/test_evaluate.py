@@ -74,3 +74,32 @@ def test_pick_routes_by_name_and_by_failure():
         pick_routes(["merging_009"], None, rows, 2, 0, 20.0)
     with pytest.raises(ValueError, match="no such planner"):
         pick_routes(None, "c", rows, 2, 0, 20.0)
+
+
+def test_val_routes_are_other_episodes_of_the_same_abilities(tmp_path):
+    """`--split val`: the same abilities and route names on val-split episodes, never a test or an online (training)
+    route, recorded in config.json; its rows are not the test rows, and a journal keeps the two apart."""
+    import json
+
+    import pytest
+
+    from r2se.cli import main
+    from r2se.closedloop.online import training_routes
+    from r2se.closedloop.routes import routes
+
+    test, val, train = routes(3, 0, 20.0), routes(3, 0, 20.0, split="val"), training_routes(3, 0)
+    assert [r.name for r in val] == [r.name for r in test] and [r.family for r in val] == [r.family for r in test]
+    assert not {r.seed for r in val} & ({r.seed for r in test} | {r.seed for r in train})
+
+    out = tmp_path / "cl"
+    base = ["closedloop", "--preset", "smoke", "--planners", "constant_velocity", "--duration", "4",
+            "--workers", "1", "--no-progress", "--out", str(out)]
+    assert main(base) == 0
+    test_csv = (out / "per_route.csv").read_text()
+    assert main(base + ["--split", "val"]) == 0  # the same --out: the journal's test rows are not reused
+    assert json.loads((out / "config.json").read_text())["split"] == "val"
+    val_csv = (out / "per_route.csv").read_text()
+    assert val_csv != test_csv and len((out / "journal.jsonl").read_text().splitlines()) == 10
+    with pytest.raises(SystemExit) as exc:  # argparse: only test or val
+        main(base + ["--split", "train"])
+    assert exc.value.code == 2

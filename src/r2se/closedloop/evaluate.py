@@ -101,9 +101,11 @@ def read_journal(path: Path) -> dict[str, dict]:
 
 def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, seed: int = 0,
                          workers: int | None = None, progress: bool = True, duration_s: float = 20.0,
-                         journal: str | Path | None = None, planner_keys: dict[str, str] | None = None) -> list[dict]:
+                         journal: str | Path | None = None, planner_keys: dict[str, str] | None = None,
+                         split: str = "test") -> list[dict]:
     """Rows for every route and planner (``expert`` and ``oracle`` are built in: name them in
-    ``planners`` with None).
+    ``planners`` with None). ``split``: whose episode seeds give the routes, ``test`` (what results are
+    reported on) or ``val`` (routes to choose a setting on; the same abilities, other episodes).
 
     With ``journal`` (a JSON-lines file) every finished route is appended to it as it arrives, and
     routes already there (same route, length, planner name and ``planner_keys[name]``, e.g. a hash
@@ -114,7 +116,7 @@ def evaluate_closed_loop(planners: dict[str, Callable], per_ability: int = 20, s
     live = {k: v for k, v in planners.items() if v is not None}  # handed to the workers (r2se.parallel.shared)
     # the rules of a route (budget, metrics) are part of its key: a journal of older rules is not reused
     keys = {**{n: f"{keys.get(n, n)}|rules{RULES_VERSION}" for n in planners}}
-    tasks = [(r, n) for r in routes(per_ability, seed, duration_s) for n in planners]
+    tasks = [(r, n) for r in routes(per_ability, seed, duration_s, split=split) for n in planners]
     done = read_journal(Path(journal)) if journal else {}
     todo = [t for t in tasks if _task_key(*t, keys) not in done]
     rows = [done[_task_key(*t, keys)] for t in tasks if _task_key(*t, keys) in done]
@@ -191,7 +193,7 @@ def format_table(summary: dict) -> str:
 
 def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0, gifs: bool = False,
                   duration_s: float = 20.0, route_list: list[Route] | None = None,
-                  progress: bool = False) -> list[Path]:
+                  progress: bool = False, split: str = "test") -> list[Path]:
     """An image strip per route and planner in ``out`` (``<planner>_<route>.png``), with ``gifs``
     an animated GIF of each too. Routes: ``route_list`` (see ``pick_routes``), by default the
     first route of each ability. Planners named with None are the built-ins (expert, oracle)."""
@@ -201,7 +203,7 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0,
 
     paths = []
     if route_list is None:
-        route_list = list({r.ability: r for r in reversed(routes(1, seed, duration_s))}.values())[::-1]
+        route_list = list({r.ability: r for r in reversed(routes(1, seed, duration_s, split=split))}.values())[::-1]
     bar = tqdm(total=len(route_list) * len(planners), desc="pictures" + (" and GIFs" if gifs else ""),
                unit="drive", disable=not progress)
     for route in route_list:
@@ -228,10 +230,10 @@ def draw_examples(planners: dict[str, Callable], out: str | Path, seed: int = 0,
 
 
 def pick_routes(names: list[str] | None, failures_of: str | None, rows: list[dict], per_ability: int, seed: int,
-                duration_s: float) -> list[Route]:
+                duration_s: float, split: str = "test") -> list[Route]:
     """The routes to draw: those named (``merging_003``), and every route ``failures_of`` did not
     succeed on in ``rows``. ValueError naming what is unknown."""
-    by_name = {r.name: r for r in routes(per_ability, seed, duration_s)}
+    by_name = {r.name: r for r in routes(per_ability, seed, duration_s, split=split)}
     picked: dict[str, Route] = {}
     for n in names or []:
         if n not in by_name:

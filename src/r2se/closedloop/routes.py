@@ -1,7 +1,8 @@
 """Closed-loop routes by ability (modelled on Bench2Drive's abilities) and their metrics.
 
-Abilities (each route: a highway-env family, a test-split episode seed, a situation set up at the
-takeover, 20 s of driving):
+Abilities (each route: a highway-env family, a test-split episode seed (val-split for choosing a
+setting: ``routes(split="val")``, ``r2se closedloop --split val``), a situation set up at the takeover,
+20 s of driving):
 * ``merging``: the merge map, the ego starting on the on-ramp (join the main road's traffic);
 * ``overtaking``: a stopped car 60 m ahead in the ego's lane (odd routes: a slow car at 5 m/s);
 * ``emergency_brake``: the lead car 25 m ahead at the ego's speed brakes at 6 m/s^2 to a stop (odd
