@@ -1,6 +1,7 @@
 """Which of the gate's conditions earn their place? Each rule chosen on val, judged on the held-out sample.
 
     .venv/bin/python benchmarks/gate_rules.py runs/nobce27/default-s27 ... [--test RULE] [--json out.json]
+    .venv/bin/python benchmarks/gate_rules.py --load runs/gate_rules_s27-36.json runs/gate_rules_s37-41.json   # pooled
 
 The calibrate stage chooses (sigma, doubt_min, margin_min) together on val under ``gate.forget_budget``: with the
 default grids that is 14 x 9 x 19 = 2,394 gates for about 1,000 val scenes, so the chosen gate may fit val's own
@@ -112,12 +113,20 @@ def study(run_dir: Path, test: str | None) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("runs", nargs="*", type=Path)
     ap.add_argument("--test", choices=[r for r in RULES if r != DEFAULT],
                     help="also score this rule and the default once on test (pre-registered runs only)")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--load", nargs="+", type=Path, default=[], metavar="JSON",
+                    help="the runs of earlier --json files too (pooled with the runs named, in order); with no "
+                         "runs named, the table over the loaded runs alone, nothing recomputed")
     args = ap.parse_args()
-    results = [study(run, args.test) for run in args.runs]
+    if not args.runs and not args.load:
+        ap.error("name finished runs, or --load earlier --json files")
+    if args.test and args.load:
+        ap.error("--test scores the runs named; it does not take --load")
+    results = [r for f in args.load for r in json.loads(f.read_text())]
+    results += [study(run, args.test) for run in args.runs]
     tokens = results[0]["heldout_tokens"]
     if any(r["heldout_tokens"] != tokens for r in results):
         raise SystemExit("paired differences need the same held-out scenes in every run")
