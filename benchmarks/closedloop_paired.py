@@ -27,7 +27,9 @@ METRICS = ("DS", "RC", "IS", "success")
 
 
 def seed_rows(spec: str) -> dict[str, dict[str, dict[str, float]]]:
-    """{planner: {route: {metric: value}}} over the folders of one seed."""
+    """{planner: {route: {metric: value}}} over the folders of one seed. A route is its name and its episode seed
+    (``merging_003@2000500``): val and test routes have the same names (``r2se closedloop --split val``), so a val
+    folder and a test folder share no route and are never paired."""
     out: dict[str, dict[str, dict[str, float]]] = {}
     for part in spec.split(":"):
         folder, _, tag = part.partition("@")
@@ -35,7 +37,7 @@ def seed_rows(spec: str) -> dict[str, dict[str, dict[str, float]]]:
         if not f.exists():
             raise SystemExit(f"{f}: no per_route.csv (run `r2se closedloop --out {folder}` first)")
         for r in csv.DictReader(f.open()):
-            out.setdefault(r["planner"] + (f"@{tag}" if tag else ""), {})[r["route"]] = {
+            out.setdefault(r["planner"] + (f"@{tag}" if tag else ""), {})[f"{r['route']}@{r['seed']}"] = {
                 m: float(r[m] == "True") if m == "success" else float(r[m]) for m in METRICS}
     return out
 
@@ -61,6 +63,9 @@ def main() -> None:
         if missing:
             raise SystemExit(f"--pair {a} {b}: seed argument(s) {missing} lack one of the two planners")
         routes = sorted(set.intersection(*[set(s[a]) & set(s[b]) for s in seeds]))
+        if not routes:
+            raise SystemExit(f"--pair {a} {b}: no route driven by both in every seed argument (folders of "
+                             "different splits, val and test, share none)")
         cells = []
         for m in METRICS:
             d = np.array([[s[a][r][m] - s[b][r][m] for r in routes] for s in seeds])  # [S, N]
