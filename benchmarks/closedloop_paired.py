@@ -42,6 +42,29 @@ def seed_rows(spec: str) -> dict[str, dict[str, dict[str, float]]]:
     return out
 
 
+def load_seeds(specs: list[str], aliases: list[list[str]]) -> list[dict[str, dict[str, dict[str, float]]]]:
+    """``seed_rows`` of every positional argument, with ``--alias I NAME AS`` applied."""
+    seeds = [seed_rows(s) for s in specs]
+    for i, name, alias in aliases:
+        i = int(i)
+        if not 0 <= i < len(seeds) or name not in seeds[i]:
+            raise SystemExit(f"--alias {i} {name} {alias}: seed argument {i} has no planner {name!r}")
+        seeds[i].setdefault(alias, seeds[i][name])
+    return seeds
+
+
+def shared_routes(seeds: list[dict], a: str, b: str) -> list[str]:
+    """The routes both planners drove in every seed argument (sorted), or a message naming what is missing."""
+    missing = [i for i, s in enumerate(seeds) if a not in s or b not in s]
+    if missing:
+        raise SystemExit(f"--pair {a} {b}: seed argument(s) {missing} lack one of the two planners")
+    routes = sorted(set.intersection(*[set(s[a]) & set(s[b]) for s in seeds]))
+    if not routes:
+        raise SystemExit(f"--pair {a} {b}: no route driven by both in every seed argument (folders of "
+                         "different splits, val and test, share none)")
+    return routes
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("seeds", nargs="+", help="per seed: folder[:folder...]")
@@ -50,22 +73,11 @@ def main() -> None:
                     help="seed argument I's planner NAME also counts as AS (e.g. `--alias 0 pick ft_margin` where "
                          "the run picked FT_M, so that its pick was not driven a second time as ft_margin)")
     args = ap.parse_args()
-    seeds = [seed_rows(s) for s in args.seeds]
-    for i, name, alias in args.alias:
-        i = int(i)
-        if not 0 <= i < len(seeds) or name not in seeds[i]:
-            raise SystemExit(f"--alias {i} {name} {alias}: seed argument {i} has no planner {name!r}")
-        seeds[i].setdefault(alias, seeds[i][name])
+    seeds = load_seeds(args.seeds, args.alias)
     print("| difference | " + " | ".join(f"{m} x100" for m in METRICS) + " | DS, routes and seeds | DS per seed | routes |")
     print("|---|" + "---|" * (len(METRICS) + 3))
     for a, b in args.pair:
-        missing = [i for i, s in enumerate(seeds) if a not in s or b not in s]
-        if missing:
-            raise SystemExit(f"--pair {a} {b}: seed argument(s) {missing} lack one of the two planners")
-        routes = sorted(set.intersection(*[set(s[a]) & set(s[b]) for s in seeds]))
-        if not routes:
-            raise SystemExit(f"--pair {a} {b}: no route driven by both in every seed argument (folders of "
-                             "different splits, val and test, share none)")
+        routes = shared_routes(seeds, a, b)
         cells = []
         for m in METRICS:
             d = np.array([[s[a][r][m] - s[b][r][m] for r in routes] for s in seeds])  # [S, N]

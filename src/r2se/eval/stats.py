@@ -9,6 +9,13 @@
   that the interval also covers training another generalist and ensemble, not only other scenes.
 * ``auroc``: the probability that a random positive scores above a random negative (ties 1/2),
   the Mann-Whitney U statistic over n_pos * n_neg.
+* ``variance_components``, ``design_se``, ``detectable_effect``, ``chance_to_resolve``, ``routes_needed``,
+  ``seeds_needed``: a power analysis of a paired comparison over seeds x routes (closed loop). A per-route
+  difference is modelled as d[s, r] = mu + a_s + b_r + e_sr (a seed effect: another trained planner; a route
+  effect: some routes favour one planner on every seed; the rest), the three variances are estimated from the
+  two-way table by the method of moments, and the standard error of a design's mean follows from them.
+  Normal quantiles throughout: with 3 seeds a t quantile on 2 degrees of freedom would be wider still, so the
+  designs these functions call sufficient are a lower bound.
 """
 
 from __future__ import annotations
@@ -74,3 +81,76 @@ def auroc(score: np.ndarray, positive: np.ndarray) -> float:
         return float("nan")
     ranks = rankdata(score)  # average ranks: ties count 1/2
     return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def variance_components(diff: np.ndarray) -> dict[str, float]:
+    """{'mean', 'var_seed', 'var_route', 'var_resid', 'n_seeds', 'n_routes'} of ``diff`` [S seeds, N routes].
+
+    The two-way random-effects ANOVA without replication (method of moments): with seed means m_s, route means
+    m_r and grand mean m, MS_seed = N sum_s (m_s - m)^2 / (S - 1), MS_route = S sum_r (m_r - m)^2 / (N - 1),
+    MS_resid = sum (d - m_s - m_r + m)^2 / ((S - 1)(N - 1)); var_resid = MS_resid,
+    var_seed = max(0, (MS_seed - MS_resid) / N), var_route = max(0, (MS_route - MS_resid) / S).
+    Needs S >= 2 and N >= 2 (one seed cannot separate a seed effect from a route effect)."""
+    d = np.asarray(diff, dtype=np.float64)
+    if d.ndim != 2 or d.shape[0] < 2 or d.shape[1] < 2:
+        raise ValueError(f"variance_components: diff must be [S >= 2 seeds, N >= 2 routes], got shape {d.shape}")
+    n_seeds, n_routes = d.shape
+    grand, seed_mean, route_mean = d.mean(), d.mean(axis=1), d.mean(axis=0)  # scalar, [S], [N]
+    ms_seed = n_routes * float(((seed_mean - grand) ** 2).sum()) / (n_seeds - 1)
+    ms_route = n_seeds * float(((route_mean - grand) ** 2).sum()) / (n_routes - 1)
+    resid = d - seed_mean[:, None] - route_mean[None, :] + grand  # [S, N]
+    ms_resid = float((resid ** 2).sum()) / ((n_seeds - 1) * (n_routes - 1))
+    return {"mean": float(grand), "var_seed": max(0.0, (ms_seed - ms_resid) / n_routes),
+            "var_route": max(0.0, (ms_route - ms_resid) / n_seeds), "var_resid": ms_resid,
+            "n_seeds": n_seeds, "n_routes": n_routes}
+
+
+def design_se(var_seed: float, var_route: float, var_resid: float, n_seeds: float, n_routes: float) -> float:
+    """Standard error of the mean difference over n_seeds fresh seeds x n_routes fresh routes (every seed drives
+    every route): sqrt(var_seed / S + var_route / N + var_resid / (S N))."""
+    if n_seeds <= 0 or n_routes <= 0:
+        raise ValueError(f"design_se: n_seeds {n_seeds} and n_routes {n_routes} must be positive")
+    return float(np.sqrt(var_seed / n_seeds + var_route / n_routes + var_resid / (n_seeds * n_routes)))
+
+
+def _z(alpha: float, power: float) -> tuple[float, float]:
+    from scipy.stats import norm
+
+    if not (0 < alpha < 1 and 0 < power < 1):
+        raise ValueError(f"alpha {alpha} and power {power} must lie in (0, 1)")
+    return float(norm.ppf(1 - alpha / 2)), float(norm.ppf(power))
+
+
+def detectable_effect(se: float, alpha: float = 0.05, power: float = 0.8) -> float:
+    """The smallest true effect whose two-sided (1 - alpha) interval excludes 0 with probability ``power``:
+    (z_{1 - alpha/2} + z_power) se (2.80 se at the defaults)."""
+    z_a, z_b = _z(alpha, power)
+    return (z_a + z_b) * se
+
+
+def chance_to_resolve(effect: float, se: float, alpha: float = 0.05) -> float:
+    """Probability that the two-sided (1 - alpha) interval of the mean lies above 0 when the true effect is
+    ``effect``: Phi(effect / se - z_{1 - alpha/2})."""
+    from scipy.stats import norm
+
+    z_a, _ = _z(alpha, 0.5)
+    return float(norm.cdf(effect / se - z_a))
+
+
+def routes_needed(effect: float, var_seed: float, var_route: float, var_resid: float, n_seeds: int,
+                  alpha: float = 0.05, power: float = 0.8) -> float:
+    """Routes per seed (every seed the same routes) for ``effect`` to be the detectable effect at ``n_seeds``
+    seeds: the smallest N with design_se <= effect / (z_a + z_b), i.e. N = (var_route + var_resid / S) /
+    (se*^2 - var_seed / S); inf where the seeds' share alone exceeds se*^2 (more routes cannot help)."""
+    z_a, z_b = _z(alpha, power)
+    room = (effect / (z_a + z_b)) ** 2 - var_seed / n_seeds
+    return float("inf") if room <= 0 else (var_route + var_resid / n_seeds) / room
+
+
+def seeds_needed(effect: float, var_seed: float, var_route: float, var_resid: float, n_routes: int,
+                 alpha: float = 0.05, power: float = 0.8) -> float:
+    """Seeds for ``effect`` to be the detectable effect with ``n_routes`` routes each: S = (var_seed +
+    var_resid / N) / (se*^2 - var_route / N); inf where the routes' share alone exceeds se*^2."""
+    z_a, z_b = _z(alpha, power)
+    room = (effect / (z_a + z_b)) ** 2 - var_route / n_routes
+    return float("inf") if room <= 0 else (var_seed + var_resid / n_routes) / room
