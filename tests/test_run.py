@@ -147,6 +147,9 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
     failed = [r for r in s["records"] if r["failure_frame"] is not None]
     assert s["failed_routes"] == len(failed) and s["online_scenes"] == sum(r["scenes"] for r in s["records"])
     assert s["online_scenes"] > 0  # the smoke generalist fails often: its cases went into a refinement
+    n_rl = len(json.loads((smoke_run / "mine" / "manifest.json").read_text())["rl_index"])
+    assert s["online_repeats"] == 1 and s["rl_scenes"] == n_rl + s["online_scenes"]  # each online case once
+    assert main(["refine", "--online", "--run", str(smoke_run), "--online-share", "1.5", "--no-progress"]) == 2
     assert (smoke_run / "refine_online" / "ID4" / "adapters.safetensors").exists()
     assert s["tail"]["n_hard"] > s["online_scenes"] and (smoke_run / "refine_online" / f"tail_{s['tail']['kind']}.json").exists()
     # closed loop picks the online-refined specialist up next to the offline one

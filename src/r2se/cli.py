@@ -643,7 +643,10 @@ def cmd_refine(args: argparse.Namespace) -> int:
     run = Path(args.run)
     if not (run / "refine" / "done.json").exists():
         raise BadInput(f"--run {run}: no finished refine stage; run r2se run first")
-    s = refine_online(run, args.routes_per_ability, progress=not args.no_progress)
+    if args.online_share is not None and not 0 <= args.online_share < 1:
+        raise BadInput(f"--online-share {args.online_share}: give a fraction in [0, 1), e.g. 0.25 (the online cases' "
+                       "share of the RL index)")
+    s = refine_online(run, args.routes_per_ability, progress=not args.no_progress, online_share=args.online_share)
     print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed; "
           f"{s['online_scenes']} scenes added to the RL set; wrote {run / 'refine_online'}")
     return EXIT_OK
@@ -912,6 +915,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="required: refine from closed-loop failures (the only refinement mode of this command)")
     pon.add_argument("--run", required=True, help="a finished r2se run folder")
     pon.add_argument("--routes-per-ability", type=int, default=4)
+    pon.add_argument("--online-share", type=float, metavar="S",
+                     help="repeat each online case so that the online cases make up this fraction of the RL index "
+                          "(default: each once, about 3 %% of it)")
     pon.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     pon.set_defaults(func=cmd_refine)
 

@@ -92,9 +92,24 @@ def calibrate_online(r, fs_all, n_train: int, n_online: int, out) -> dict:
     return {"kind": r.cfg.gate.tail, "n_hard": int(len(u)), "u_hard_mean": float(u.mean())}
 
 
-def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
+def online_repeats(n_rl: int, n_online: int, share: float | None) -> int:
+    """How many times each online case enters the RL index so that the online cases make up ``share`` of it:
+    the r with r n_online / (n_rl + r n_online) nearest ``share``, i.e. round(share n_rl / ((1 - share) n_online)),
+    at least 1. ``share`` None (the default) or 0: each online case once, beside the n_rl offline scenes."""
+    if share is None or share == 0 or n_online == 0:
+        return 1
+    if not 0 < share < 1:
+        raise ValueError(f"online share {share}: give a fraction in [0, 1), e.g. 0.25")
+    return max(1, int(round(share * n_rl / ((1 - share) * n_online))))
+
+
+def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_share: float | None = None) -> dict:
     """Collect online hard cases with the run's generalist and refine the gated ensemble (``gate.ensemble``, ID4 by
     default) on RL set + online cases.
+
+    ``online_share`` (a fraction in [0, 1)) repeats each online case ``online_repeats`` times in the RL index, so
+    that the few closed-loop failures (about 3 % of the RL set at 4 routes per ability) make up that share of the
+    refinement's batches; by default each enters once.
 
     Writes ``<run>/refine_online/<ensemble>/adapters.safetensors``, the gate's tail model fitted for it
     (``tail_<kind>.json``) and ``online_cases.json``."""
@@ -140,7 +155,10 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True) -> dict:
         train = r.features("train")
         fs_all = FeatureSet.concat([train, fs_on], key=f"{train.fingerprint}+{fs_on.key}")
         scores_all = np.concatenate([r.train_scores(), sc])
-        rl = np.concatenate([np.asarray(r.manifest()["rl_index"]), len(train) + np.arange(len(scenes))])
+        rl_off = np.asarray(r.manifest()["rl_index"])
+        repeats = online_repeats(len(rl_off), len(scenes), online_share)
+        rl = np.concatenate([rl_off, np.repeat(len(train) + np.arange(len(scenes)), repeats)])
+        summary.update(online_share=online_share, online_repeats=repeats, rl_scenes=int(len(rl)))
         gv = cfg.gate.ensemble  # the gated ensemble's variant, refined on the RL set and the online cases
         refine(replace(cfg.refine, **VARIANTS[gv]), r.generalist_path, fs_all, rl, scores_all, out / gv,
                progress=progress, hard_index=np.asarray(r.manifest()["hard_index"]))  # online cases keep imitating the fallback
