@@ -638,14 +638,15 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
 def cmd_refine(args: argparse.Namespace) -> int:
     if not args.online:
         raise BadInput("r2se refine: only --online is a separate command (offline refinement is a stage of r2se run)")
-    from r2se.closedloop.online import refine_online
+    from r2se.closedloop.online import check_online_share, refine_online
 
     run = Path(args.run)
     if not (run / "refine" / "done.json").exists():
         raise BadInput(f"--run {run}: no finished refine stage; run r2se run first")
-    if args.online_share is not None and not 0 <= args.online_share < 1:
-        raise BadInput(f"--online-share {args.online_share}: give a fraction in [0, 1), e.g. 0.25 (the online cases' "
-                       "share of the RL index)")
+    try:  # before any route is driven
+        check_online_share(args.online_share)
+    except ValueError as exc:
+        raise BadInput(f"--online-share: {exc}") from None
     s = refine_online(run, args.routes_per_ability, progress=not args.no_progress, online_share=args.online_share)
     print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed; "
           f"{s['online_scenes']} scenes added to the RL set; wrote {run / 'refine_online'}")

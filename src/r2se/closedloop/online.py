@@ -92,14 +92,19 @@ def calibrate_online(r, fs_all, n_train: int, n_online: int, out) -> dict:
     return {"kind": r.cfg.gate.tail, "n_hard": int(len(u)), "u_hard_mean": float(u.mean())}
 
 
+def check_online_share(share: float | None) -> None:
+    """Raise ValueError unless ``share`` is None or a fraction in [0, 1) (the online cases' share of the RL index)."""
+    if share is not None and not 0 <= share < 1:
+        raise ValueError(f"online share {share}: give a fraction in [0, 1), e.g. 0.25")
+
+
 def online_repeats(n_rl: int, n_online: int, share: float | None) -> int:
     """How many times each online case enters the RL index so that the online cases make up ``share`` of it:
     the r with r n_online / (n_rl + r n_online) nearest ``share``, i.e. round(share n_rl / ((1 - share) n_online)),
     at least 1. ``share`` None (the default) or 0: each online case once, beside the n_rl offline scenes."""
+    check_online_share(share)
     if share is None or share == 0 or n_online == 0:
         return 1
-    if not 0 < share < 1:
-        raise ValueError(f"online share {share}: give a fraction in [0, 1), e.g. 0.25")
     return max(1, int(round(share * n_rl / ((1 - share) * n_online))))
 
 
@@ -128,6 +133,7 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_s
     from r2se.sim.pdms import SUBSCORES
     from r2se.sim.scorer import MetricCache
 
+    check_online_share(online_share)  # before any route is driven
     run_dir = Path(run_dir)
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     r = Run(cfg, run_dir, progress=progress)
