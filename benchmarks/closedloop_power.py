@@ -9,7 +9,7 @@ folders joined by ':', ``FOLDER@TAG``). For each pair the per-route DS differenc
 is split into a seed, a route and a residual variance (``r2se.eval.stats.variance_components``: two-way
 random effects, method of moments). From them: the standard error of the mean at the measured design and at
 others (fresh seeds, fresh routes, every seed driving every route), the smallest effect resolved 80 % of the
-time (two-sided 95 % interval above 0), the chance that a true ``--effect`` is resolved, and the routes (at the
+time (two-sided 95 % interval above 0), the chance that a true ``--effect`` is resolved (at the measured design and at the others), and the routes (at the
 measured seed count) or seeds (at the measured route count) that ``--effect`` needs. Normal quantiles: with
 three seeds this is optimistic. ``--json`` writes the numbers.
 """
@@ -34,12 +34,13 @@ def analyse(d: np.ndarray, effect: float) -> dict:
     vc = variance_components(d)
     var = (vc["var_seed"], vc["var_route"], vc["var_resid"])
     se = design_se(*var, vc["n_seeds"], vc["n_routes"])
-    grid = {f"{s}x{n}": detectable_effect(design_se(*var, s, n)) for s in SEED_GRID for n in ROUTE_GRID}
+    se_grid = {f"{s}x{n}": design_se(*var, s, n) for s in SEED_GRID for n in ROUTE_GRID}
     return {**vc, "se": se, "detectable_80": detectable_effect(se), "effect": effect,
             "chance_to_resolve_effect": chance_to_resolve(effect, se),
             "routes_needed_at_measured_seeds": routes_needed(effect, *var, vc["n_seeds"]),
             "seeds_needed_at_measured_routes": seeds_needed(effect, *var, vc["n_routes"]),
-            "detectable_80_grid": grid}
+            "detectable_80_grid": {k: detectable_effect(v) for k, v in se_grid.items()},
+            "chance_to_resolve_effect_grid": {k: chance_to_resolve(effect, v) for k, v in se_grid.items()}}
 
 
 def _n(x: float) -> str:
@@ -71,11 +72,13 @@ def main() -> None:
               f"{_n(r['routes_needed_at_measured_seeds'])} at {r['n_seeds']} seeds | "
               f"{_n(r['seeds_needed_at_measured_routes'])} at {r['n_routes']} routes |")
     for name, r in out.items():
-        print(f"\nsmallest effect resolved 80 % of the time, {name} (DS x100), seeds x routes per seed:\n")
-        print("| seeds | " + " | ".join(f"{n} routes" for n in ROUTE_GRID) + " |")
-        print("|---|" + "---|" * len(ROUTE_GRID))
-        for s in SEED_GRID:
-            print(f"| {s} | " + " | ".join(f"{r['detectable_80_grid'][f'{s}x{n}']:.1f}" for n in ROUTE_GRID) + " |")
+        for key, what, fmt in (("detectable_80_grid", "smallest effect resolved 80 % of the time (DS x100)", ".1f"),
+                               ("chance_to_resolve_effect_grid", f"chance to resolve a true {args.effect:+g}", ".2f")):
+            print(f"\n{what}, {name}, seeds x routes per seed:\n")
+            print("| seeds | " + " | ".join(f"{n} routes" for n in ROUTE_GRID) + " |")
+            print("|---|" + "---|" * len(ROUTE_GRID))
+            for s in SEED_GRID:
+                print(f"| {s} | " + " | ".join(f"{r[key][f'{s}x{n}']:{fmt}}" for n in ROUTE_GRID) + " |")
     if args.json:
         tmp = args.json.with_suffix(args.json.suffix + ".tmp")
         tmp.write_text(json.dumps(out, indent=1))

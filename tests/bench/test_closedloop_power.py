@@ -38,6 +38,8 @@ def test_components_of_a_hand_table(tmp_path, monkeypatch, capsys):
     r = json.loads(out.read_text())["a - b"]
     assert abs(r["se"] - np.sqrt(4 / 2 + 1.5 / 2 + 1 / 4)) < 1e-9
     assert r["detectable_80_grid"]["3x100"] < r["detectable_80"]  # more seeds and routes resolve less
+    assert r["chance_to_resolve_effect_grid"]["3x100"] > r["chance_to_resolve_effect"]  # and resolve +3 more often
+    assert "chance to resolve a true +3, a - b" in text
 
 
 def test_refuses_one_seed(tmp_path, monkeypatch):
