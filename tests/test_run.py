@@ -150,6 +150,9 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
     n_rl = len(json.loads((smoke_run / "mine" / "manifest.json").read_text())["rl_index"])
     assert s["online_repeats"] == 1 and s["rl_scenes"] == n_rl + s["online_scenes"]  # each online case once
     assert main(["refine", "--online", "--run", str(smoke_run), "--online-share", "1.5", "--no-progress"]) == 2
+    assert main(["refine", "--online", "--run", str(smoke_run), "--recovery", "-1", "--no-progress"]) == 2
+    assert s["recovery"] == 0 and all(r["recoveries"] == 0 and len(r["failure_frames"]) == (r["failure_frame"] is not None)
+                                      for r in s["records"])  # by default each route's first failure only
     assert (smoke_run / "refine_online" / "ID4" / "adapters.safetensors").exists()
     assert s["tail"]["n_hard"] > s["online_scenes"] and (smoke_run / "refine_online" / f"tail_{s['tail']['kind']}.json").exists()
     # closed loop picks the online-refined specialist up next to the offline one
@@ -158,6 +161,16 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
                  "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary) == ["ego_mlp", "generalist", "r2se", "ft_margin", "r2se_online"]  # pick only when named
+    # the ungated specialists (ID4) share the gated planners' ensembles and drive only when named
+    from r2se.adapters.ensemble import Specialist
+    from r2se.closedloop.planners import run_planners
+
+    found = run_planners(smoke_run)
+    assert isinstance(found["specialist"], Specialist) and found["specialist"].ensemble is found["r2se"].ensemble
+    assert found["specialist_online"].ensemble is found["r2se_online"].ensemble
+    assert main(["closedloop", "--run", str(smoke_run), "--planners", "--run-planners", "specialist_online", "--preset",
+                 "smoke", "--out", str(smoke_run / "closedloop-spec"), "--no-progress"]) == 0
+    assert list(json.loads((smoke_run / "closedloop-spec" / "summary.json").read_text())) == ["specialist_online"]
 
 
 def test_carla_check_drives_a_run_planner_through_the_adapter(smoke_run, tmp_path, capsys):
@@ -175,7 +188,7 @@ def _copy(smoke_run, tmp_path, name="copy"):
     import shutil
 
     dst = tmp_path / name
-    shutil.copytree(smoke_run, dst, ignore=shutil.ignore_patterns("run.lock", "closedloop", "refine_online"))
+    shutil.copytree(smoke_run, dst, ignore=shutil.ignore_patterns("run.lock", "closedloop", "closedloop-spec", "refine_online"))
     return dst
 
 

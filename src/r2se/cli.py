@@ -574,8 +574,11 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
         unknown = [n for n in args.run_planners or [] if n not in found]
         if unknown:
             raise BadInput(f"--run-planners: {unknown[0]!r} is not a planner of {args.run}; it has {', '.join(found)}")
-        # pick is r2se or ft_margin under another name: driven only when --run-planners names it
-        raw.update({n: p for n, p in found.items() if (n in args.run_planners if args.run_planners else n != "pick")})
+        # pick (r2se or ft_margin under another name) and the ungated specialists: driven only when named
+        from r2se.closedloop.planners import ON_REQUEST
+
+        raw.update({n: p for n, p in found.items()
+                    if (n in args.run_planners if args.run_planners else n not in ON_REQUEST)})
     device = args.device or "cpu"
     if device != "cpu":  # a missing GPU is named here, before any route is driven (the workers resolve it again)
         from r2se.planner.device import resolve_device
@@ -647,8 +650,12 @@ def cmd_refine(args: argparse.Namespace) -> int:
         check_online_share(args.online_share)
     except ValueError as exc:
         raise BadInput(f"--online-share: {exc}") from None
-    s = refine_online(run, args.routes_per_ability, progress=not args.no_progress, online_share=args.online_share)
-    print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed; "
+    if args.recovery < 0:
+        raise BadInput(f"--recovery {args.recovery}: give the number of fallback takeovers per route, 0 or more")
+    s = refine_online(run, args.routes_per_ability, progress=not args.no_progress, online_share=args.online_share,
+                      recovery=args.recovery)
+    print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed "
+          f"({s['failures']} failures with {args.recovery} recoveries per route); "
           f"{s['online_scenes']} scenes added to the RL set; wrote {run / 'refine_online'}")
     return EXIT_OK
 
@@ -878,10 +885,11 @@ def build_parser() -> argparse.ArgumentParser:
     pcl.add_argument("--run", help="an r2se run folder: adds its ego_mlp, generalist and r2se (ID0, gated) planners, "
                                    "r2se_online once r2se refine --online has run, ft_margin (the fine-tuned specialist behind "
                                    "its margin) and, named in --run-planners, pick (r2se or ft_margin, as the run picked "
-                                   "them on its held-out sample) with the finetune stage")
+                                   "them on its held-out sample) with the finetune stage, specialist and "
+                                   "specialist_online (ID4: the ensemble always on, no gate)")
     pcl.add_argument("--run-planners", nargs="+", metavar="NAME",
                      help="with --run: only these of its planners (ego_mlp, generalist, r2se, r2se_online, ft_margin, "
-                          "pick)")
+                          "pick, specialist, specialist_online)")
     pcl.add_argument("--preset", default="default", choices=["smoke", "default", "long"],
                      help="routes per ability and route length: smoke 1 x 8 s, default 20 x 20 s, long 20 x 60 s")
     pcl.add_argument("--routes-per-ability", type=int, help="override the preset's routes per ability")
@@ -919,6 +927,10 @@ def build_parser() -> argparse.ArgumentParser:
     pon.add_argument("--online-share", type=float, metavar="S",
                      help="repeat each online case so that the online cases make up this fraction of the RL index "
                           "(default: each once, about 3 %% of it)")
+    pon.add_argument("--recovery", type=int, default=0, metavar="N",
+                     help="execute with recovery: after a failure the PDM-Closed fallback drives from 2 s before it to "
+                          "2 s after it and the generalist drives on, at most N times per route, so that a route gives "
+                          "its later failures too (default 0: each route's first failure only)")
     pon.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     pon.set_defaults(func=cmd_refine)
 

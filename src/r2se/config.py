@@ -476,15 +476,17 @@ class AgentConfig:
 
     run: str | None = None  # a finished r2se run folder ...
     planner: str = "r2se"  # ... and which of its planners: generalist | r2se | r2se_online | ft_margin | pick | ego_mlp
+    #   | specialist | specialist_online (ID4, no gate)
     checkpoint: str | None = None  # or one planner checkpoint (.safetensors) instead of run + planner
     sensor_seed: int = 0  # seed of the sensor model's noise
 
     def __post_init__(self) -> None:
         if (self.run is None) == (self.checkpoint is None):
             raise ConfigError("give either 'run' (with 'planner') or 'checkpoint', not both or neither")
-        if self.planner not in ("generalist", "r2se", "r2se_online", "ft_margin", "pick", "ego_mlp"):
-            raise ConfigError(f"field 'planner' = {self.planner!r}: generalist, r2se, r2se_online, ft_margin, pick "
-                              "or ego_mlp")
+        if self.planner not in ("generalist", "r2se", "r2se_online", "ft_margin", "pick", "ego_mlp", "specialist",
+                                "specialist_online"):
+            raise ConfigError(f"field 'planner' = {self.planner!r}: generalist, r2se, r2se_online, ft_margin, pick, "
+                              "ego_mlp, specialist or specialist_online")
         if not isinstance(self.sensor_seed, int) or isinstance(self.sensor_seed, bool):
             raise ConfigError(f"field 'sensor_seed' = {self.sensor_seed!r}: an integer")
 

@@ -22,6 +22,8 @@ from r2se.closedloop.runner import ClosedLoopConfig, padded, run_closed_loop, wi
 from r2se.data.scene import Scene
 
 CLIP_BEFORE_FAILURE_FRAMES = (10, 15, 20)  # windows 1.0, 1.5, 2.0 s before the failure
+RECOVERY_BEFORE_FRAMES = 20  # with recovery the fallback takes over 2.0 s before a failure ...
+RECOVERY_AFTER_FRAMES = 20  # ... and hands back 2.0 s after it
 
 
 def training_routes(per_ability: int, seed: int = 0, duration_s: float = 20.0) -> list[Route]:
@@ -29,37 +31,72 @@ def training_routes(per_ability: int, seed: int = 0, duration_s: float = 20.0) -
     return routes(per_ability, seed, duration_s, split="train", first_episode=900)
 
 
-def failure_frame(result, expert) -> int | None:
-    """Frame of the first failure of a closed-loop result (a collision, leaving the map before the
-    route is complete, as ``route_metrics`` counts it), or None."""
+def failure_frame(result, expert, after: int = 0) -> int | None:
+    """Frame (of the log) of the first failure of a closed-loop result at or after frame ``after``: a
+    collision, leaving the map before the route is complete, as ``route_metrics`` counts it, or None."""
+    log = result.log
     cands = []
-    if result.collision_frame is not None:
-        cands.append(HISTORY_FRAMES + result.collision_frame)
-    on = RoadGeometry(result.log).on_map(result.log.ego[HISTORY_FRAMES:, :2])
+    crashed = np.flatnonzero(log.ego_crashed[HISTORY_FRAMES:]) + HISTORY_FRAMES
+    crashed = crashed[crashed >= after]
+    if len(crashed):
+        cands.append(int(crashed[0]))
+    on = RoadGeometry(log).on_map(log.ego[HISTORY_FRAMES:, :2])
     expert_on = RoadGeometry(expert).on_map(expert.ego[HISTORY_FRAMES:, :2])
-    m = route_metrics(result.log, expert, HISTORY_FRAMES, on, collision_events(result.log, HISTORY_FRAMES), expert_on)
-    if m["first_off_road"] is not None:
-        cands.append(HISTORY_FRAMES + m["first_off_road"])
-    if result.off_map_frame is not None and m["RC"] < 0.99:  # stopped off the map before the route's end
-        cands.append(int(result.off_map_frame))
+    m = route_metrics(log, expert, HISTORY_FRAMES, on, collision_events(log, HISTORY_FRAMES), expert_on)
+    off = np.flatnonzero(~on[: m["frames"]]) + HISTORY_FRAMES  # off the map within the frames that count
+    off = off[off >= after]
+    if len(off):
+        cands.append(int(off[0]))
+    if result.off_map_frame is not None and result.off_map_frame >= after and m["RC"] < 0.99:
+        cands.append(int(result.off_map_frame))  # stopped off the map before the route's end
     return min(cands) if cands else None
 
 
-def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: int = 0) -> tuple[list[Scene], list[dict]]:
-    """(hard-case scenes with PDM-Closed references, one record per route)."""
+def recovery_takeover(windows: list[tuple[int, int]], fallback: Callable[[Scene], np.ndarray]):
+    """frame -> ``fallback`` inside one of ``windows`` ([start, end) frames of the log), else None."""
+    def takeover(f: int):
+        return fallback if any(a <= f < b for a, b in windows) else None
+    return takeover
+
+
+def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: int = 0, recovery: int = 0,
+            fallback: Callable[[Scene], np.ndarray] | None = None) -> tuple[list[Scene], list[dict]]:
+    """(hard-case scenes with PDM-Closed references, one record per route).
+
+    ``recovery`` > 0 executes with recovery, as the paper's Algorithm 1 does for environment cases: after a
+    failure the route is driven again with the rule-based ``fallback`` (PDM-Closed by default) in control
+    from ``RECOVERY_BEFORE_FRAMES`` before the failure to ``RECOVERY_AFTER_FRAMES`` after it, then the planner
+    drives on, so that a route gives its later failures too; at most ``recovery`` takeovers per route. The
+    closed loop is deterministic, so each drive repeats the last one up to its new takeover. A route stops
+    recovering when the fallback fails inside its own window (no clean state to hand back)."""
+    if recovery < 0:
+        raise ValueError(f"recovery {recovery}: give the number of fallback takeovers per route, 0 or more")
+    if fallback is None:
+        from r2se.eval.baselines import pdm_closed as fallback
     scenes, records = [], []
     for route in training_routes(per_ability, seed):
         expert = expert_log(route)
-        res = run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=route.duration_s),
-                              setup=setup_for(route), route_log=expert, start=start_for(route))
-        roads = RoadGeometry(res.log)
-        f_fail = failure_frame(res, expert)
-        rec = {"route": route.name, "family": route.family, "seed": route.seed, "failure_frame": f_fail, "scenes": 0}
-        if f_fail is not None:
+        rec = {"route": route.name, "family": route.family, "seed": route.seed, "failure_frame": None,
+               "failure_frames": [], "scenes": 0}
+        windows: list[tuple[int, int]] = []
+        after = 0  # failures before this frame are the fallback's business, not the planner's
+        while True:
+            res = run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=route.duration_s),
+                                  setup=setup_for(route), route_log=expert, start=start_for(route),
+                                  takeover=recovery_takeover(windows, fallback) if windows else None)
+            if windows and (f_in := failure_frame(res, expert, after=windows[-1][0])) is not None and f_in < after:
+                rec["recovery_failed_at"] = f_in  # the fallback failed too: stop recovering this route
+                break
+            f_fail = failure_frame(res, expert, after=after)
+            if f_fail is None:
+                break
+            rec["failure_frames"].append(f_fail)
+            rec["failure_frame"] = rec["failure_frames"][0]
             log = padded(res.log, FUTURE_FRAMES + 1)
+            roads = RoadGeometry(res.log)
             for back in CLIP_BEFORE_FAILURE_FRAMES:
                 f0 = f_fail - back
-                if f0 < HISTORY_FRAMES:
+                if f0 < max(HISTORY_FRAMES, after):  # before the closed loop, or while the fallback drove
                     continue
                 try:  # the window's route: the expert's lanes from the ego's progress on (as in the closed loop)
                     s = window_scene(with_route_lanes(log, f0, expert), roads, f0, f"online_{route.name}_{route.seed}_{f0:04d}", "online")
@@ -68,6 +105,11 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
                 meta = {**(s.meta or {}), "online": True, "ability": route.ability, "hard": True}
                 scenes.append(replace(s, meta=meta))
                 rec["scenes"] += 1
+            if len(windows) >= recovery or f_fail + RECOVERY_AFTER_FRAMES >= len(res.log.t) - 1:
+                break
+            windows.append((f_fail - RECOVERY_BEFORE_FRAMES, f_fail + RECOVERY_AFTER_FRAMES))
+            after = f_fail + RECOVERY_AFTER_FRAMES
+        rec["recoveries"] = len(windows)
         records.append(rec)
     return scenes, records
 
@@ -108,13 +150,15 @@ def online_repeats(n_rl: int, n_online: int, share: float | None) -> int:
     return max(1, int(round(share * n_rl / ((1 - share) * n_online))))
 
 
-def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_share: float | None = None) -> dict:
+def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_share: float | None = None,
+                  recovery: int = 0) -> dict:
     """Collect online hard cases with the run's generalist and refine the gated ensemble (``gate.ensemble``, ID4 by
     default) on RL set + online cases.
 
     ``online_share`` (a fraction in [0, 1)) repeats each online case ``online_repeats`` times in the RL index, so
     that the few closed-loop failures (about 3 % of the RL set at 4 routes per ability) make up that share of the
-    refinement's batches; by default each enters once.
+    refinement's batches; by default each enters once. ``recovery`` (0 or more): the PDM-Closed fallback's
+    takeovers per route after a failure, so that a route gives its later failures too (``collect``).
 
     Writes ``<run>/refine_online/<ensemble>/adapters.safetensors``, the gate's tail model fitted for it
     (``tail_<kind>.json``) and ``online_cases.json``."""
@@ -134,6 +178,8 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_s
     from r2se.sim.scorer import MetricCache
 
     check_online_share(online_share)  # before any route is driven
+    if recovery < 0:
+        raise ValueError(f"recovery {recovery}: give the number of fallback takeovers per route, 0 or more")
     run_dir = Path(run_dir)
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     r = Run(cfg, run_dir, progress=progress)
@@ -143,9 +189,10 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_s
         raise ConfigError(f"{run_dir}: a run of the {cfg.planner} planner; online refinement in closed loop reads the "
                           "vocabulary score cache and is built for vocabulary planners only (docs/diffusion.md)")
     gen, _ = load_planner(r.generalist_path)
-    scenes, records = collect(contract_planner(gen), per_ability, cfg.seed)
+    scenes, records = collect(contract_planner(gen), per_ability, cfg.seed, recovery=recovery)
     out = run_dir / "refine_online"
     summary = {"routes": len(records), "failed_routes": sum(x["failure_frame"] is not None for x in records),
+               "failures": sum(len(x["failure_frames"]) for x in records), "recovery": recovery,
                "online_scenes": len(scenes), "records": records}
     if scenes:
         fs_on = features_of_scenes(scenes, seed=cfg.pretrain.sensor_seed)

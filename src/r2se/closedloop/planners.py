@@ -6,6 +6,8 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+ON_REQUEST = ("pick", "specialist", "specialist_online")  # driven only when ``--run-planners`` names them
+
 
 def run_planners(run_dir: str | Path) -> dict:
     """{name: planner module} for a finished run: ``ego_mlp``, ``generalist`` (the refined planner,
@@ -14,7 +16,10 @@ def run_planners(run_dir: str | Path) -> dict:
     ``r2se_online``, and with the finetune stage (or once ``benchmarks/heldout_choice.py`` has kept its choice
     on a run without it), ``ft_margin`` (the generalist fine-tuned with the RL objective, behind its preference
     margin: :class:`r2se.expansion.gate.MarginGatedPlanner`) and, with the finetune stage, ``pick`` (``r2se`` or
-    ``ft_margin``, as the calibrate stage picked on the held-out sample). Raises ValueError naming the folder when it is not a finished run."""
+    ``ft_margin``, as the calibrate stage picked on the held-out sample), and ``specialist`` (ID4: the gated ensemble's
+    mean policy always on, no gate) and, after ``r2se refine --online``, ``specialist_online``, for asking what the
+    gate does in closed loop. Raises ValueError naming the folder when it is not a finished run."""
+    from r2se.adapters.ensemble import Specialist
     from r2se.config import GateConfig, from_dict
     from r2se.expansion.gate import R2SEPlanner
     from r2se.expansion.gpd import TailModel
@@ -38,6 +43,8 @@ def run_planners(run_dir: str | Path) -> dict:
            "generalist": load_planner(gen)[0]}
     ens, _ = load_ensemble(gen, run / "refine" / gate.ensemble / "adapters.safetensors")  # the gated ensemble
     out["r2se"] = R2SEPlanner(ens, TailModel.load(run / "calibrate" / f"tail_{gate.tail}.json"), gate)
+    if not getattr(out["generalist"], "own_plans", False):  # a vocabulary planner: the members' mean policy
+        out["specialist"] = Specialist(ens)
     spec = run / "calibrate" / "specialist.json"  # the finetune stage's specialist, its margin and the pick
     ftm = run / "experiments" / "ft_margin_gate.json"  # benchmarks/heldout_choice.py keeps FT M's val choice here
     if spec.exists() and (run / "finetune" / "model.safetensors").exists():
@@ -73,6 +80,8 @@ def run_planners(run_dir: str | Path) -> dict:
     if (online / gate.ensemble / "adapters.safetensors").exists() and (online / f"tail_{gate.tail}.json").exists():
         ens_on, _ = load_ensemble(gen, online / gate.ensemble / "adapters.safetensors")
         out["r2se_online"] = R2SEPlanner(ens_on, TailModel.load(online / f"tail_{gate.tail}.json"), gate)
+        if "specialist" in out:
+            out["specialist_online"] = Specialist(ens_on)
     return out
 
 

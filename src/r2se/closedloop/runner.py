@@ -191,7 +191,8 @@ def with_route_lanes(log: EpisodeLog, f0: int, route_log: EpisodeLog) -> Episode
 
 def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarray],
                     cfg: ClosedLoopConfig = ClosedLoopConfig(), setup: Callable | None = None,
-                    route_log: EpisodeLog | None = None, start: Callable | None = None) -> ClosedLoopResult:
+                    route_log: EpisodeLog | None = None, start: Callable | None = None,
+                    takeover: Callable[[int], Callable[[Scene], np.ndarray] | None] | None = None) -> ClosedLoopResult:
     """Drive one route of ``family`` from the start state of episode ``seed`` with ``planner``
     (scene -> plan [8, 3] in the ego rear-axle frame).
 
@@ -200,9 +201,11 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
     follows the lanes that log takes from the ego's progress along it on, as a navigation route
     would (the open-loop scenes' routes are the expert's lanes likewise). Without it the route
     continues from the current lane through the map's first successors. ``start``: moves the ego
-    to its start state after the reset (``r2se.closedloop.routes.start_for``)."""
+    to its start state after the reset (``r2se.closedloop.routes.start_for``). ``takeover``: frame ->
+    the planner that drives from that frame instead of ``planner`` (None: ``planner`` drives); a change of
+    driver replans at once (online hard cases with a rule-based recovery, ``closedloop/online.py``)."""
     state: dict = {"plan": None, "t_plan": 0.0, "roads": None, "replans": 0, "k": HISTORY_FRAMES, "plans": [],
-                   "failures": 0, "failure_reason": ""}
+                   "failures": 0, "failure_reason": "", "driver": planner}
     route_xy = None if route_log is None else np.asarray(route_log.ego[:, :2])
     every = int(round(cfg.replan_s / DT))
 
@@ -213,7 +216,9 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
         pivot = np.asarray(ego.position) - float(ego.LENGTH) / 2 * direction  # what the bicycle model turns about
         if state.get("off_map"):
             return {"acceleration": -cfg.max_brake, "steering": 0.0}
-        if state["plan"] is None or (f - HISTORY_FRAMES) % every == 0:
+        driver = planner if takeover is None else (takeover(f) or planner)
+        if state["plan"] is None or (f - HISTORY_FRAMES) % every == 0 or driver is not state["driver"]:
+            state["driver"] = driver
             log = get_log()
             pos = np.asarray(ego.position)
             if state["roads"] is None or np.hypot(*(pos - state["roads_at"])) > ROADS_REBUILD_M:
@@ -228,7 +233,7 @@ def run_closed_loop(family: str, seed: int, planner: Callable[[Scene], np.ndarra
             except ValueError:  # no lane within the map radius: the ego has left the map; stop it
                 state["off_map"] = f
                 return {"acceleration": -cfg.max_brake, "steering": 0.0}
-            plan, why = call_planner(planner, scene)
+            plan, why = call_planner(driver, scene)
             if plan is None:  # brake to a stop: a plan that stays where the ego is
                 state["failures"] += 1
                 state["failure_reason"] = state["failure_reason"] or why
