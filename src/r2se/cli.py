@@ -653,7 +653,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if args.recovery < 0:
         raise BadInput(f"--recovery {args.recovery}: give the number of fallback takeovers per route, 0 or more")
     s = refine_online(run, args.routes_per_ability, progress=not args.no_progress, online_share=args.online_share,
-                      recovery=args.recovery)
+                      recovery=args.recovery, objective=args.online_objective)
     print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed "
           f"({s['failures']} failures with {args.recovery} recoveries per route); "
           f"{s['online_scenes']} scenes added to the RL set; wrote {run / 'refine_online'}")
@@ -931,6 +931,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="execute with recovery: after a failure the PDM-Closed fallback drives from 2 s before it to "
                           "2 s after it and the generalist drives on, at most N times per route, so that a route gives "
                           "its later failures too (default 0: each route's first failure only)")
+    pon.add_argument("--online-objective", choices=["dense", "target"], default="dense",
+                     help="the online cases' RL term: dense (the refinement's own, weighted by the policy) or target "
+                          "(cross-entropy to the KL-regularised optimum at refine.tau: reaches rare good plans)")
     pon.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     pon.set_defaults(func=cmd_refine)
 

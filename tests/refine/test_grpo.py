@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from r2se.refine.grpo import (advantages, cost, dense_loss, group_advantages, grpo_loss, reference_kl, sharpen,
-                             target_loss)
+from r2se.refine.grpo import (advantages, cost, dense_loss, group_advantages, grpo_loss, mixed_loss, reference_kl,
+                             sharpen, target_loss)
 
 
 def test_group_advantages_hand_values():
@@ -109,6 +109,27 @@ def test_target_loss_hand_values():
     assert abs(st["target_reward"] - 0.9) < 1e-6 and abs(st["expected_reward"] - 0.5) < 1e-6
     loss.backward()
     assert torch.allclose(logits.grad[0], torch.tensor([0.5 - 0.9, 0.5 - 0.1]), atol=1e-6)
+
+
+def test_mixed_loss_takes_each_scenes_term():
+    """Scene 0 dense, scene 1 target: the mean of dense_loss on scene 0 and target_loss on scene 1, by hand.
+    Both scenes: pi = (0.5, 0.5), rewards (1, 0): A = (+a, -a), a = 0.5 / (0.5 + eps) ~ 0.707."""
+    logits = torch.zeros(2, 2, requires_grad=True)
+    logp = torch.log_softmax(logits, 1)
+    gen = torch.log(torch.full((2, 2), 0.5))
+    r, c = torch.tensor([[1.0, 0.0], [1.0, 0.0]]), torch.zeros(2, 2)
+    a = 0.5 / (1 / math.sqrt(2) + 1e-4)
+    tau = a / math.log(3)  # pi* = (0.9, 0.1), as in test_target_loss_hand_values
+    loss = mixed_loss(logp, gen, r, c, torch.tensor([False, True]), 1.0, 0.0, 1.0, tau)
+    # dense on scene 0: -(0.5 a - 0.5 a) = 0; target on scene 1: -(0.9 + 0.1) log 0.5 = log 2; mean log 2 / 2
+    assert abs(float(loss.detach()) - math.log(2) / 2) < 1e-6
+    loss.backward()
+    # logit gradients / 2 (the mean): dense -pi_j (A_j - E A) = (-a/2, +a/2); target pi - pi* = (-0.4, +0.4)
+    assert torch.allclose(logits.grad, torch.tensor([[-a / 4, a / 4], [-0.2, 0.2]]), atol=1e-5)
+    d, _ = dense_loss(logp, r, c, 1.0, 0.0, 1.0)
+    assert torch.allclose(mixed_loss(logp, gen, r, c, torch.tensor([False, False]), 1.0, 0.0, 1.0, tau), d)
+    t, _ = target_loss(logp, gen, r, c, 1.0, 0.0, tau)
+    assert torch.allclose(mixed_loss(logp, gen, r, c, torch.tensor([True, True]), 1.0, 0.0, 1.0, tau), t)
 
 
 def test_reference_kl_hand_values_and_gradient():

@@ -24,6 +24,7 @@ from r2se.data.scene import Scene
 CLIP_BEFORE_FAILURE_FRAMES = (10, 15, 20)  # windows 1.0, 1.5, 2.0 s before the failure
 RECOVERY_BEFORE_FRAMES = 20  # with recovery the fallback takes over 2.0 s before a failure ...
 RECOVERY_AFTER_FRAMES = 20  # ... and hands back 2.0 s after it
+ONLINE_OBJECTIVES = ("dense", "target")  # the online cases' RL term (refine_online)
 
 
 def training_routes(per_ability: int, seed: int = 0, duration_s: float = 20.0) -> list[Route]:
@@ -151,14 +152,17 @@ def online_repeats(n_rl: int, n_online: int, share: float | None) -> int:
 
 
 def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_share: float | None = None,
-                  recovery: int = 0) -> dict:
+                  recovery: int = 0, objective: str = "dense") -> dict:
     """Collect online hard cases with the run's generalist and refine the gated ensemble (``gate.ensemble``, ID4 by
     default) on RL set + online cases.
 
     ``online_share`` (a fraction in [0, 1)) repeats each online case ``online_repeats`` times in the RL index, so
     that the few closed-loop failures (about 3 % of the RL set at 4 routes per ability) make up that share of the
     refinement's batches; by default each enters once. ``recovery`` (0 or more): the PDM-Closed fallback's
-    takeovers per route after a failure, so that a route gives its later failures too (``collect``).
+    takeovers per route after a failure, so that a route gives its later failures too (``collect``). ``objective``:
+    the online cases' RL term, ``dense`` (the refinement's own, weighted by the policy) or ``target`` (the
+    cross-entropy to the KL-regularised optimum at ``refine.tau``, which reaches the rare good plans the generalist
+    all but rules out: ``r2se.refine.grpo.mixed_loss``); the offline RL set keeps the dense term.
 
     Writes ``<run>/refine_online/<ensemble>/adapters.safetensors``, the gate's tail model fitted for it
     (``tail_<kind>.json``) and ``online_cases.json``."""
@@ -178,6 +182,8 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_s
     from r2se.sim.scorer import MetricCache
 
     check_online_share(online_share)  # before any route is driven
+    if objective not in ONLINE_OBJECTIVES:
+        raise ValueError(f"online objective {objective!r}: one of {', '.join(ONLINE_OBJECTIVES)}")
     if recovery < 0:
         raise ValueError(f"recovery {recovery}: give the number of fallback takeovers per route, 0 or more")
     run_dir = Path(run_dir)
@@ -213,8 +219,10 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_s
         rl = np.concatenate([rl_off, np.repeat(len(train) + np.arange(len(scenes)), repeats)])
         summary.update(online_share=online_share, online_repeats=repeats, rl_scenes=int(len(rl)))
         gv = cfg.gate.ensemble  # the gated ensemble's variant, refined on the RL set and the online cases
+        summary["objective"] = objective
         refine(replace(cfg.refine, **VARIANTS[gv]), r.generalist_path, fs_all, rl, scores_all, out / gv,
-               progress=progress, hard_index=np.asarray(r.manifest()["hard_index"]))  # online cases keep imitating the fallback
+               progress=progress, hard_index=np.asarray(r.manifest()["hard_index"]),  # online cases keep imitating the fallback
+               target_index=len(train) + np.arange(len(scenes)) if objective == "target" else None)
         summary["tail"] = calibrate_online(r, fs_all, len(train), len(scenes), out)
     atomic_write_bytes(out / "online_cases.json", json.dumps(summary, indent=2).encode())
     return summary

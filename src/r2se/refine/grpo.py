@@ -104,6 +104,19 @@ def target_loss(log_probs: Tensor, log_probs_gen: Tensor, rewards: Tensor, costs
     return loss, stats
 
 
+def mixed_loss(log_probs: Tensor, log_probs_gen: Tensor, rewards: Tensor, costs: Tensor, target_mask: Tensor,
+               w_reward: float = 1.0, lam: float = 0.5, temperature: float = 1.0, tau: float = 1.0) -> Tensor:
+    """Per scene, :func:`dense_loss`'s term - sum_M pi_T A where ``target_mask`` [S] is False and :func:`target_loss`'s
+    cross-entropy to pi* = softmax(log pi_gen + A / tau) where it is True; the mean over the S scenes. The dense term's
+    gradient reaches only the plans pi_T already weighs, the target's reaches every plan with a high advantage, also
+    the rare good plans that the generalist all but rules out (online hard cases, docs/closedloop.md)."""
+    p = sharpen(log_probs, temperature).exp()
+    adv = advantages(rewards, costs, w_reward, lam).detach()
+    dense = -(p * adv).sum(dim=1)
+    target = torch.softmax(log_probs_gen.detach() + adv / tau, dim=1)
+    return torch.where(target_mask, -(target * log_probs).sum(dim=1), dense).mean()
+
+
 def reference_kl(log_probs: Tensor, log_probs_ref: Tensor) -> Tensor:
     """KL(pi || pi_ref) per scene [S] for log-probs [S, M] over the same M candidates (pi_ref is not trained)."""
     return (log_probs.exp() * (log_probs - log_probs_ref.detach())).sum(dim=1)

@@ -37,7 +37,7 @@ from r2se.planner.features import FeatureSet
 from r2se.planner.imitation import load_planner, observation
 from r2se.planner.losses import CACHE_TO_HEADS, kl_divergence, soft_target, subscore_loss
 from r2se.planner.model import Generalist
-from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, grpo_loss, reference_kl, target_loss
+from r2se.refine.grpo import COST_COLS, PDMS_COL, cost, dense_loss, grpo_loss, mixed_loss, reference_kl, target_loss
 
 log = logging.getLogger("r2se.refine")
 
@@ -129,10 +129,14 @@ def gradient_shares(terms: dict[str, torch.Tensor], params: list[torch.Tensor]) 
 
 def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_index: np.ndarray, scores: np.ndarray,
            out_dir: str | Path, progress: bool = True, stop_after_epochs: int | None = None,
-           tensorboard: bool = True, hard_index: np.ndarray | None = None) -> AdapterEnsemble:
+           tensorboard: bool = True, hard_index: np.ndarray | None = None,
+           target_index: np.ndarray | None = None) -> AdapterEnsemble:
     """Train the adapters; ``scores`` [N, M, 7] aligned with ``fs``; writes ``adapters.safetensors``.
 
-    ``hard_index``: which scenes are the mined hard cases (for ``imitation_on_hard``). A checkpoint of
+    ``hard_index``: which scenes are the mined hard cases (for ``imitation_on_hard``). ``target_index`` (with
+    ``objective: dense`` only): scenes whose RL term is the target objective's cross-entropy to the KL-regularised
+    optimum (``refine.tau``) instead of the dense term (:func:`r2se.refine.grpo.mixed_loss`; the online hard cases
+    with ``r2se refine --online --online-objective target``). A checkpoint of
     any other planner (``ego_mlp``, ``module:Class``) is refined by the generic path."""
     from tqdm import tqdm
 
@@ -147,6 +151,9 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     torch.set_num_threads(cfg.threads)
     generalist, gmeta = load_planner(generalist_path)
     pcfg = from_dict(PretrainConfig, gmeta["config"])
+    if target_index is not None and (cfg.objective != "dense" or not isinstance(generalist, Generalist)):
+        raise ConfigError("refine: a target objective on some scenes (target_index) needs refine.objective=dense "
+                          "and r2se's generalist")
     if not isinstance(generalist, Generalist):  # any other planner: the generic path (r2se.refine.generic)
         from r2se.refine.generic import refine_any
 
@@ -172,7 +179,9 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                         "rl": hashlib.sha256(np.asarray(rl_index, dtype=np.int64).tobytes()).hexdigest()[:16],
                         "data": fs.fingerprint,
                         "hard": None if hard_index is None else hashlib.sha256(
-                            np.asarray(hard_index, dtype=np.int64).tobytes()).hexdigest()[:16]})
+                            np.asarray(hard_index, dtype=np.int64).tobytes()).hexdigest()[:16],
+                        **({} if target_index is None else {"target": hashlib.sha256(
+                            np.asarray(target_index, dtype=np.int64).tobytes()).hexdigest()[:16]})})
     last = out_dir / "last.safetensors"
     start, history = resume_adapters(last, key, view, opt, cfg.epochs)
     writer = None
@@ -187,7 +196,10 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
     row_of[uniq] = np.arange(len(uniq))
     pre_tokens, pre_ego, pre_q = precompute(generalist, fs, uniq)
     pre_lp_gen = None
-    if cfg.objective == "dense_target" or cfg.beta > 0:  # the generalist's own policy on the RL scenes
+    is_target = np.zeros(len(fs), dtype=bool)  # scenes whose RL term is the target objective's (target_index)
+    if target_index is not None:
+        is_target[np.asarray(target_index, dtype=np.int64)] = True
+    if cfg.objective == "dense_target" or cfg.beta > 0 or is_target.any():  # the generalist's own policy on the RL scenes
         # (outside ``stacked`` the LoRA layers are the generalist alone, also after a resume)
         with torch.no_grad():
             pre_lp_gen = torch.cat([generalist.plan_suffix(None if pre_q is None else pre_q[i:i + 256],
@@ -241,6 +253,13 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
 
                     def rl_terms(w_r, lam_):
                         return dense_loss(lp_m, rewards, costs, w_r, lam_, cfg.rl_temperature)
+                    if is_target[flat].any():  # some scenes take the target objective's term instead
+                        mask_t = torch.from_numpy(is_target[flat]).to(dev)
+                        dense_rl = rl_terms
+
+                        def rl_terms(w_r, lam_):
+                            return (mixed_loss(lp_m, pre_lp_gen[rows], rewards, costs, mask_t, w_r, lam_,
+                                               cfg.rl_temperature, cfg.tau), dense_rl(w_r, lam_)[1])
                 elif cfg.objective == "dense_target":
                     sub = torch.from_numpy(scores[flat]).float().to(dev)  # [K S, M, 7]
                     rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
