@@ -171,6 +171,13 @@ def test_refine_online_buffers_closed_loop_failures(smoke_run):
     assert main(["closedloop", "--run", str(smoke_run), "--planners", "--run-planners", "specialist_online", "--preset",
                  "smoke", "--out", str(smoke_run / "closedloop-spec"), "--no-progress"]) == 0
     assert list(json.loads((smoke_run / "closedloop-spec" / "summary.json").read_text())) == ["specialist_online"]
+    # the target objective on the online cases: another ensemble from the same cases
+    before = (smoke_run / "refine_online" / "ID4" / "adapters.safetensors").read_bytes()
+    assert main(["refine", "--online", "--run", str(smoke_run), "--routes-per-ability", "1", "--online-objective",
+                 "target", "--no-progress"]) == 0
+    t = json.loads((smoke_run / "refine_online" / "online_cases.json").read_text())
+    assert t["objective"] == "target" and t["online_scenes"] == s["online_scenes"]
+    assert (smoke_run / "refine_online" / "ID4" / "adapters.safetensors").read_bytes() != before
 
 
 def test_carla_check_drives_a_run_planner_through_the_adapter(smoke_run, tmp_path, capsys):
