@@ -50,7 +50,7 @@ def pooled_choice(log_pi_gen: np.ndarray, log_pi_spec: np.ndarray, w: float) -> 
     return np.argmax((1.0 - w) * np.asarray(log_pi_gen) + w * np.asarray(log_pi_spec), axis=1)
 
 
-def policies(r: Run, ens, fs) -> tuple[np.ndarray, np.ndarray]:
+def policies(ens, fs) -> tuple[np.ndarray, np.ndarray]:
     """(log pi_gen, log pi_spec) [N, M] of the generalist and the members' mean policy on feature set ``fs``."""
     from r2se.adapters.ensemble import ensemble_mean
     from r2se.planner.imitation import observation
@@ -70,7 +70,7 @@ def study(run_dir: Path, halvings: int) -> dict:
     gc = cfg.gate
     ens = r.ensemble(gc.ensemble)
     val = r.features("val")
-    lg, ls = policies(r, ens, val)
+    lg, ls = policies(ens, val)
     sc = r.split_scores("val")[..., 6].astype(np.float64)  # [N, M]
     n = np.arange(len(lg))
     pd = {w: sc[n, pooled_choice(lg, ls, w)] for w in WEIGHTS}

@@ -641,7 +641,7 @@ def cmd_closedloop(args: argparse.Namespace) -> int:
 def cmd_refine(args: argparse.Namespace) -> int:
     if not args.online:
         raise BadInput("r2se refine: only --online is a separate command (offline refinement is a stage of r2se run)")
-    from r2se.closedloop.online import check_online_share, refine_online
+    from r2se.closedloop.online import check_online_share, check_recovery, refine_online
 
     run = Path(args.run)
     if not (run / "refine" / "done.json").exists():
@@ -650,8 +650,10 @@ def cmd_refine(args: argparse.Namespace) -> int:
         check_online_share(args.online_share)
     except ValueError as exc:
         raise BadInput(f"--online-share: {exc}") from None
-    if args.recovery < 0:
-        raise BadInput(f"--recovery {args.recovery}: give the number of fallback takeovers per route, 0 or more")
+    try:
+        check_recovery(args.recovery)
+    except ValueError as exc:
+        raise BadInput(f"--recovery: {exc}") from None
     s = refine_online(run, args.routes_per_ability, progress=not args.no_progress, online_share=args.online_share,
                       recovery=args.recovery, objective=args.online_objective)
     print(f"online hard cases: {s['failed_routes']} of {s['routes']} training routes failed "

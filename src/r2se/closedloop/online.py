@@ -70,8 +70,7 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
     drives on, so that a route gives its later failures too; at most ``recovery`` takeovers per route. The
     closed loop is deterministic, so each drive repeats the last one up to its new takeover. A route stops
     recovering when the fallback fails inside its own window (no clean state to hand back)."""
-    if recovery < 0:
-        raise ValueError(f"recovery {recovery}: give the number of fallback takeovers per route, 0 or more")
+    check_recovery(recovery)
     if fallback is None:
         from r2se.eval.baselines import pdm_closed as fallback
     scenes, records = [], []
@@ -85,10 +84,12 @@ def collect(planner: Callable[[Scene], np.ndarray], per_ability: int = 4, seed: 
             res = run_closed_loop(route.family, route.seed, planner, ClosedLoopConfig(duration_s=route.duration_s),
                                   setup=setup_for(route), route_log=expert, start=start_for(route),
                                   takeover=recovery_takeover(windows, fallback) if windows else None)
-            if windows and (f_in := failure_frame(res, expert, after=windows[-1][0])) is not None and f_in < after:
-                rec["recovery_failed_at"] = f_in  # the fallback failed too: stop recovering this route
+            # the first failure from the last takeover on: inside the takeover the fallback failed too, so there is
+            # no clean state to hand back and the route stops recovering
+            f_fail = failure_frame(res, expert, after=windows[-1][0] if windows else 0)
+            if f_fail is not None and f_fail < after:
+                rec["recovery_failed_at"] = f_fail
                 break
-            f_fail = failure_frame(res, expert, after=after)
             if f_fail is None:
                 break
             rec["failure_frames"].append(f_fail)
@@ -133,6 +134,12 @@ def calibrate_online(r, fs_all, n_train: int, n_online: int, out) -> dict:
     tail = fit_tail(u, r.cfg.gate.tail, r.cfg.gate.u0)
     tail.save(out / f"tail_{r.cfg.gate.tail}.json")
     return {"kind": r.cfg.gate.tail, "n_hard": int(len(u)), "u_hard_mean": float(u.mean())}
+
+
+def check_recovery(recovery: int) -> None:
+    """Raise ValueError unless ``recovery`` (the fallback's takeovers per route) is 0 or more."""
+    if recovery < 0:
+        raise ValueError(f"recovery {recovery}: give the number of fallback takeovers per route, 0 or more")
 
 
 def check_online_share(share: float | None) -> None:
@@ -182,10 +189,9 @@ def refine_online(run_dir, per_ability: int = 4, progress: bool = True, online_s
     from r2se.sim.scorer import MetricCache
 
     check_online_share(online_share)  # before any route is driven
+    check_recovery(recovery)
     if objective not in ONLINE_OBJECTIVES:
         raise ValueError(f"online objective {objective!r}: one of {', '.join(ONLINE_OBJECTIVES)}")
-    if recovery < 0:
-        raise ValueError(f"recovery {recovery}: give the number of fallback takeovers per route, 0 or more")
     run_dir = Path(run_dir)
     cfg = from_dict(RunConfig, json.loads((run_dir / "refine" / "config.json").read_text()))
     r = Run(cfg, run_dir, progress=progress)

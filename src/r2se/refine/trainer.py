@@ -251,15 +251,14 @@ def refine(cfg: RefineConfig, generalist_path: str | Path, fs: FeatureSet, rl_in
                     sub = torch.from_numpy(scores[flat]).float().to(dev)  # [K S, M, 7]
                     rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
 
-                    def rl_terms(w_r, lam_):
-                        return dense_loss(lp_m, rewards, costs, w_r, lam_, cfg.rl_temperature)
-                    if is_target[flat].any():  # some scenes take the target objective's term instead
-                        mask_t = torch.from_numpy(is_target[flat]).to(dev)
-                        dense_rl = rl_terms
+                    mask_t = torch.from_numpy(is_target[flat]).to(dev) if is_target[flat].any() else None
 
-                        def rl_terms(w_r, lam_):
-                            return (mixed_loss(lp_m, pre_lp_gen[rows], rewards, costs, mask_t, w_r, lam_,
-                                               cfg.rl_temperature, cfg.tau), dense_rl(w_r, lam_)[1])
+                    def rl_terms(w_r, lam_):
+                        loss_rl, st_rl = dense_loss(lp_m, rewards, costs, w_r, lam_, cfg.rl_temperature)
+                        if mask_t is not None:  # the target_index scenes take the target objective's term instead
+                            loss_rl = mixed_loss(lp_m, pre_lp_gen[rows], rewards, costs, mask_t, w_r, lam_,
+                                                 cfg.rl_temperature, cfg.tau)
+                        return loss_rl, st_rl
                 elif cfg.objective == "dense_target":
                     sub = torch.from_numpy(scores[flat]).float().to(dev)  # [K S, M, 7]
                     rewards, costs = sub[..., PDMS_COL], cost(sub[..., list(COST_COLS)])  # [K S, M]
